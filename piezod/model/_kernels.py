@@ -1,0 +1,209 @@
+r"""Compiled (numba) kernels for the Bouc–Wen model of seed eq. (1), stepped over voltage.
+
+Rate independence (REFERENCE.md §1): dividing eq. (1) by ẋ = u with s = sgn(u),
+
+.. math::
+
+    \frac{dz}{dx} = f_s(z) = D^{-1}\,\bigl(A - (\beta s\,\mathrm{sgn}(z) + \gamma)\,|z|^n\bigr),
+
+so z is a function of the voltage *path*, not of its speed. Every kernel advances z over a
+voltage increment h = x[i] − x[i−1] (V); time never enters.
+
+* n = 1: on a monotone segment f_s is linear in z between sign changes of z, and the step is
+  the exact solution z(x+h) = z·e^{a} + A (h/D) φ1(a), a = −c h/D, c = βs + γ sgn(z),
+  φ1(a) = (e^a − 1)/a, with the zero crossing of z located in closed form. Exact for any D > 0:
+  Table 1's D = 1.7339e-6 gives e^{a} → 0, i.e. z → A/c, with no step-size limit.
+* n > 1: exponential Rosenbrock–Euler sub-steps z⁺ = z + η φ1(ηJ) f_s(z), J = ∂f_s/∂z
+  (exact for n = 1, L-stable for stiff D), with step doubling for the local error estimate,
+  Richardson extrapolation, and a step-size controller that keeps the local error below
+  ``rtol · z_char`` per sub-step (z_char: the largest of z0, z1, |z(0)|, 1).
+
+A state with |z| > ESCAPE_FACTOR · z_char, or a non-finite one, is a finite escape: the kernel
+stops there and reports the sample index; it never writes inf or NaN.
+
+Parameter layout of every kernel: float64 array [alpha, k, D, A, beta, gamma, n].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+ESCAPE_FACTOR = 1e6
+MAX_SUBSTEPS_PER_SAMPLE = 200_000
+
+
+@nb.njit(cache=True, inline="always")
+def _phi1(a):
+    """φ1(a) = (e^a − 1)/a, continuous at a = 0."""
+    if abs(a) < 1e-10:
+        return 1.0 + 0.5 * a
+    return math.expm1(a) / a
+
+
+@nb.njit(cache=True)
+def z_scale(p, z_init):
+    """z_char = max(z0, z1, |z(0)|, 1): the size against which tolerances and escape are measured."""
+    A, beta, gamma, n = p[3], p[4], p[5], p[6]
+    zc = max(1.0, abs(z_init))
+    r0 = A / (beta + gamma)
+    if r0 > 0.0:
+        zc = max(zc, r0 ** (1.0 / n))
+    if gamma != beta:
+        r1 = A / (gamma - beta)
+        if r1 > 0.0:
+            zc = max(zc, r1 ** (1.0 / n))
+    return zc
+
+
+@nb.njit(cache=True)
+def advance_linear(z, h, A, beta, gamma, D):
+    """Exact z after a voltage increment h [V] for n = 1 (closed form, any D > 0)."""
+    if h == 0.0:
+        return z
+    s = 1.0 if h > 0.0 else -1.0
+    r = h
+    for _ in range(3):  # a monotone segment crosses z = 0 at most once
+        if z > 0.0:
+            sz = 1.0
+        elif z < 0.0:
+            sz = -1.0
+        elif A == 0.0:
+            return 0.0
+        else:
+            sz = s if A > 0.0 else -s  # at z = 0, dz/dx = A/D decides the side
+        c = beta * s + gamma * sz
+        a = -c * r / D
+        if a > 0.0:
+            # z moves away from the fixed point A/c: the fixed-point form keeps z = A/c exact
+            # and lets an escape become ±inf (never NaN), caught by the caller
+            d = z - A / c
+            if d == 0.0:
+                return z
+            z_new = A / c + d * math.exp(a)
+        else:
+            z_new = z * math.exp(a) + A * (r / D) * _phi1(a)
+        if z_new * sz >= 0.0:
+            return z_new
+        # z reaches 0 inside the step: solve 0 = z e^{a0} + A (r0/D) φ1(a0) for r0
+        if c == 0.0:
+            r0 = -z * D / A
+        else:
+            r0 = (D / c) * math.log1p(-c * z / A)
+        r -= r0
+        z = 0.0
+        if r * s <= 0.0:
+            return 0.0
+    return z
+
+
+@nb.njit(cache=True, inline="always")
+def _rhs(z, s, A, beta, gamma, D, n):
+    """f_s(z) = dz/dx and J = ∂f_s/∂z for n > 1."""
+    az = abs(z)
+    if az == 0.0:
+        return A / D, 0.0
+    sz = 1.0 if z > 0.0 else -1.0
+    p = az ** (n - 1.0)
+    c = beta * s * sz + gamma
+    f = (A - c * p * az) / D
+    J = -n * p * sz * c / D
+    return f, J
+
+
+@nb.njit(cache=True)
+def advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit):
+    """z after a voltage increment h [V] for any n ≥ 1 by adaptive exponential sub-steps.
+
+    ``eta`` is the sub-step hint [V] carried between samples. Returns (z, eta, status) with
+    status 0 ok, 1 escaped (|z| > z_limit or non-finite).
+    """
+    if h == 0.0:
+        return z, eta, 0
+    s = 1.0 if h > 0.0 else -1.0
+    remaining = abs(h)
+    if not eta > 0.0:
+        eta = remaining
+    for _ in range(MAX_SUBSTEPS_PER_SAMPLE):
+        last = eta >= remaining
+        if last:
+            eta = remaining
+        hs = s * eta
+        f0, J0 = _rhs(z, s, A, beta, gamma, D, n)
+        z_full = z + hs * _phi1(hs * J0) * f0
+        z_half = z + 0.5 * hs * _phi1(0.5 * hs * J0) * f0
+        f1, J1 = _rhs(z_half, s, A, beta, gamma, D, n)
+        z_two = z_half + 0.5 * hs * _phi1(0.5 * hs * J1) * f1
+        err = abs(z_two - z_full)
+        if not math.isfinite(err):
+            if abs(z) > 0.5 * z_limit:
+                return z, eta, 1
+            eta *= 0.2
+            continue
+        factor = 4.0 if err == 0.0 else min(4.0, max(0.2, 0.9 * (tol / err) ** (1.0 / 3.0)))
+        if err <= tol:
+            z = z_two + (z_two - z_full) / 3.0  # Richardson: the scheme is order 2
+            if not abs(z) <= z_limit:
+                return z, eta, 1
+            if last:
+                return z, max(eta * factor, 1e-300), 0
+            remaining -= eta
+        eta *= factor
+    return z, eta, 1
+
+
+@nb.njit(cache=True)
+def simulate_into(p, x, z_init, rtol, y_out, z_out):
+    """Simulate one parameter set over the voltage path x [V], shape (N,), into y_out [nm], z_out.
+
+    Returns −1, or the first sample index at which z escaped; from there on the outputs hold
+    the last bounded sample.
+    """
+    alpha, k, D, A, beta, gamma, n = p[0], p[1], p[2], p[3], p[4], p[5], p[6]
+    ky = alpha * k
+    kz = (1.0 - alpha) * D * k
+    zc = z_scale(p, z_init)
+    z_limit = ESCAPE_FACTOR * zc
+    tol = rtol * zc
+    z = z_init
+    z_out[0] = z
+    y_out[0] = ky * x[0] + kz * z
+    eta = 0.0
+    linear = n == 1.0
+    for i in range(1, x.shape[0]):
+        h = x[i] - x[i - 1]
+        if linear:
+            z = advance_linear(z, h, A, beta, gamma, D)
+            status = 0 if abs(z) <= z_limit else 1
+        else:
+            z, eta, status = advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit)
+        if status != 0:
+            for j in range(i, x.shape[0]):
+                z_out[j] = z_out[i - 1]
+                y_out[j] = y_out[i - 1]
+            return i
+        z_out[i] = z
+        y_out[i] = ky * x[i] + kz * z
+    return -1
+
+
+@nb.njit(cache=True, parallel=True)
+def simulate_batch_into(P, x, z_init, rtol, y_out, z_out, escape_out):
+    """Many parameter sets P, shape (M, 7), over one path x, shape (N,); parallel over M."""
+    for j in nb.prange(P.shape[0]):
+        escape_out[j] = simulate_into(P[j], x, z_init[j], rtol, y_out[j], z_out[j])
+
+
+@nb.njit(cache=True)
+def advance(p, z, h, rtol):
+    """One observer step: z after a voltage increment h [V]; NaN if z escapes."""
+    D, A, beta, gamma, n = p[2], p[3], p[4], p[5], p[6]
+    zc = z_scale(p, z)
+    if n == 1.0:
+        z = advance_linear(z, h, A, beta, gamma, D)
+        status = 0 if abs(z) <= ESCAPE_FACTOR * zc else 1
+    else:
+        z, _, status = advance_general(z, h, A, beta, gamma, D, n, rtol * zc, 0.0, ESCAPE_FACTOR * zc)
+    return z if status == 0 else np.nan

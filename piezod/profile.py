@@ -1,0 +1,212 @@
+"""Device profiles: versioned YAML files that hold a Bouc–Wen parameter set and its device facts.
+
+Format (``spec: 1``, every field documented in docs/profiles.md)::
+
+    spec: 1
+    name: lab-plate
+    description: free text
+    source: where the parameters came from (paper table, derivation, identification run)
+    units: {voltage: V, position: nm}
+    voltage_range_v: [-10.0, 10.0]
+    z_init: 0.0                      # optional, the hysteretic state at power-up
+    bouc_wen: {alpha: 0.7, k: 18.0, D: 1.0, A: 1.0, beta: 0.12, gamma: 0.08, n: 1.0}
+
+Errors name the file, the line and the field (``profiles/x.yaml:12: bouc_wen.D: D = -1.0
+violates D > 0``). A file with a newer ``spec`` than this version knows is refused, not guessed.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from piezod.errors import ParameterError, ProfileError
+from piezod.model.params import BoucWenParams
+
+SPEC_VERSION = 1
+PROFILES_DIR = Path(__file__).resolve().parent.parent / "profiles"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=False)
+
+
+class _Units(_Strict):
+    voltage: Literal["V"]
+    position: Literal["nm"]
+
+
+class _BoucWen(_Strict):
+    alpha: float
+    k: float
+    D: float
+    A: float
+    beta: float
+    gamma: float
+    n: float
+
+    @field_validator("*")
+    @classmethod
+    def _finite(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("must be a finite number")
+        return v
+
+
+class _ProfileFile(_Strict):
+    spec: int
+    name: str = Field(min_length=1)
+    description: str = ""
+    source: str = Field(min_length=1)
+    units: _Units
+    voltage_range_v: tuple[float, float]
+    z_init: float = 0.0
+    bouc_wen: _BoucWen
+
+    @field_validator("spec")
+    @classmethod
+    def _known_spec(cls, v: int) -> int:
+        if v > SPEC_VERSION:
+            raise ValueError(f"spec {v} is newer than this piezod understands (spec {SPEC_VERSION})")
+        if v < 1:
+            raise ValueError("spec must be >= 1")
+        return v
+
+    @field_validator("voltage_range_v")
+    @classmethod
+    def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError("both ends must be finite")
+        if not lo < hi:
+            raise ValueError(f"needs min < max, got [{lo}, {hi}]")
+        return v
+
+    @field_validator("z_init")
+    @classmethod
+    def _z_finite(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("must be a finite number")
+        return v
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A loaded, validated device profile. voltage_range_v: (min, max) [V]."""
+
+    name: str
+    description: str
+    source: str
+    params: BoucWenParams
+    voltage_range_v: tuple[float, float]
+    z_init: float
+    path: Path | None = None
+
+
+def _line_index(text: str) -> dict[tuple[str, ...], int]:
+    """Map each mapping key path of a YAML document to its 1-based line."""
+    lines: dict[tuple[str, ...], int] = {}
+
+    def walk(node, prefix: tuple[str, ...]) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                path = prefix + (str(key.value),)
+                lines[path] = key.start_mark.line + 1
+                walk(value, path)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                lines[prefix + (str(i),)] = item.start_mark.line + 1
+                walk(item, prefix + (str(i),))
+
+    try:
+        walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
+    except yaml.YAMLError:
+        pass
+    return lines
+
+
+def _line_of(lines: dict[tuple[str, ...], int], loc: tuple[str, ...]) -> int | None:
+    for end in range(len(loc), 0, -1):
+        if loc[:end] in lines:
+            return lines[loc[:end]]
+    return None
+
+
+def _known_keys(loc: tuple[str, ...]) -> list[str]:
+    model: type[BaseModel] = _ProfileFile
+    for part in loc[:-1]:
+        ann = model.model_fields.get(part)
+        if ann is None or not (isinstance(ann.annotation, type) and issubclass(ann.annotation, BaseModel)):
+            return []
+        model = ann.annotation
+    return list(model.model_fields)
+
+
+def _message(err: dict, loc: tuple[str, ...]) -> str:
+    if err["type"] == "missing":
+        return "required field is missing"
+    if err["type"] == "extra_forbidden":
+        close = difflib.get_close_matches(loc[-1], _known_keys(loc), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return f"unknown field{hint}; known: {', '.join(_known_keys(loc))}"
+    return err["msg"].removeprefix("Value error, ")
+
+
+def parse_profile(text: str, path: str = "<string>") -> Profile:
+    """Parse and validate profile YAML text; ``path`` names it in errors."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ProfileError(path, f"not valid YAML: {problem}",
+                           line=None if mark is None else mark.line + 1) from None
+    if not isinstance(data, dict):
+        raise ProfileError(path, f"a profile is a YAML mapping, got {type(data).__name__}")
+    lines = _line_index(text)
+    try:
+        raw = _ProfileFile.model_validate(data)
+    except ValidationError as exc:
+        # an unknown key is most often a typo of the key reported missing: name the typo
+        order = {"extra_forbidden": 0, "missing": 2}
+        err = min(exc.errors(), key=lambda e: order.get(e["type"], 1))
+        loc = tuple(str(p) for p in err["loc"])
+        raise ProfileError(path, _message(err, loc), field=".".join(loc), line=_line_of(lines, loc)) from None
+    try:
+        params = BoucWenParams(**raw.bouc_wen.model_dump())
+    except ParameterError as exc:
+        # "beta + gamma" is a constraint on two fields: point at the first of them
+        first = exc.parameter.split()[0]
+        raise ProfileError(path, str(exc), field=f"bouc_wen.{exc.parameter}",
+                           line=_line_of(lines, ("bouc_wen", first))) from None
+    return Profile(
+        name=raw.name, description=raw.description, source=raw.source, params=params,
+        voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),
+        z_init=raw.z_init, path=None if path == "<string>" else Path(path),
+    )
+
+
+def resolve_profile_path(name_or_path: str | Path) -> Path:
+    """A path as given if it exists, else ``profiles/<name>.yaml`` of this installation."""
+    p = Path(name_or_path)
+    if p.exists() or p.suffix in (".yaml", ".yml") or len(p.parts) > 1:
+        return p
+    return PROFILES_DIR / f"{p.name}.yaml"
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """Load a profile by path, or by name from the shipped profiles/ folder."""
+    path = resolve_profile_path(name_or_path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ProfileError(str(path), "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProfileError(str(path), f"cannot be read: {exc}") from None
+    return parse_profile(text, str(path))
