@@ -12,7 +12,7 @@ from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from piezod.errors import ProfileError
 from piezod.model.check import ProfileCheck, check_profile
-from piezod.profile import load_profile
+from piezod.model.profile import load_profile
 
 
 def _fmt(v: float | None, unit: str = "") -> str:

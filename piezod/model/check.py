@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from piezod.errors import FiniteEscapeError
 from piezod.model.loops import MajorLoop, major_loop
 from piezod.model.stability import StabilityReport, classify
-from piezod.profile import Profile
+from piezod.model.profile import Profile
 
 
 @dataclass(frozen=True)

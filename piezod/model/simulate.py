@@ -3,7 +3,7 @@ r"""Simulation of the Bouc–Wen model (seed eq. 1) from a voltage path.
 The model is rate independent (REFERENCE.md §1): z depends on the path of the voltage x, not on
 its speed, so every function here takes the sampled voltage path x [V] and no time axis. On each
 monotone piece between samples the kernels integrate dz/dx exactly (n = 1) or with a controlled
-local error (n > 1); see :mod:`piezod.model._kernels`.
+local error (n > 1); see :mod:`piezod.model.kernels`.
 
 Accuracy (measured by tests/unit/model/test_simulate.py against scipy ``solve_ivp`` at
 rtol = 1e-12 on dz/dx):
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezod.errors import FiniteEscapeError
-from piezod.model import _kernels
+from piezod.model import kernels
 from piezod.model.params import BoucWenParams
 
 DEFAULT_RTOL = 1e-8
@@ -76,7 +76,7 @@ def simulate(params: BoucWenParams, x_v, z_init: float = 0.0, rtol: float = DEFA
     x = _path(x_v)
     y = np.empty_like(x)
     z = np.empty_like(x)
-    esc = _kernels.simulate_into(params.as_array(), x, float(z_init), float(rtol), y, z)
+    esc = kernels.simulate_into(params.as_array(), x, float(z_init), float(rtol), y, z)
     return Simulation(x_v=x, y_nm=y, z=z, escape_index=None if esc < 0 else int(esc))
 
 
@@ -121,17 +121,17 @@ def simulate_batch(
     y = np.empty((m, x.shape[0]))
     z = np.empty((m, x.shape[0]))
     esc = np.empty(m, dtype=np.int64)
-    _kernels.simulate_batch_into(P, x, z0, float(rtol), y, z, esc)
+    kernels.simulate_batch_into(P, x, z0, float(rtol), y, z, esc)
     return BatchSimulation(x_v=x, y_nm=y, z=z, escape_index=esc)
 
 
 def step_z(params: BoucWenParams, z: float, dx_v: float, rtol: float = DEFAULT_RTOL) -> float:
     """The observer step: z after the applied voltage changes by dx_v [V] (seed eq. 1 over x).
 
-    For the loop path call ``piezod.model._kernels.advance(p_array, z, dx_v, rtol)`` from
+    For the loop path call ``piezod.model.kernels.advance(p_array, z, dx_v, rtol)`` from
     compiled code; it returns NaN where this raises.
     """
-    z_new = _kernels.advance(params.as_array(), float(z), float(dx_v), float(rtol))
+    z_new = kernels.advance(params.as_array(), float(z), float(dx_v), float(rtol))
     if not np.isfinite(z_new):
         raise FiniteEscapeError(0, float(dx_v))
     return float(z_new)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from piezod.profile import PROFILES_DIR
+from piezod.model.profile import PROFILES_DIR
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 

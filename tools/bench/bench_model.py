@@ -18,7 +18,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from piezod.model import BoucWenParams, simulate, simulate_batch
-from piezod.profile import load_profile
+from piezod.model.profile import load_profile
 
 RATE_HZ = 10_000.0
 DURATION_S = 2.0

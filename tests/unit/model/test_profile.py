@@ -6,7 +6,7 @@ import pytest
 
 from piezod.errors import ProfileError
 from piezod.model import classify
-from piezod.profile import PROFILES_DIR, load_profile, parse_profile
+from piezod.model.profile import PROFILES_DIR, load_profile, parse_profile
 
 LAB_TEXT = (PROFILES_DIR / "lab-plate.yaml").read_text()
 

@@ -30,7 +30,7 @@ from piezod.errors import ParameterError, ProfileError
 from piezod.model.params import BoucWenParams
 
 SPEC_VERSION = 1
-PROFILES_DIR = Path(__file__).resolve().parent.parent / "profiles"
+PROFILES_DIR = Path(__file__).resolve().parents[2] / "profiles"
 
 
 class _Strict(BaseModel):

@@ -1,0 +1,262 @@
+"""THE plug-in contract that drivers implement (DESIGN.md, "The driver contract").
+
+Lifecycle, as ros2_control's hardware_interface, enforced here rather than left to drivers::
+
+    CLOSED --open(config)--> OPEN --start()--> STARTED --stop()--> OPEN --close()--> CLOSED
+                                                 |  per tick: read(t, dt) / write(t, dt, voltage_v)
+
+* ``open`` validates the configuration and connects; ``start`` arms the output; ``stop`` drives
+  the safe output (``capabilities.safe_voltage_v``) and disarms; ``close`` releases everything
+  (stopping first if needed).
+* ``write`` is refused unless started: it returns ``TickResult`` ERROR / NOT_STARTED and the
+  output is not touched. It also refuses a non-finite voltage or one outside the declared range.
+* Per-tick calls never raise for device conditions; they return a ``TickResult`` from a closed
+  set (OK, or ERROR / FAULT with a ``Reason``) and the loop decides what follows. ``read`` leaves
+  the measurement in ``position_nm`` (NaN when there is none) and its time in
+  ``measured_at_s``. Results are interned singletons: a tick allocates nothing for them.
+* Time reaches a driver only as (t, dt) [s]; a simulated driver advances on that alone.
+
+Capabilities are declared, not guessed (``Capabilities``). Drivers register under the entry-point
+group ``piezod.drivers``; ``available_drivers()`` lists the installed ones and ``driver_class``
+loads one by name. A driver imports only piezod.driver, piezod.errors and piezod.model.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any, ClassVar
+
+import numpy as np
+
+from piezod.errors import PiezodError
+
+ENTRY_POINT_GROUP = "piezod.drivers"
+
+
+class LifecycleError(PiezodError, RuntimeError):
+    """A lifecycle call out of order (e.g. start before open)."""
+
+
+class DriverNotFoundError(PiezodError, LookupError):
+    """No installed driver has that name; the message lists the installed ones."""
+
+
+class UnsupportedError(PiezodError, NotImplementedError):
+    """The driver does not declare this capability."""
+
+
+class DriverConfigError(PiezodError, ValueError):
+    """A driver configuration is invalid; names the field and the constraint."""
+
+
+class Status(enum.IntEnum):
+    OK = 0
+    ERROR = 1  # this tick failed; the device may recover on the next one
+    FAULT = 2  # the device cannot go on until it is reset
+
+
+class Reason(enum.IntEnum):
+    NONE = 0
+    NOT_STARTED = 1
+    NON_FINITE_OUTPUT = 2
+    OUTPUT_OUT_OF_RANGE = 3
+    SENSOR_DROPOUT = 4
+    SENSOR_SATURATED = 5
+    SENSOR_TIMEOUT = 6
+    DEVICE_FAULT = 7
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """The outcome of one read or write: a closed set, interned (compare with ``is`` or ==)."""
+
+    status: Status
+    reason: Reason
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OK
+
+    def __str__(self) -> str:
+        return "ok" if self.ok else f"{self.status.name.lower()}: {self.reason.name.lower()}"
+
+
+_RESULTS = {(s, r): TickResult(s, r) for s in Status for r in Reason}
+OK = _RESULTS[(Status.OK, Reason.NONE)]
+
+
+def error(reason: Reason) -> TickResult:
+    return _RESULTS[(Status.ERROR, reason)]
+
+
+def fault(reason: Reason) -> TickResult:
+    return _RESULTS[(Status.FAULT, reason)]
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a driver can do. voltage_range_v: (min, max) [V] it accepts on write."""
+
+    voltage_range_v: tuple[float, float]
+    max_tick_rate_hz: float
+    safe_voltage_v: float = 0.0
+    hardware_clock: bool = False  # wait_tick() paces the loop from the device's sample clock
+    sweep: bool = False  # sweep(frequencies_hz) for the excitation frequency
+    acquire: bool = False  # acquire(waveform_v, rate_hz) for identification data
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """Displacement magnitude per excitation frequency (the seed's Fig. 4). Shapes (F,)."""
+
+    frequency_hz: np.ndarray
+    magnitude_nm: np.ndarray
+    drive_amplitude_v: float
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """A calibration block: sample times t_s, applied voltages voltage_v, measured position_nm (N,)."""
+
+    t_s: np.ndarray
+    voltage_v: np.ndarray
+    position_nm: np.ndarray
+
+
+class State(enum.Enum):
+    CLOSED = "closed"
+    OPEN = "open"
+    STARTED = "started"
+
+
+class Driver(abc.ABC):
+    """Base of every driver. Subclasses implement the ``_``-prefixed hooks; the public methods
+    enforce the lifecycle around them."""
+
+    name: ClassVar[str] = "driver"
+
+    def __init__(self) -> None:
+        self.state = State.CLOSED
+        self.position_nm = math.nan
+        self.measured_at_s = math.nan
+        self.capabilities: Capabilities | None = None
+        self._v_lo = self._v_hi = 0.0
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def open(self, config: Mapping[str, Any] | None = None) -> Capabilities:
+        """Validate ``config``, connect, and return the declared capabilities."""
+        self._require(State.CLOSED, "open")
+        caps = self._open(dict(config or {}))
+        lo, hi = caps.voltage_range_v
+        if not (lo <= caps.safe_voltage_v <= hi):
+            raise DriverConfigError(f"safe_voltage_v = {caps.safe_voltage_v} outside voltage range [{lo}, {hi}]")
+        self.capabilities = caps
+        self._v_lo, self._v_hi = float(lo), float(hi)
+        self.state = State.OPEN
+        return caps
+
+    def start(self) -> None:
+        """Arm the output; from now on write() drives it."""
+        self._require(State.OPEN, "start")
+        self._start()
+        self.state = State.STARTED
+
+    def stop(self) -> None:
+        """Drive the safe output and disarm."""
+        self._require(State.STARTED, "stop")
+        self._stop(self.capabilities.safe_voltage_v)
+        self.state = State.OPEN
+
+    def close(self) -> None:
+        """Release the device; stops it first if it is started. Closing twice is harmless."""
+        if self.state is State.STARTED:
+            self.stop()
+        if self.state is State.OPEN:
+            self._close()
+        self.state = State.CLOSED
+
+    def __enter__(self) -> Driver:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- per tick ---------------------------------------------------------------------------
+    def read(self, t: float, dt: float) -> TickResult:
+        """Sample the sensor at time t [s]; leaves position_nm [nm] and measured_at_s [s]."""
+        if self.state is State.CLOSED:
+            return error(Reason.NOT_STARTED)
+        return self._read(t, dt)
+
+    def write(self, t: float, dt: float, voltage_v: float) -> TickResult:
+        """Drive voltage_v [V] from time t [s] on. Refused unless started, finite and in range."""
+        if self.state is not State.STARTED:
+            return error(Reason.NOT_STARTED)
+        if not math.isfinite(voltage_v):
+            return error(Reason.NON_FINITE_OUTPUT)
+        if not self._v_lo <= voltage_v <= self._v_hi:
+            return error(Reason.OUTPUT_OUT_OF_RANGE)
+        return self._write(t, dt, voltage_v)
+
+    def wait_tick(self) -> float:
+        """Block until the device's next sample clock edge; return its time [s]."""
+        raise UnsupportedError(f"driver {self.name!r} has no hardware clock")
+
+    # -- calibration ------------------------------------------------------------------------
+    def sweep(self, frequencies_hz: Sequence[float], drive_amplitude_v: float) -> SweepResult:
+        raise UnsupportedError(f"driver {self.name!r} cannot sweep the excitation frequency")
+
+    def acquire(self, waveform_v, rate_hz: float) -> Acquisition:
+        raise UnsupportedError(f"driver {self.name!r} cannot acquire a block")
+
+    # -- hooks ------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def _open(self, config: dict[str, Any]) -> Capabilities: ...
+
+    @abc.abstractmethod
+    def _start(self) -> None: ...
+
+    @abc.abstractmethod
+    def _stop(self, safe_voltage_v: float) -> None: ...
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+    @abc.abstractmethod
+    def _read(self, t: float, dt: float) -> TickResult: ...
+
+    @abc.abstractmethod
+    def _write(self, t: float, dt: float, voltage_v: float) -> TickResult: ...
+
+    def _require(self, state: State, action: str) -> None:
+        if self.state is not state:
+            raise LifecycleError(f"{self.name}: {action}() needs state {state.value}, driver is {self.state.value}")
+
+    def _require_started(self, action: str) -> None:
+        self._require(State.STARTED, action)
+
+
+def available_drivers() -> dict[str, metadata.EntryPoint]:
+    """The installed drivers by name (entry-point group ``piezod.drivers``)."""
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def driver_class(name: str) -> type[Driver]:
+    """Load the driver class registered as ``name``; unknown names list the installed ones."""
+    eps = available_drivers()
+    if name not in eps:
+        known = ", ".join(sorted(eps)) or "none"
+        raise DriverNotFoundError(f"unknown driver {name!r}; installed drivers: {known}")
+    cls = eps[name].load()
+    if not (isinstance(cls, type) and issubclass(cls, Driver)):
+        raise DriverNotFoundError(f"entry point {name!r} ({eps[name].value}) is not a piezod.driver.Driver")
+    return cls
+
+
+def create_driver(name: str) -> Driver:
+    return driver_class(name)()
