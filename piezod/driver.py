@@ -154,7 +154,8 @@ class Driver(abc.ABC):
         caps = self._open(dict(config or {}))
         lo, hi = caps.voltage_range_v
         if not (lo <= caps.safe_voltage_v <= hi):
-            raise DriverConfigError(f"safe_voltage_v = {caps.safe_voltage_v} outside voltage range [{lo}, {hi}]")
+            raise DriverConfigError(
+                f"safe_voltage_v = {caps.safe_voltage_v} outside voltage range [{lo}, {hi}]")
         self.capabilities = caps
         self._v_lo, self._v_hi = float(lo), float(hi)
         self.state = State.OPEN
@@ -235,7 +236,8 @@ class Driver(abc.ABC):
 
     def _require(self, state: State, action: str) -> None:
         if self.state is not state:
-            raise LifecycleError(f"{self.name}: {action}() needs state {state.value}, driver is {self.state.value}")
+            raise LifecycleError(
+                f"{self.name}: {action}() needs state {state.value}, driver is {self.state.value}")
 
     def _require_started(self, action: str) -> None:
         self._require(State.STARTED, action)

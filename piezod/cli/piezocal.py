@@ -1,5 +1,5 @@
-"""piezocal: the calibration tool. Subcommands: check (this release); sweep, collect, identify
-and simulate arrive with the driver and identification issues."""
+"""piezocal: the calibration tool. Subcommands: sweep (find the excitation frequency), check
+(BIBO class of profiles); collect, identify and simulate arrive with their issues."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import sys
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from piezod.driver import DriverConfigError, DriverNotFoundError, UnsupportedError, create_driver
 from piezod.errors import ProfileError
 from piezod.model.check import ProfileCheck, check_profile
 from piezod.model.profile import load_profile
@@ -77,6 +78,80 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK if all(c.ok for c in checks) else EXIT_FAILED
 
 
+def _fail(command: str, message: str) -> int:
+    print(f"piezocal {command}: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _load_yaml_mapping(path: str) -> dict:
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = yaml.safe_load(fh) or {}
+    except FileNotFoundError:
+        raise ProfileError(path, "file not found") from None
+    except yaml.YAMLError as exc:
+        raise ProfileError(path, f"not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ProfileError(path, "a driver config is a YAML mapping")
+    return data
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from piezod.identify.modes import find_modes
+
+    if not (0 < args.f_from < args.f_to) or args.points < 3:
+        return _fail("sweep", f"--from {args.f_from:g} --to {args.f_to:g} --points {args.points}: needs "
+                     "0 < from < to and at least 3 points")
+    freqs = np.linspace(args.f_from, args.f_to, args.points)
+    try:
+        config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
+        driver = create_driver(args.driver)
+        with driver:
+            caps = driver.open(config)
+            if not caps.sweep:
+                raise UnsupportedError(f"driver {args.driver!r} cannot sweep")
+            driver.start()
+            result = driver.sweep(freqs, args.amplitude)
+    except (DriverNotFoundError, DriverConfigError, UnsupportedError, ProfileError) as exc:
+        return _fail("sweep", str(exc))
+    analysis = find_modes(result.frequency_hz, result.magnitude_nm)
+    if args.out:
+        np.savetxt(args.out, np.column_stack([result.frequency_hz, result.magnitude_nm]), delimiter=",",
+                   header="frequency_hz,magnitude_nm", comments="", fmt="%.10g")
+    if args.plot and analysis.modes:
+        from piezod.plotting import plot_sweep
+
+        plot_sweep(args.plot, result.frequency_hz, result.magnitude_nm, analysis,
+                   drive_amplitude_v=result.drive_amplitude_v, title=f"piezocal sweep ({args.driver})")
+    modes = [{"frequency_hz": m.frequency_hz, "magnitude_nm": m.magnitude_nm, "q_estimate": m.q_estimate}
+             for m in analysis.modes]
+    if args.json:
+        print(json.dumps({
+            "driver": args.driver,
+            "drive_amplitude_v": result.drive_amplitude_v,
+            "from_hz": args.f_from, "to_hz": args.f_to, "points": args.points,
+            "base_mode_hz": modes[0]["frequency_hz"] if modes else None,
+            "base_mode_magnitude_nm": modes[0]["magnitude_nm"] if modes else None,
+            "modes": modes,
+            "csv": args.out, "plot": args.plot,
+        }, indent=2))
+    elif modes:
+        b = analysis.base
+        print(f"base mode    {b.frequency_hz / 1e3:.2f} kHz   {b.magnitude_nm:.4g} nm at "
+              f"{result.drive_amplitude_v:g} V   Q ~ {_fmt(b.q_estimate)}")
+        for m in analysis.modes[1:]:
+            print(f"other mode   {m.frequency_hz / 1e3:.2f} kHz   {m.magnitude_nm:.4g} nm   "
+                  f"Q ~ {_fmt(m.q_estimate)}")
+    if not modes:
+        print("piezocal sweep: no mode found in the scanned range", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piezocal", description=__doc__)
     parser.add_argument("--version", action="version", version=f"piezocal {__version__}")
@@ -91,6 +166,26 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a profile file, or the name of a shipped one (lab-plate)")
     check.add_argument("--json", action="store_true", help="print one JSON document")
     check.set_defaults(func=cmd_check)
+    sweep = sub.add_parser(
+        "sweep",
+        help="scan the excitation frequency and find the plate's base mode (seed Fig. 4)",
+        description="Drive a fixed amplitude, step the excitation frequency, and report the modes; "
+        "the base mode (largest displacement) is the frequency to excite. Exit 0 when a mode is found, "
+        "1 when none is, 2 on bad input.",
+    )
+    sweep.add_argument("--driver", default="sim", help="installed driver name (default: sim)")
+    sweep.add_argument("--driver-config", metavar="FILE.yaml", help="the driver's configuration")
+    sweep.add_argument("--from", dest="f_from", type=float, default=1_000.0, metavar="HZ",
+                       help="first frequency [Hz] (default 1000)")
+    sweep.add_argument("--to", dest="f_to", type=float, default=500_000.0, metavar="HZ",
+                       help="last frequency [Hz] (default 500000)")
+    sweep.add_argument("--points", type=int, default=500, metavar="N", help="frequencies (default 500)")
+    sweep.add_argument("--amplitude", type=float, default=5.0, metavar="V",
+                       help="drive amplitude [V] (default 5, as the seed's Fig. 5)")
+    sweep.add_argument("--out", metavar="FILE.csv", help="write frequency_hz,magnitude_nm")
+    sweep.add_argument("--plot", metavar="FILE.png", help="plot magnitude against frequency")
+    sweep.add_argument("--json", action="store_true", help="print one JSON document")
+    sweep.set_defaults(func=cmd_sweep)
     return parser
 
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 from piezod.errors import FiniteEscapeError
 from piezod.model.loops import MajorLoop, major_loop
-from piezod.model.stability import StabilityReport, classify
 from piezod.model.profile import Profile
+from piezod.model.stability import StabilityReport, classify
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,99 @@
+"""Configuration of the simulated rig (``driver: sim``), validated with pydantic.
+
+Every field has a default, so ``SimDriver().open({})`` is the seed's rig: the twin profile
+``sim-twin``, excitation at the 215 kHz base mode, three plate modes, and an MSN-400 emulator with
+1 nm accuracy. Errors name the field and the constraint.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from piezod.driver import DriverConfigError
+
+RING_SAMPLES = 512
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ModeConfig(_Strict):
+    """One plate mode: resonance frequency [Hz], quality factor, static gain (relative)."""
+
+    frequency_hz: float = Field(gt=0, le=5e6)
+    q: float = Field(gt=0.5, le=1e5)
+    gain: float = Field(gt=0)
+
+
+class SensorConfig(_Strict):
+    """The MSN-400 emulator. accuracy 1 nm is read as the 3-sigma bound: noise 1/3 nm RMS."""
+
+    noise_rms_nm: float = Field(default=1.0 / 3.0, ge=0)
+    resolution_nm: float = Field(default=0.01, ge=0)
+    rate_hz: float = Field(default=100_000.0, gt=0, le=10e6)
+    latency_samples: int = Field(default=2, ge=0, lt=RING_SAMPLES // 2)
+    range_nm: float = Field(default=1000.0, gt=0)
+    seed: int = 0
+
+
+class FaultConfig(_Strict):
+    """A fault injected over [start_s, start_s + duration_s) of simulated time.
+
+    dropout: read() gives NaN and ERROR/SENSOR_DROPOUT. stuck: read() repeats the value taken
+    when the fault began (OK: only the loop's staleness check can see it). saturation: readings
+    clip at ±level_nm, with ERROR/SENSOR_SATURATED while clipped. latency_spike: readings are
+    extra_samples older (OK). drift: the plant's gain changes by gain_per_s [1/s] and its
+    position by offset_nm_per_s [nm/s] from start_s on (OK).
+    """
+
+    kind: Literal["dropout", "stuck", "saturation", "latency_spike", "drift"]
+    start_s: float = Field(ge=0)
+    duration_s: float = Field(default=math.inf, gt=0)
+    level_nm: float = Field(default=50.0, gt=0)
+    extra_samples: int = Field(default=20, ge=1, lt=RING_SAMPLES // 2)
+    gain_per_s: float = 0.0
+    offset_nm_per_s: float = 0.0
+
+
+DEFAULT_MODES = (
+    ModeConfig(frequency_hz=215_000.0, q=40.0, gain=1.0),
+    ModeConfig(frequency_hz=88_000.0, q=30.0, gain=0.15),
+    ModeConfig(frequency_hz=372_000.0, q=60.0, gain=0.3),
+)
+
+
+class SimConfig(_Strict):
+    """The rig. modes[0] is the base mode: the profile's gain holds there (the seed calibrated
+    its identification at that excitation)."""
+
+    profile: str = "sim-twin"
+    excitation_hz: float = Field(default=215_000.0, gt=0, le=5e6)
+    fidelity: Literal["envelope", "carrier"] = "envelope"
+    carrier_samples_per_cycle: int = Field(default=16, ge=8, le=256)
+    modes: list[ModeConfig] = Field(default_factory=lambda: list(DEFAULT_MODES), min_length=1)
+    sensor: SensorConfig = Field(default_factory=SensorConfig)
+    faults: list[FaultConfig] = Field(default_factory=list)
+    safe_voltage_v: float = 0.0
+    max_tick_rate_hz: float | None = Field(default=None, gt=0)
+
+    @model_validator(mode="after")
+    def _faults_fit_ring(self) -> SimConfig:
+        for i, f in enumerate(self.faults):
+            if f.kind == "latency_spike" and self.sensor.latency_samples + f.extra_samples >= RING_SAMPLES:
+                raise ValueError(
+                    f"faults[{i}].extra_samples + sensor.latency_samples must be < {RING_SAMPLES}")
+        return self
+
+
+def parse_config(config: dict) -> SimConfig:
+    """Validate a raw mapping; errors name the field (``sensor.rate_hz: ...``)."""
+    try:
+        return SimConfig.model_validate(config)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(p) for p in err["loc"]) or "config"
+        raise DriverConfigError(f"sim driver config: {loc}: {err['msg']}") from None

@@ -1,0 +1,295 @@
+"""SimDriver: the digital twin of the seed's rig, registered as driver ``sim``.
+
+A 215 kHz-excited piezo plate (Bouc–Wen hysteresis from drive amplitude to displacement, a modal
+response over 0–500 kHz, envelope dynamics) measured by an emulated MSN-400 vibrometer (noise,
+resolution, sample rate, latency, range), with faults on demand. It advances only on the (t, dt)
+it is given — never on the wall clock — so a lockstep loop runs it as fast as the CPU allows.
+See plate.py for the physics and config.py for every setting.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from piezod.driver import (
+    OK,
+    Acquisition,
+    Capabilities,
+    Driver,
+    DriverConfigError,
+    Reason,
+    SweepResult,
+    TickResult,
+    error,
+)
+from piezod.errors import ProfileError
+from piezod.model import kernels
+from piezod.model.profile import Profile, load_profile
+from piezod_sim import plate
+from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
+
+NOISE_BLOCK = 1 << 15
+SWEEP_SETTLE_TAU = 10.0
+SWEEP_AVERAGE_SAMPLES = 32
+
+
+class SimDriver(Driver):
+    """The simulated rig. After open(): ``profile`` is the twin's truth, ``voltage_v`` the drive
+    amplitude being applied, ``true_position_nm`` the noise-free measurement of the last read."""
+
+    name = "sim"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.config: SimConfig | None = None
+        self.profile: Profile | None = None
+        self.voltage_v = 0.0
+        self.true_position_nm = math.nan
+        self.excitation_hz = math.nan
+
+    # -- lifecycle hooks ---------------------------------------------------------------------
+    def _open(self, config: dict[str, Any]) -> Capabilities:
+        cfg = parse_config(config)
+        try:
+            prof = load_profile(cfg.profile)
+        except ProfileError as exc:
+            raise DriverConfigError(f"sim driver config: profile: {exc}") from None
+        lo, hi = prof.voltage_range_v
+        if not lo <= cfg.safe_voltage_v <= hi:
+            raise DriverConfigError(f"sim driver config: safe_voltage_v = {cfg.safe_voltage_v} outside the "
+                                    f"profile's voltage range [{lo}, {hi}]")
+        self.config, self.profile = cfg, prof
+        self._p = prof.params.as_array()
+        self._ky = prof.params.alpha * prof.params.k
+        self._kz = (1.0 - prof.params.alpha) * prof.params.D * prof.params.k
+        self._rng = np.random.default_rng(cfg.sensor.seed)
+        self._noise = np.empty(NOISE_BLOCK)
+        self._rng.standard_normal(out=self._noise)
+        self._ring = np.zeros((4, RING_SAMPLES))
+        self._ps = np.zeros(plate.N_PS)
+        self._ps[plate.FS] = cfg.sensor.rate_hz
+        self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
+        self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
+        self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(cfg.modes[0].frequency_hz, cfg.modes))
+        self._a_poles, self._r = plate.poles_residues(cfg.modes)
+        self._A = np.zeros(self._a_poles.shape, dtype=np.complex128)
+        self._xi = np.zeros((len(cfg.modes), 2))
+        self._cs = np.array([1.0, 0.0])
+        self._lock = np.zeros(cfg.carrier_samples_per_cycle + 1, dtype=np.complex128)
+        self._x_v = 0.0
+        self._z = prof.z_init
+        self._faults: list[FaultConfig] = list(cfg.faults)
+        self._stuck_value = math.nan
+        self.set_excitation(cfg.excitation_hz)
+        self._apply_drive(cfg.safe_voltage_v, 0.0)
+        self._take_first_sample()
+        return Capabilities(
+            voltage_range_v=(lo, hi),
+            max_tick_rate_hz=cfg.max_tick_rate_hz or cfg.sensor.rate_hz,
+            safe_voltage_v=cfg.safe_voltage_v,
+            hardware_clock=False,
+            sweep=True,
+            acquire=True,
+        )
+
+    def _start(self) -> None:
+        pass
+
+    def _stop(self, safe_voltage_v: float) -> None:
+        self._apply_drive(safe_voltage_v, self._ps[plate.T_PLANT])
+
+    def _close(self) -> None:
+        pass
+
+    # -- the plant -----------------------------------------------------------------------------
+    def set_excitation(self, frequency_hz: float) -> None:
+        """Excite at frequency_hz [Hz]; the lock-in phase follows (calibrated at that frequency)."""
+        if not (math.isfinite(frequency_hz) and frequency_hz > 0):
+            raise DriverConfigError(f"excitation_hz = {frequency_hz!r} must be a positive frequency")
+        cfg = self.config
+        self.excitation_hz = float(frequency_hz)
+        w = 2 * math.pi * frequency_hz
+        h = complex(plate.response(frequency_hz, cfg.modes))
+        u = h / abs(h)
+        self._ps[plate.UREF_RE], self._ps[plate.UREF_IM] = u.real, u.imag
+        self._a = self._a_poles - 1j * w
+        hs = 1.0 / cfg.sensor.rate_hz
+        self._E = np.exp(self._a * hs)
+        self._G = (self._E - 1.0) / self._a * self._r
+        fc = cfg.carrier_samples_per_cycle * frequency_hz
+        self._ps[plate.FS_CARRIER] = fc
+        self._ps[plate.N_CARRIER] = math.floor(self._ps[plate.T_PLANT] * fc)
+        self._phi, self._gam, rot = plate.carrier_matrices(cfg.modes, frequency_hz, 1.0 / fc)
+        self._rot = np.array(rot)
+
+    def _drift(self, t: float) -> tuple[float, float]:
+        gain, offset = 1.0, 0.0
+        for f in self._faults:
+            if f.kind == "drift" and t >= f.start_s:
+                span = min(t, f.start_s + f.duration_s) - f.start_s
+                gain += f.gain_per_s * span
+                offset += f.offset_nm_per_s * span
+        return gain, offset
+
+    def _apply_drive(self, voltage_v: float, t: float) -> None:
+        """Hysteresis: the Bouc–Wen state follows the drive amplitude step (rate independent)."""
+        z = kernels.advance(self._p, self._z, voltage_v - self._x_v, 1e-8)
+        if math.isfinite(z):
+            self._z = z
+        self._x_v = voltage_v
+        self.voltage_v = voltage_v
+        self._update_force(t)
+
+    def _update_force(self, t: float) -> None:
+        gain, offset = self._drift(t) if self._faults else (1.0, 0.0)
+        self._ps[plate.F_NM] = gain * (self._ky * self._x_v + self._kz * self._z)
+        self._ps[plate.OFFSET_NM] = offset
+
+    def _advance(self, t: float) -> None:
+        ps = self._ps
+        if t <= ps[plate.T_PLANT]:
+            return
+        if self._faults:
+            self._update_force(t)
+        carrier = self.config.fidelity == "carrier"
+        while True:
+            if carrier:
+                status = plate.carrier_advance(self._xi, self._phi, self._gam, self._rot, self._cs,
+                                               self._lock, ps, self._ring, self._noise, t)
+            else:
+                status = plate.envelope_advance(self._A, self._a, self._r, self._E, self._G,
+                                                ps, self._ring, self._noise, t)
+            if status != plate.NEED_NOISE:
+                return
+            self._rng.standard_normal(out=self._noise)
+            ps[plate.NOISE_POS] = 0.0
+
+    def _take_first_sample(self) -> None:
+        self._advance(1e-300)
+        if self._ps[plate.HEAD] == 0:  # carrier mode samples on its own grid: force the t = 0 one
+            plate._record(self._ps, self._ring, self._noise, 0.0, 0.0, 0.0)
+            self._ps[plate.NEXT_K] = 1.0
+
+    # -- per tick ------------------------------------------------------------------------------
+    def _read(self, t: float, dt: float) -> TickResult:
+        self._advance(t)
+        latency = self.config.sensor.latency_samples
+        result = OK
+        faults = self._faults
+        if faults:
+            for f in faults:
+                if f.start_s <= t < f.start_s + f.duration_s and f.kind == "latency_spike":
+                    latency += f.extra_samples
+        head = int(self._ps[plate.HEAD]) - 1
+        j = max(head - latency, head - RING_SAMPLES + 1, 0) % RING_SAMPLES
+        y = self._ring[plate.R_X, j]
+        self.true_position_nm = self._ring[plate.R_TRUE, j]
+        self.measured_at_s = self._ring[plate.R_T, j]
+        rng = self.config.sensor.range_nm
+        if faults:
+            for f in faults:
+                if not f.start_s <= t < f.start_s + f.duration_s:
+                    if f.kind == "stuck":
+                        self._stuck_value = math.nan
+                    continue
+                if f.kind == "dropout":
+                    self.position_nm = math.nan
+                    return error(Reason.SENSOR_DROPOUT)
+                if f.kind == "stuck":
+                    if math.isnan(self._stuck_value):
+                        self._stuck_value = self.position_nm if math.isfinite(self.position_nm) else y
+                    y = self._stuck_value
+                elif f.kind == "saturation":
+                    rng = min(rng, f.level_nm)
+        if y > rng or y < -rng:
+            y = rng if y > 0 else -rng
+            result = error(Reason.SENSOR_SATURATED)
+        self.position_nm = y
+        return result
+
+    def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
+        self._advance(t)
+        self._apply_drive(voltage_v, t)
+        return OK
+
+    # -- faults on demand ----------------------------------------------------------------------
+    def inject(self, fault: FaultConfig | dict) -> None:
+        """Add a fault (same fields as ``faults:`` in the config) while running."""
+        self._faults.append(fault if isinstance(fault, FaultConfig) else FaultConfig.model_validate(fault))
+
+    def clear_faults(self) -> None:
+        self._faults.clear()
+        self._stuck_value = math.nan
+        self._update_force(self._ps[plate.T_PLANT])
+
+    # -- calibration ---------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """The plant's own time [s]: how far the simulation has been advanced."""
+        return float(self._ps[plate.T_PLANT])
+
+    def sweep(self, frequencies_hz: Sequence[float], drive_amplitude_v: float = 5.0) -> SweepResult:
+        """Scan the excitation frequency at a fixed drive amplitude (seed Fig. 4, 5 V as Fig. 5).
+
+        At each frequency the plate settles for 10 envelope time constants of its slowest mode,
+        then the vibrometer's magnitude |X + jY| is averaged over 32 samples. Simulated time
+        advances; the excitation frequency and the drive are restored afterwards.
+        """
+        self._require_started("sweep")
+        freqs = np.asarray(frequencies_hz, dtype=np.float64)
+        if freqs.ndim != 1 or freqs.size == 0 or not np.all(np.isfinite(freqs)) or np.any(freqs <= 0):
+            raise DriverConfigError("sweep: frequencies_hz must be a non-empty list of positive frequencies")
+        lo, hi = self.capabilities.voltage_range_v
+        if not lo <= drive_amplitude_v <= hi:
+            raise DriverConfigError(f"sweep: drive_amplitude_v = {drive_amplitude_v} outside [{lo}, {hi}] V")
+        f_before, v_before = self.excitation_hz, self.voltage_v
+        settle = SWEEP_SETTLE_TAU * float(plate.envelope_tau_s(self.config.modes).max())
+        period = 1.0 / self.config.sensor.rate_hz
+        mags = np.empty(freqs.size)
+        t = self.time_s
+        self._apply_drive(drive_amplitude_v, t)
+        for i, f in enumerate(freqs):
+            self.set_excitation(f)
+            t += settle
+            self._advance(t)
+            first = int(self._ps[plate.HEAD])
+            t += SWEEP_AVERAGE_SAMPLES * period
+            self._advance(t)
+            last = int(self._ps[plate.HEAD])
+            idx = np.arange(max(first, last - RING_SAMPLES + 1), last) % RING_SAMPLES
+            mags[i] = float(np.mean(np.hypot(self._ring[plate.R_X, idx], self._ring[plate.R_Y, idx])))
+        self.set_excitation(f_before)
+        self._apply_drive(v_before, t)
+        return SweepResult(frequency_hz=freqs, magnitude_nm=mags, drive_amplitude_v=float(drive_amplitude_v))
+
+    def acquire(self, waveform_v, rate_hz: float) -> Acquisition:
+        """Drive waveform_v [V] sample by sample at rate_hz and measure after each sample period.
+
+        Sample i holds waveform_v[i] during (t_i − 1/rate, t_i] and reads the position at t_i, as a
+        DAQ whose output updates and input samples on one sample clock would. Goes through the
+        same write/read path as the loop. The drive stays at the last sample.
+        """
+        self._require_started("acquire")
+        v = np.asarray(waveform_v, dtype=np.float64)
+        if v.ndim != 1 or v.size == 0:
+            raise DriverConfigError("acquire: waveform_v must be a non-empty 1-D array of volts")
+        if not (math.isfinite(rate_hz) and 0 < rate_hz <= self.capabilities.max_tick_rate_hz):
+            raise DriverConfigError(f"acquire: rate_hz = {rate_hz} must be in (0, "
+                                    f"{self.capabilities.max_tick_rate_hz:g}] Hz")
+        lo, hi = self.capabilities.voltage_range_v
+        bad = np.flatnonzero(~np.isfinite(v) | (v < lo) | (v > hi))
+        if bad.size:
+            raise DriverConfigError(f"acquire: waveform_v[{bad[0]}] = {v[bad[0]]} outside [{lo}, {hi}] V")
+        dt = 1.0 / rate_hz
+        t0 = self.time_s
+        t = t0 + dt * np.arange(1, v.size + 1)
+        y = np.empty(v.size)
+        for i in range(v.size):
+            self.write(t[i] - dt, dt, float(v[i]))
+            self.read(float(t[i]), dt)
+            y[i] = self.position_nm
+        return Acquisition(t_s=t, voltage_v=v.copy(), position_nm=y)

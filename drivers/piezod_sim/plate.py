@@ -1,0 +1,221 @@
+r"""The plate's modal dynamics and the MSN-400 sampling, as compiled kernels.
+
+Signal chain (DESIGN.md, "The simulated driver"): the drive is a carrier at the excitation
+frequency ω = 2π f_e whose amplitude x(t) [V] is the commanded voltage. Hysteresis sits between
+drive amplitude and displacement: F(t) = y_bw(x) [nm], the twin profile's Bouc–Wen output
+(seed eq. 1). The plate is a sum of modes, each a resonator driven by F(t) cos ωt:
+
+.. math::
+
+    \ddot q_m + \frac{\omega_m}{Q_m}\dot q_m + \omega_m^2 q_m = g_m \omega_m^2 F(t)\cos\omega t,
+    \qquad d(t) = \sum_m q_m(t)
+
+so the steady displacement amplitude is F·|H(jω)|, H(s) = Σ g_m ω_m²/(s² + (ω_m/Q_m)s + ω_m²),
+and a step of F reaches the displacement through the mode's envelope time constant
+τ = 2Q/ω_m = Q/(π f_m) (59 µs for the 215 kHz, Q = 40 base mode). The vibrometer's output is
+the lock-in measurement of d against the carrier, with the phase calibrated at the excitation
+(u_ref = H(jω)/|H(jω)|) and scaled by 1/|H(j ω_base)|: at the base mode the measured in-phase
+amplitude equals F in steady state, which is what the seed identified its model on.
+
+Two fidelities compute the same thing:
+
+* ``envelope``: the complex envelope A_i of each pole p_i of H (two per mode, residues r_i),
+  Ȧ_i = (p_i − jω) A_i + r_i F, integrated exactly for F held between writes; the measurement
+  is conj(u_ref)·Σ A_i / |H(jω_base)|.
+* ``carrier``: each mode's real state [q, q̇] at ``samples_per_cycle`` samples per carrier
+  cycle, with the exact discretization of the resonator driven by F cos ωt (augmented with the
+  carrier oscillator, so F·Γ·[cos, sin] is exact), and a lock-in that averages 2 d e^{−jωt} over
+  exactly one carrier cycle (a boxcar that nulls the 2ω term).
+
+Both write MSN-400 samples at the sensor rate into one ring: noisy in-phase, noisy quadrature,
+sample time, and the noise-free in-phase value (for tests). Noise is N(0, σ²) per quadrature,
+drawn from a buffer the driver fills from a seeded numpy Generator; values are quantized to the
+sensor's resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numba as nb
+import numpy as np
+from scipy.linalg import expm
+
+# ps: the scalar state shared by both kernels (float64 array)
+T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
+    F_NM, N_CARRIER, FS_CARRIER, N_PS = range(15)
+# ring rows
+R_X, R_Y, R_T, R_TRUE = range(4)
+
+NEED_NOISE = 1
+
+
+def response(freq_hz, modes: Sequence) -> np.ndarray:
+    """H(j 2π f) of the plate, complex, shape of freq_hz: Σ g ω_m² / (ω_m² − ω² + j ω ω_m / Q)."""
+    w = 2 * np.pi * np.asarray(freq_hz, dtype=np.float64)
+    h = np.zeros(w.shape, dtype=np.complex128)
+    for m in modes:
+        wm = 2 * np.pi * m.frequency_hz
+        h += m.gain * wm**2 / (wm**2 - w**2 + 1j * w * wm / m.q)
+    return h
+
+
+def poles_residues(modes: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """Poles p and residues r of H(s) = Σ_i r_i/(s − p_i), two per mode, shape (2M,)."""
+    p, r = [], []
+    for m in modes:
+        wm = 2 * np.pi * m.frequency_hz
+        pole = complex(-wm / (2 * m.q), wm * math.sqrt(1 - 1 / (4 * m.q**2)))
+        res = m.gain * wm**2 / (pole - pole.conjugate())
+        p += [pole, pole.conjugate()]
+        r += [res, -res]
+    return np.array(p), np.array(r)
+
+
+def envelope_tau_s(modes: Sequence) -> np.ndarray:
+    """Envelope time constants τ = Q/(π f) [s] of the modes."""
+    return np.array([m.q / (np.pi * m.frequency_hz) for m in modes])
+
+
+def carrier_matrices(modes: Sequence, excitation_hz: float, h_s: float):
+    """Exact one-sample transition of each mode driven by F cos ωt: ξ⁺ = Φ ξ + F Γ [cos, sin].
+
+    Returns Φ (M, 2, 2), Γ (M, 2, 2), and the carrier rotation (cos ωh, sin ωh).
+    """
+    w = 2 * np.pi * excitation_hz
+    phi = np.empty((len(modes), 2, 2))
+    gam = np.empty((len(modes), 2, 2))
+    for i, m in enumerate(modes):
+        wm = 2 * np.pi * m.frequency_hz
+        M = np.zeros((4, 4))
+        M[0, 1] = 1.0
+        M[1, 0] = -wm**2
+        M[1, 1] = -wm / m.q
+        M[1, 2] = m.gain * wm**2  # the unit-F forcing on the cos component of the carrier
+        M[2, 3] = -w
+        M[3, 2] = w
+        E = expm(M * h_s)
+        phi[i] = E[:2, :2]
+        gam[i] = E[:2, 2:]
+    return phi, gam, (math.cos(w * h_s), math.sin(w * h_s))
+
+
+@nb.njit(cache=True, inline="always")
+def _record(ps, ring, noise, t_s, meas_re, meas_im):
+    """Store one MSN-400 sample (noisy, quantized) taken at t_s into the ring."""
+    head = int(ps[HEAD])
+    j = head % ring.shape[1]
+    pos = int(ps[NOISE_POS])
+    x = meas_re + ps[OFFSET_NM]
+    xn = x + ps[NOISE_RMS] * noise[pos]
+    yn = meas_im + ps[NOISE_RMS] * noise[pos + 1]
+    res = ps[RESOLUTION]
+    if res > 0.0:
+        xn = res * math.floor(xn / res + 0.5)
+        yn = res * math.floor(yn / res + 0.5)
+    ring[R_X, j] = xn
+    ring[R_Y, j] = yn
+    ring[R_T, j] = t_s
+    ring[R_TRUE, j] = x
+    ps[NOISE_POS] = pos + 2
+    ps[HEAD] = head + 1
+
+
+@nb.njit(cache=True)
+def _env_step(A, a, r, E, G, h, h_std, F):
+    if abs(h - h_std) <= 1e-9 * h_std:
+        for i in range(A.shape[0]):
+            A[i] = E[i] * A[i] + G[i] * F
+    else:
+        for i in range(A.shape[0]):
+            e = np.exp(a[i] * h)
+            A[i] = e * A[i] + (e - 1.0) / a[i] * r[i] * F
+
+
+@nb.njit(cache=True)
+def envelope_advance(A, a, r, E, G, ps, ring, noise, t_to):
+    """Advance the envelope plant to t_to [s], recording every sensor sample due on the way.
+
+    A: pole envelopes (2M,) complex, updated. a = p − jω, r: residues; E, G: the exact
+    one-sensor-sample step e^{ah} and (e^{ah} − 1)/a · r. Returns NEED_NOISE if the noise buffer
+    ran out (refill and call again), else 0.
+    """
+    fs = ps[FS]
+    h_std = 1.0 / fs
+    F = ps[F_NM]
+    t = ps[T_PLANT]
+    while True:
+        ts = ps[NEXT_K] / fs
+        if ts > t_to:
+            break
+        if ps[NOISE_POS] + 2 > noise.shape[0]:
+            ps[T_PLANT] = t
+            return NEED_NOISE
+        if ts > t:
+            _env_step(A, a, r, E, G, ts - t, h_std, F)
+            t = ts
+        acc = 0j
+        for i in range(A.shape[0]):
+            acc += A[i]
+        m = complex(ps[UREF_RE], -ps[UREF_IM]) * acc * ps[INV_GAIN]
+        _record(ps, ring, noise, ts, m.real, m.imag)
+        ps[NEXT_K] += 1.0
+    if t_to > t:
+        _env_step(A, a, r, E, G, t_to - t, h_std, F)
+        t = t_to
+    ps[T_PLANT] = t
+    return 0
+
+
+@nb.njit(cache=True)
+def carrier_advance(xi, phi, gam, rot, cs, lock, ps, ring, noise, t_to):
+    """Advance the carrier-level plant to t_to [s] sample by sample, demodulating like a lock-in.
+
+    xi: mode states (M, 2); phi, gam: (M, 2, 2); rot: (cos ωh, sin ωh); cs: carrier (cos, sin)
+    at the current sample; lock: complex ring of the last N products 2 d e^{−jωt}, with
+    lock[N] holding the running sum. Sensor samples are taken at the first carrier sample at or
+    after their time. Returns NEED_NOISE when the noise buffer ran out, else 0.
+    """
+    fc = ps[FS_CARRIER]
+    fs = ps[FS]
+    F = ps[F_NM]
+    nspc = lock.shape[0] - 1
+    n = ps[N_CARRIER]
+    while (n + 1.0) / fc <= t_to:
+        if ps[NOISE_POS] + 2 > noise.shape[0] and ps[NEXT_K] / fs <= (n + 1.0) / fc:
+            break
+        c, s = cs[0], cs[1]
+        d = 0.0
+        for m in range(xi.shape[0]):
+            q0 = phi[m, 0, 0] * xi[m, 0] + phi[m, 0, 1] * xi[m, 1] + F * (gam[m, 0, 0] * c + gam[m, 0, 1] * s)
+            q1 = phi[m, 1, 0] * xi[m, 0] + phi[m, 1, 1] * xi[m, 1] + F * (gam[m, 1, 0] * c + gam[m, 1, 1] * s)
+            xi[m, 0] = q0
+            xi[m, 1] = q1
+            d += q0
+        c2 = c * rot[0] - s * rot[1]
+        s2 = s * rot[0] + c * rot[1]
+        norm = 1.0 / math.sqrt(c2 * c2 + s2 * s2)
+        cs[0] = c2 * norm
+        cs[1] = s2 * norm
+        n += 1.0
+        k = int(n) % nspc
+        prod = 2.0 * d * complex(cs[0], -cs[1])
+        lock[nspc] += prod - lock[k]
+        lock[k] = prod
+        if k == 0:  # re-sum once per cycle so rounding does not accumulate
+            tot = 0j
+            for i in range(nspc):
+                tot += lock[i]
+            lock[nspc] = tot
+        tn = n / fc
+        if ps[NEXT_K] / fs <= tn:
+            env = lock[nspc] / nspc
+            meas = complex(ps[UREF_RE], -ps[UREF_IM]) * env * ps[INV_GAIN]
+            _record(ps, ring, noise, ps[NEXT_K] / fs, meas.real, meas.imag)
+            ps[NEXT_K] += 1.0
+    ps[N_CARRIER] = n
+    ps[T_PLANT] = max(ps[T_PLANT], t_to)
+    if ps[NOISE_POS] + 2 > noise.shape[0] and ps[NEXT_K] / fs <= (n + 1.0) / fc and (n + 1.0) / fc <= t_to:
+        return NEED_NOISE
+    return 0
