@@ -31,6 +31,7 @@ test: lint
 
 bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
+	$(BIN)/python tools/bench/bench_sim.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

@@ -75,8 +75,10 @@ class SimDriver(Driver):
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
         self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(cfg.modes[0].frequency_hz, cfg.modes))
-        self._a_poles, self._r = plate.poles_residues(cfg.modes)
-        self._A = np.zeros(self._a_poles.shape, dtype=np.complex128)
+        self._poles, residues = plate.poles_residues(cfg.modes)
+        self._C = np.zeros((5, self._poles.size), dtype=np.complex128)
+        self._C[plate.C_RES] = residues
+        self._carrier = cfg.fidelity == "carrier"
         self._xi = np.zeros((len(cfg.modes), 2))
         self._cs = np.array([1.0, 0.0])
         self._lock = np.zeros(cfg.carrier_samples_per_cycle + 1, dtype=np.complex128)
@@ -116,10 +118,11 @@ class SimDriver(Driver):
         h = complex(plate.response(frequency_hz, cfg.modes))
         u = h / abs(h)
         self._ps[plate.UREF_RE], self._ps[plate.UREF_IM] = u.real, u.imag
-        self._a = self._a_poles - 1j * w
+        C = self._C
+        C[plate.C_SLOPE] = self._poles - 1j * w
         hs = 1.0 / cfg.sensor.rate_hz
-        self._E = np.exp(self._a * hs)
-        self._G = (self._E - 1.0) / self._a * self._r
+        C[plate.C_E] = np.exp(C[plate.C_SLOPE] * hs)
+        C[plate.C_G] = (C[plate.C_E] - 1.0) / C[plate.C_SLOPE] * C[plate.C_RES]
         fc = cfg.carrier_samples_per_cycle * frequency_hz
         self._ps[plate.FS_CARRIER] = fc
         self._ps[plate.N_CARRIER] = math.floor(self._ps[plate.T_PLANT] * fc)
@@ -155,14 +158,12 @@ class SimDriver(Driver):
             return
         if self._faults:
             self._update_force(t)
-        carrier = self.config.fidelity == "carrier"
         while True:
-            if carrier:
+            if self._carrier:
                 status = plate.carrier_advance(self._xi, self._phi, self._gam, self._rot, self._cs,
                                                self._lock, ps, self._ring, self._noise, t)
             else:
-                status = plate.envelope_advance(self._A, self._a, self._r, self._E, self._G,
-                                                ps, self._ring, self._noise, t)
+                status = plate.envelope_advance(self._C, ps, self._ring, self._noise, t)
             if status != plate.NEED_NOISE:
                 return
             self._rng.standard_normal(out=self._noise)

@@ -122,24 +122,29 @@ def _record(ps, ring, noise, t_s, meas_re, meas_im):
     ps[HEAD] = head + 1
 
 
+# rows of the envelope kernel's complex array C, shape (5, 2M)
+C_A, C_SLOPE, C_RES, C_E, C_G = range(5)
+
+
 @nb.njit(cache=True)
-def _env_step(A, a, r, E, G, h, h_std, F):
+def _env_step(C, h, h_std, F):
     if abs(h - h_std) <= 1e-9 * h_std:
-        for i in range(A.shape[0]):
-            A[i] = E[i] * A[i] + G[i] * F
+        for i in range(C.shape[1]):
+            C[C_A, i] = C[C_E, i] * C[C_A, i] + C[C_G, i] * F
     else:
-        for i in range(A.shape[0]):
-            e = np.exp(a[i] * h)
-            A[i] = e * A[i] + (e - 1.0) / a[i] * r[i] * F
+        for i in range(C.shape[1]):
+            a = C[C_SLOPE, i]
+            e = np.exp(a * h)
+            C[C_A, i] = e * C[C_A, i] + (e - 1.0) / a * C[C_RES, i] * F
 
 
 @nb.njit(cache=True)
-def envelope_advance(A, a, r, E, G, ps, ring, noise, t_to):
+def envelope_advance(C, ps, ring, noise, t_to):
     """Advance the envelope plant to t_to [s], recording every sensor sample due on the way.
 
-    A: pole envelopes (2M,) complex, updated. a = p − jω, r: residues; E, G: the exact
-    one-sensor-sample step e^{ah} and (e^{ah} − 1)/a · r. Returns NEED_NOISE if the noise buffer
-    ran out (refill and call again), else 0.
+    C rows: A the pole envelopes (updated), a = p − jω, r the residues, and the exact
+    one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Returns NEED_NOISE if the noise
+    buffer ran out (refill and call again), else 0.
     """
     fs = ps[FS]
     h_std = 1.0 / fs
@@ -153,16 +158,16 @@ def envelope_advance(A, a, r, E, G, ps, ring, noise, t_to):
             ps[T_PLANT] = t
             return NEED_NOISE
         if ts > t:
-            _env_step(A, a, r, E, G, ts - t, h_std, F)
+            _env_step(C, ts - t, h_std, F)
             t = ts
         acc = 0j
-        for i in range(A.shape[0]):
-            acc += A[i]
+        for i in range(C.shape[1]):
+            acc += C[C_A, i]
         m = complex(ps[UREF_RE], -ps[UREF_IM]) * acc * ps[INV_GAIN]
         _record(ps, ring, noise, ts, m.real, m.imag)
         ps[NEXT_K] += 1.0
     if t_to > t:
-        _env_step(A, a, r, E, G, t_to - t, h_std, F)
+        _env_step(C, t_to - t, h_std, F)
         t = t_to
     ps[T_PLANT] = t
     return 0

@@ -84,7 +84,9 @@ def advance_linear(z, h, A, beta, gamma, D):
                 return z
             z_new = A / c + d * math.exp(a)
         else:
-            z_new = z * math.exp(a) + A * (r / D) * _phi1(a)
+            em1 = math.expm1(a)  # one transcendental: e^a = 1 + em1, φ1(a) = em1/a
+            phi = em1 / a if a != 0.0 else 1.0
+            z_new = z * (1.0 + em1) + A * (r / D) * phi
         if z_new * sz >= 0.0:
             return z_new
         # z reaches 0 inside the step: solve 0 = z e^{a0} + A (r0/D) φ1(a0) for r0

@@ -4,13 +4,13 @@ import math
 
 import numpy as np
 import pytest
-from piezod_sim import SimDriver
-from piezod_sim.config import DEFAULT_MODES
 
 from piezod.driver import DriverConfigError, Reason, Status
 from piezod.identify.modes import find_modes
 from piezod.model import simulate
 from piezod.model.profile import load_profile
+from piezod_sim import SimDriver
+from piezod_sim.config import DEFAULT_MODES
 
 DT = 1e-4  # a 10 kHz loop
 SIGMA = 1.0 / 3.0  # the emulator's default noise: 1 nm accuracy as 3 sigma
