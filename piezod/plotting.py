@@ -37,3 +37,29 @@ def plot_sweep(path: str | Path, frequency_hz, magnitude_nm, analysis: SweepAnal
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def plot_tracking(path: str | Path, t_s, setpoint_nm, position_nm, error_nm, voltage_v, *, title: str,
+                  subtitle: str = "") -> Path:
+    """y and y_m, e and the voltage against time [ms], as the seed's Figures 10–11."""
+    path = Path(path)
+    t_ms = 1e3 * t_s
+    fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), dpi=120, sharex=True,
+                           gridspec_kw={"height_ratios": [2, 1, 1]})
+    ax[0].plot(t_ms, setpoint_nm, color="0.2", lw=1.2, ls="--", label="y_m (reference)")
+    ax[0].plot(t_ms, position_nm, color="tab:blue", lw=1.0, label="y (measured)")
+    ax[0].set_ylabel("position [nm]")
+    ax[0].legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False, fontsize=9)
+    ax[1].plot(t_ms, error_nm, color="tab:red", lw=0.9)
+    ax[1].axhline(0, color="0.5", lw=0.6)
+    ax[1].set_ylabel("error e = y - y_m [nm]")
+    ax[2].plot(t_ms, voltage_v, color="tab:green", lw=1.0)
+    ax[2].set_ylabel("voltage [V]")
+    ax[2].set_xlabel("time [ms]")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    fig.suptitle(title + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

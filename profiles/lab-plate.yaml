@@ -20,3 +20,9 @@ bouc_wen:
   beta: 0.12      # 1/V
   gamma: 0.08     # 1/V
   n: 1.0
+# The plate is driven at its 215 kHz base mode, so the displacement follows the hysteresis output
+# through the mode's envelope time constant tau = Q/(pi f0): piezocal sweep on the rig finds
+# f0 = 214.9 kHz, Q = 39.7, tau = 58.8 us; the MSN-400 adds 2 samples at 100 kHz = 20 us.
+dynamics:
+  lag_s: 5.9e-5
+  delay_s: 2.0e-5

@@ -70,7 +70,7 @@ class SimConfig(_Strict):
     """The rig. modes[0] is the base mode: the profile's gain holds there (the seed calibrated
     its identification at that excitation)."""
 
-    profile: str = "sim-twin"
+    profile: str | dict = "sim-twin"  # a name, a path, or an inline profile mapping
     excitation_hz: float = Field(default=215_000.0, gt=0, le=5e6)
     fidelity: Literal["envelope", "carrier"] = "envelope"
     carrier_samples_per_cycle: int = Field(default=16, ge=8, le=256)

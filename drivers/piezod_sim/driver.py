@@ -28,7 +28,7 @@ from piezod.driver import (
 )
 from piezod.errors import ProfileError
 from piezod.model import kernels
-from piezod.model.profile import Profile, load_profile
+from piezod.model.profile import Profile, load_profile, parse_mapping
 from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
 
@@ -55,7 +55,10 @@ class SimDriver(Driver):
     def _open(self, config: dict[str, Any]) -> Capabilities:
         cfg = parse_config(config)
         try:
-            prof = load_profile(cfg.profile)
+            if isinstance(cfg.profile, dict):
+                prof = parse_mapping(cfg.profile, "sim driver config: profile")
+            else:
+                prof = load_profile(cfg.profile)
         except ProfileError as exc:
             raise DriverConfigError(f"sim driver config: profile: {exc}") from None
         lo, hi = prof.voltage_range_v
@@ -86,6 +89,8 @@ class SimDriver(Driver):
         self._z = prof.z_init
         self._faults: list[FaultConfig] = list(cfg.faults)
         self._stuck_value = math.nan
+        self._latency = cfg.sensor.latency_samples
+        self._range_nm = cfg.sensor.range_nm
         self.set_excitation(cfg.excitation_hz)
         self._apply_drive(cfg.safe_voltage_v, 0.0)
         self._take_first_sample()
@@ -141,11 +146,14 @@ class SimDriver(Driver):
     def _apply_drive(self, voltage_v: float, t: float) -> None:
         """Hysteresis: the Bouc–Wen state follows the drive amplitude step (rate independent)."""
         z = kernels.advance(self._p, self._z, voltage_v - self._x_v, 1e-8)
-        if math.isfinite(z):
+        if z - z == 0.0:  # finite
             self._z = z
         self._x_v = voltage_v
         self.voltage_v = voltage_v
-        self._update_force(t)
+        if self._faults:
+            self._update_force(t)
+        else:
+            self._ps[plate.F_NM] = self._ky * voltage_v + self._kz * self._z
 
     def _update_force(self, t: float) -> None:
         gain, offset = self._drift(t) if self._faults else (1.0, 0.0)
@@ -178,7 +186,7 @@ class SimDriver(Driver):
     # -- per tick ------------------------------------------------------------------------------
     def _read(self, t: float, dt: float) -> TickResult:
         self._advance(t)
-        latency = self.config.sensor.latency_samples
+        latency = self._latency
         result = OK
         faults = self._faults
         if faults:
@@ -190,7 +198,7 @@ class SimDriver(Driver):
         y = self._ring[plate.R_X, j]
         self.true_position_nm = self._ring[plate.R_TRUE, j]
         self.measured_at_s = self._ring[plate.R_T, j]
-        rng = self.config.sensor.range_nm
+        rng = self._range_nm
         if faults:
             for f in faults:
                 if not f.start_s <= t < f.start_s + f.duration_s:
@@ -213,7 +221,8 @@ class SimDriver(Driver):
         return result
 
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
-        self._advance(t)
+        if t > self._ps[plate.T_PLANT]:
+            self._advance(t)
         self._apply_drive(voltage_v, t)
         return OK
 

@@ -150,9 +150,10 @@ def envelope_advance(C, ps, ring, noise, t_to):
     h_std = 1.0 / fs
     F = ps[F_NM]
     t = ps[T_PLANT]
+    slack = 1e-6 * h_std  # a tick time and a sample time that are equal on paper count as equal
     while True:
         ts = ps[NEXT_K] / fs
-        if ts > t_to:
+        if ts > t_to + slack:
             break
         if ps[NOISE_POS] + 2 > noise.shape[0]:
             ps[T_PLANT] = t
@@ -160,6 +161,8 @@ def envelope_advance(C, ps, ring, noise, t_to):
         if ts > t:
             _env_step(C, ts - t, h_std, F)
             t = ts
+        elif ts < t:
+            ts = t
         acc = 0j
         for i in range(C.shape[1]):
             acc += C[C_A, i]

@@ -1,5 +1,6 @@
 """piezocal: the calibration tool. Subcommands: sweep (find the excitation frequency), check
-(BIBO class of profiles); collect, identify and simulate arrive with their issues."""
+(BIBO class of profiles), simulate (a lockstep tracking run on the simulated rig); collect and
+identify arrive with their issue."""
 
 from __future__ import annotations
 
@@ -153,6 +154,89 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from piezod.control import ControllerConfigError, make_controller
+    from piezod.control.metrics import tracking_metrics
+    from piezod.control.trajectory import TrajectoryError, named_or_file
+    from piezod.model.profile import profile_mapping, with_mismatch
+    from piezod.runtime.lockstep import run_lockstep
+    from piezod_sim import SimDriver
+
+    if not (math.isfinite(args.rate) and 0 < args.rate <= 100_000):
+        return _fail("simulate", f"--rate {args.rate:g}: needs 0 < rate <= 100000 Hz (the sensor's rate)")
+    if not (math.isfinite(args.mismatch) and abs(args.mismatch) < 50):
+        return _fail("simulate", f"--mismatch {args.mismatch:g}: needs |mismatch| < 50 %")
+    dt = 1.0 / args.rate
+    try:
+        profile = load_profile(args.profile)
+        traj = named_or_file(args.trajectory)
+        if args.duration is not None:
+            import dataclasses
+
+            if not (math.isfinite(args.duration) and args.duration > 0):
+                raise TrajectoryError("duration_s", f"--duration {args.duration:g} must be > 0")
+            traj = dataclasses.replace(traj, duration_s=args.duration)
+        options = {}
+        if args.controller == "fl":
+            options = {"lambda_per_s": args.lam, "allow_lambda_dt_above_1": args.allow_lambda_dt_above_1}
+        elif args.lam is not None:
+            raise ControllerConfigError("--lambda applies to --controller fl only")
+        controller = make_controller(args.controller, profile, dt, **options)
+        twin = with_mismatch(profile, args.mismatch)
+        driver = SimDriver()
+        sensor = {"seed": args.seed}
+        if args.noise is not None:
+            sensor["noise_rms_nm"] = args.noise
+        driver.open({"profile": profile_mapping(twin), "sensor": sensor, "fidelity": args.fidelity})
+        driver.start()
+        run = run_lockstep(driver, controller, traj, profile, args.rate)
+        driver.close()
+    except (ProfileError, TrajectoryError, ControllerConfigError, DriverConfigError) as exc:
+        return _fail("simulate", str(exc))
+    m = tracking_metrics(run)
+    noise = driver.config.sensor.noise_rms_nm
+    desc = controller.describe()
+    floor = None
+    if args.controller == "fl":
+        lt = desc["lambda_dt"]
+        floor = noise * math.sqrt(lt / (2 - lt))
+    doc = {**m, "noise_floor_nm": floor, "noise_rms_nm": noise, "trajectory": traj.spec(), "controller": desc,
+           "rate_hz": args.rate, "mismatch_pct": args.mismatch, "seed": args.seed, "profile": profile.name,
+           "fidelity": args.fidelity}
+    if args.plot:
+        from piezod.plotting import plot_tracking
+
+        e = run["position_nm"] - traj.position_nm(run["measured_at_s"])
+        lam = f", lambda*dt = {desc['lambda_dt']:g}" if "lambda_dt" in desc else ""
+        plot_tracking(args.plot, run["t_s"], run["setpoint_nm"], run["position_nm"], e, run["voltage_v"],
+                      title=f"{traj.kind} with {args.controller}{lam} at {args.rate:g} Hz, mismatch "
+                      f"{args.mismatch:+g} %",
+                      subtitle=f"rms error {m['rms_error_nm']:.3g} nm, max {m['max_error_nm']:.3g} nm, "
+                      f"noise {noise:.3g} nm rms")
+        doc["plot"] = args.plot
+    if args.json:
+        print(json.dumps(_json_safe(doc), indent=2,
+                         default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
+    else:
+        def nm(v):
+            return "-" if v is None else f"{v:.4g} nm"
+
+        st = m["settling_time_s"]
+        print(f"{traj.kind} / {args.controller}  at {args.rate:g} Hz, {m['ticks']} ticks, "
+              f"mismatch {args.mismatch:+g} %")
+        print(f"  rms error          {nm(m['rms_error_nm'])}   (from t = {m['eval_from_s'] * 1e3:g} ms)")
+        print(f"  max error          {nm(m['max_error_nm'])}")
+        print(f"  steady-state error {nm(m['steady_state_error_nm'])}")
+        print(f"  settling time      {'never' if st is None else f'{st * 1e3:.3g} ms'}")
+        print(f"  overshoot          {m['overshoot_pct']:.3g} % ({m['overshoot_nm']:.3g} nm)")
+        print(f"  peak voltage       {m['peak_voltage_v']:.4g} V")
+        if floor is not None:
+            print(f"  noise floor        {floor:.3g} nm   (sigma sqrt(lambda T/(2 - lambda T)))")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piezocal", description=__doc__)
     parser.add_argument("--version", action="version", version=f"piezocal {__version__}")
@@ -187,6 +271,32 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--plot", metavar="FILE.png", help="plot magnitude against frequency")
     sweep.add_argument("--json", action="store_true", help="print one JSON document")
     sweep.set_defaults(func=cmd_sweep)
+    sim = sub.add_parser(
+        "simulate",
+        help="a lockstep tracking run on the simulated rig: the seed's experiments (Fig. 10-11)",
+        description="Runs a trajectory with a controller on the simulated rig through the loop core, tick by "
+        "tick as fast as the CPU allows, and prints the tracking figures. The twin's true parameters are the "
+        "profile's moved by --mismatch per cent (0: the exact model). Exit 0, or 2 on bad input.",
+    )
+    sim.add_argument("--trajectory", default="trapezoid",
+                     help="square (seed Trajectory 1), trapezoid (Trajectory 2), or a spec/CSV file")
+    sim.add_argument("--controller", choices=["fl", "pi", "open"], default="fl")
+    sim.add_argument("--lambda", dest="lam", type=float, metavar="L", help="FL error decay rate [1/s] "
+                     "(default 0.5 x rate: lambda*dt = 0.5)")
+    sim.add_argument("--allow-lambda-dt-above-1", action="store_true",
+                     help="let lambda*dt exceed 1 (it overshoots; 2 and above is refused)")
+    sim.add_argument("--rate", type=float, default=10_000.0, metavar="HZ", help="loop rate (default 10000)")
+    sim.add_argument("--mismatch", type=float, default=0.0, metavar="PCT",
+                     help="per cent between the profile and the twin's truth (default 0)")
+    sim.add_argument("--seed", type=int, default=0, help="the sensor noise seed")
+    sim.add_argument("--noise", type=float, metavar="NM", help="sensor noise rms [nm] (default 1/3: 1 nm "
+                     "accuracy as 3 sigma)")
+    sim.add_argument("--profile", default="lab-plate", help="the controller's profile (default lab-plate)")
+    sim.add_argument("--duration", type=float, metavar="S", help="run length [s] (default: the trajectory's)")
+    sim.add_argument("--fidelity", choices=["envelope", "carrier"], default="envelope")
+    sim.add_argument("--plot", metavar="FILE.png", help="y, y_m, e and the voltage against time")
+    sim.add_argument("--json", action="store_true", help="print one JSON document")
+    sim.set_defaults(func=cmd_simulate)
     return parser
 
 

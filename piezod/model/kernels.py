@@ -209,3 +209,12 @@ def advance(p, z, h, rtol):
     else:
         z, _, status = advance_general(z, h, A, beta, gamma, D, n, rtol * zc, 0.0, ESCAPE_FACTOR * zc)
     return z if status == 0 else np.nan
+
+
+@nb.njit(cache=True)
+def slope(p, z, s):
+    """dz/dx along the direction s = ±1 of the voltage (seed eq. 1 divided by u):
+    (A − β s |z|^(n−1) z − γ |z|^n)/D."""
+    az = abs(z)
+    zn1 = az ** (p[6] - 1.0) if az > 0.0 else (1.0 if p[6] == 1.0 else 0.0)
+    return (p[3] - p[4] * s * zn1 * z - p[5] * zn1 * az) / p[2]

@@ -10,6 +10,7 @@ Format (``spec: 1``, every field documented in docs/profiles.md)::
     voltage_range_v: [-10.0, 10.0]
     z_init: 0.0                      # optional, the hysteretic state at power-up
     bouc_wen: {alpha: 0.7, k: 18.0, D: 1.0, A: 1.0, beta: 0.12, gamma: 0.08, n: 1.0}
+    dynamics: {lag_s: 5.9e-5, delay_s: 2.0e-5}   # optional, default 0 and 0
 
 Errors name the file, the line and the field (``profiles/x.yaml:12: bouc_wen.D: D = -1.0
 violates D > 0``). A file with a newer ``spec`` than this version knows is refused, not guessed.
@@ -59,6 +60,11 @@ class _BoucWen(_Strict):
         return v
 
 
+class _Dynamics(_Strict):
+    lag_s: float = Field(default=0.0, ge=0, le=1.0)
+    delay_s: float = Field(default=0.0, ge=0, le=1.0)
+
+
 class _ProfileFile(_Strict):
     spec: int
     name: str = Field(min_length=1)
@@ -68,6 +74,7 @@ class _ProfileFile(_Strict):
     voltage_range_v: tuple[float, float]
     z_init: float = 0.0
     bouc_wen: _BoucWen
+    dynamics: _Dynamics = Field(default_factory=_Dynamics)
 
     @field_validator("spec")
     @classmethod
@@ -97,6 +104,19 @@ class _ProfileFile(_Strict):
 
 
 @dataclass(frozen=True)
+class Dynamics:
+    """What lies between the hysteresis and the sensor reading, for controllers that compensate it.
+
+    lag_s [s]: first-order lag of the displacement behind the Bouc–Wen output (a resonantly driven
+    plate's envelope time constant τ = Q/(π f0)); delay_s [s]: the sensor's latency. Both 0 by
+    default: the seed's static model.
+    """
+
+    lag_s: float = 0.0
+    delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class Profile:
     """A loaded, validated device profile. voltage_range_v: (min, max) [V]."""
 
@@ -107,6 +127,39 @@ class Profile:
     voltage_range_v: tuple[float, float]
     z_init: float
     path: Path | None = None
+    dynamics: Dynamics = Dynamics()
+
+
+def profile_mapping(profile: Profile) -> dict:
+    """The profile as the mapping its YAML file holds (``parse_mapping`` reads it back)."""
+    return {
+        "spec": SPEC_VERSION, "name": profile.name, "description": profile.description, "source": profile.source,
+        "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": list(profile.voltage_range_v),
+        "z_init": profile.z_init, "bouc_wen": profile.params.as_dict(),
+        "dynamics": {"lag_s": profile.dynamics.lag_s, "delay_s": profile.dynamics.delay_s},
+    }
+
+
+def parse_mapping(data: dict, path: str = "<mapping>") -> Profile:
+    """Validate a profile given as a mapping (e.g. inline in a driver config)."""
+    return parse_profile(yaml.safe_dump(data, sort_keys=False), path)
+
+
+def with_mismatch(profile: Profile, pct: float) -> Profile:
+    """The profile with its identifiable parameters moved by pct per cent (REFERENCE.md §1):
+    κx·(1+p), κw·(1−p), ρ·(1+p), p = pct/100 (σ and n kept: the class does not change).
+    A twin built from it differs from a controller using ``profile`` by about pct per cent in
+    gain and loop shape."""
+    import dataclasses
+
+    from piezod.model.params import NormalizedParams
+
+    p = pct / 100.0
+    q = profile.params.normalized()
+    moved = NormalizedParams(rho=q.rho * (1 + p), sigma=q.sigma, n=q.n, kappa_x=q.kappa_x * (1 + p),
+                             kappa_w=q.kappa_w * (1 - p)).paper()
+    return dataclasses.replace(profile, name=f"{profile.name}{pct:+g}%", params=moved,
+                               source=f"{profile.source}; moved by {pct:+g} % (with_mismatch)", path=None)
 
 
 def _line_index(text: str) -> dict[tuple[str, ...], int]:
@@ -189,6 +242,7 @@ def parse_profile(text: str, path: str = "<string>") -> Profile:
         name=raw.name, description=raw.description, source=raw.source, params=params,
         voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),
         z_init=raw.z_init, path=None if path == "<string>" else Path(path),
+        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s),
     )
 
 

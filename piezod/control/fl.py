@@ -1,0 +1,177 @@
+r"""Feedback linearization (seed eq. 5–8) in discrete time, with an observer and an optional
+compensation of the plate's dynamics.
+
+The law (``piezod.control.law``): u = (ẏ_m − λe)/g with the correct g, so that ė = −λe. In
+discrete time at period T with the rate taken over the tick, (y_m(t+T) − y_m(t))/T, the error
+obeys e_{k+1} = (1 − λT) e_k: deadbeat at λT = 1, no overshoot for λT ≤ 1, unstable for λT ≥ 2.
+λT ≤ 1 is enforced unless ``allow_lambda_dt_above_1`` is set (then < 2, with a warning in
+``describe()``). Default λT = 0.5: the closed-loop error noise is σ·sqrt(λT/(2 − λT)) = 0.58 σ.
+
+Each tick:
+
+1. **Observer.** z is not measured. The identified model (the profile) is stepped over the
+   increment of the *applied* voltage (what the loop actually wrote after clamping), exactly for
+   n = 1. The model's displacement is ŷ = αk x + (1−α)Dk z.
+2. **Dynamics (optional, ``profile.dynamics``).** A resonantly driven plate shows ŷ through a
+   first-order lag τ (the mode's envelope, τ = Q/(π f0)) and the sensor adds a delay
+   L = mT + r. The controller runs the same lag on ŷ (env), predicts what the sensor should read
+   now (env(t − L)), and takes the difference to the actual reading as the model mismatch d (a
+   Smith predictor). It aims at the instants the sensor samples, t − r: the loop takes the
+   reference there (``piezod.runtime.lockstep.reference_offset_s``), so a reading is compared
+   with the reference of its own time. With τ = L = 0 this is d = y − ŷ: the seed's law, unchanged.
+3. **Law.** e = env(t − r) + d − y_m(t − r); the lag is inverted exactly over the force's first
+   interval to get F* = (env* − b·env(t))/(1 − b), b = e^(−(T−r)/τ), that brings the displacement
+   at t + T − r to env* = y_m(t + T − r) − d + (1 − λT)e.
+4. **Inversion.** The voltage increment Δx with ŷ(x + Δx) = F* is found by Newton steps on the
+   model's branch, g = ∂ŷ/∂x (the correct g of eq. 6, branch sgn(Δx)), each step evaluated with the
+   exact model; g is floored at ½αk where it would approach zero (only possible outside class I).
+   u = Δx/T.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from piezod.control.base import Controller
+from piezod.errors import PiezodError
+from piezod.model import kernels
+from piezod.model.profile import Profile
+
+# constants c[...]
+C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, N_C = range(9)
+# state s[...]
+S_Z, S_XOBS, S_ENV, S_HEAD, S_D, N_S = range(6)
+
+DEFAULT_LAMBDA_DT = 0.5
+NEWTON_STEPS = 4
+
+
+class ControllerConfigError(PiezodError, ValueError):
+    """A controller setting out of its domain; names it."""
+
+
+@nb.njit(cache=True)
+def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
+    """One tick of the discrete FL law; returns Δx [V]. See the module docstring."""
+    ky = c[C_KY]
+    kz = c[C_KZ]
+    rtol = c[C_RTOL]
+    dxa = x_applied - s[S_XOBS]
+    if dxa != 0.0:
+        zn = kernels.advance(p, s[S_Z], dxa, rtol)
+        if zn == zn:
+            s[S_Z] = zn
+        s[S_XOBS] = x_applied
+    z = s[S_Z]
+    F = ky * x_applied + kz * z
+    env_prev = s[S_ENV]
+    R = hist.shape[1]
+    head = int(s[S_HEAD])
+    hist[0, head % R] = F
+    hist[1, head % R] = env_prev
+    j = (head - int(c[C_M])) % R
+    b = c[C_AR]
+    pred = hist[0, j] + (hist[1, j] - hist[0, j]) * b  # what the sensor should read now
+    now_r = F + (env_prev - F) * b  # the model's displacement at t − r
+    env = F + (env_prev - F) * c[C_AT]  # … and at t
+    if y == y:
+        d = y - pred
+        s[S_D] = d
+    else:
+        d = s[S_D]
+    e = now_r + d - ym
+    env_des = ym_next - d + (1.0 - c[C_LAMDT]) * e
+    f_des = (env_des - b * env) / (1.0 - b)
+    dx = 0.0
+    rem = f_des - F
+    zt = z
+    for _ in range(NEWTON_STEPS):
+        if abs(rem) <= 1e-9 * (1.0 + abs(f_des)):
+            break
+        direction = 1.0 if (dx if dx != 0.0 else rem) > 0.0 else -1.0
+        g = ky + kz * kernels.slope(p, zt, direction)
+        if g < c[C_GFLOOR]:
+            g = c[C_GFLOOR]
+        dx += rem / g
+        zt = kernels.advance(p, z, dx, rtol)
+        if zt != zt:
+            zt = z
+        rem = f_des - (ky * (x_applied + dx) + kz * zt)
+    s[S_ENV] = env
+    s[S_HEAD] = head + 1
+    return dx
+
+
+class FeedbackLinearization(Controller):
+    """The seed's feedback-linearization controller (eq. 5–8), discrete, observer-based.
+
+    lambda_per_s [1/s]: the error decay rate λ; default 0.5/dt. compensate_dynamics: use the
+    profile's ``dynamics`` (lag, delay) if it has them.
+    """
+
+    name = "fl"
+
+    def __init__(self, profile: Profile, dt_s: float, lambda_per_s: float | None = None,
+                 allow_lambda_dt_above_1: bool = False, compensate_dynamics: bool = True) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ControllerConfigError(f"dt_s = {dt_s!r} must be > 0")
+        lam = DEFAULT_LAMBDA_DT / dt_s if lambda_per_s is None else float(lambda_per_s)
+        lam_dt = lam * dt_s
+        if not (math.isfinite(lam) and lam > 0):
+            raise ControllerConfigError(f"lambda_per_s = {lambda_per_s!r} must be > 0")
+        if lam_dt >= 2.0:
+            raise ControllerConfigError(f"lambda_per_s = {lam:g}: lambda*dt = {lam_dt:g} >= 2 makes "
+                                        "e_(k+1) = (1 - lambda*dt) e_k unstable")
+        if lam_dt > 1.0 and not allow_lambda_dt_above_1:
+            raise ControllerConfigError(f"lambda_per_s = {lam:g}: lambda*dt = {lam_dt:g} > 1 overshoots "
+                                        "(set allow_lambda_dt_above_1 to run it anyway)")
+        self.profile = profile
+        self.dt_s = float(dt_s)
+        self.lambda_per_s = lam
+        self.lambda_dt = lam_dt
+        p = profile.params
+        dyn = profile.dynamics if compensate_dynamics else None
+        self.lag_s = dyn.lag_s if dyn else 0.0
+        self.delay_s = dyn.delay_s if dyn else 0.0
+        m, r = divmod(self.delay_s, dt_s)
+        if dt_s - r < 1e-9 * dt_s:  # delay an exact multiple of dt, up to rounding
+            m, r = m + 1, 0.0
+        self._p = p.as_array()
+        self._c = np.zeros(N_C)
+        self._c[C_LAMDT] = lam_dt
+        self._c[C_AT] = math.exp(-dt_s / self.lag_s) if self.lag_s > 0 else 0.0
+        self._c[C_AR] = math.exp(-(dt_s - r) / self.lag_s) if self.lag_s > 0 else 0.0
+        self._c[C_M] = m
+        self._c[C_GFLOOR] = 0.5 * p.alpha * p.k
+        self._c[C_RTOL] = 1e-8
+        self._c[C_KY] = p.alpha * p.k
+        self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
+        self._s = np.zeros(N_S)
+        self._hist = np.zeros((2, int(m) + 2))
+        self.reset(0.0, math.nan, dt_s)
+
+    def reset(self, x0_v: float, y0_nm: float, dt_s: float) -> None:
+        if abs(dt_s - self.dt_s) > 1e-12 * self.dt_s:
+            raise ControllerConfigError(f"the controller was built for dt = {self.dt_s} s, the loop runs {dt_s} s")
+        z0 = self.profile.z_init
+        f0 = self._c[C_KY] * x0_v + self._c[C_KZ] * z0
+        self._s[:] = (z0, x0_v, f0, 0.0, (y0_nm - f0) if math.isfinite(y0_nm) else 0.0)
+        self._hist[0, :] = f0
+        self._hist[1, :] = f0
+
+    def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v) -> float:
+        return fl_step(self._p, self._c, self._s, self._hist, y_nm, ym_nm, ym_next_nm, x_applied_v) / dt_s
+
+    @property
+    def z(self) -> float:
+        return float(self._s[S_Z])
+
+    def describe(self) -> dict:
+        d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,
+             "lag_s": self.lag_s, "delay_s": self.delay_s, "profile": self.profile.name}
+        if self.lambda_dt > 1.0:
+            d["warning"] = f"lambda*dt = {self.lambda_dt:g} > 1: the error overshoots"
+        return d

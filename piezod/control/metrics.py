@@ -1,0 +1,118 @@
+"""Tracking figures of a run, as the seed's Figures 10–11 would be read.
+
+The error of tick k is e_k = y_k − y_m(τ_k): the reading against the reference at the time the
+reading was taken (τ_k = t_k − sensor latency), so a sensor's latency is not counted as error.
+
+* rms / max error: over the steady window, which starts after the first period of a periodic
+  trajectory (after the first 10 % of the run otherwise); the initial transient is reported
+  apart (``transient_max_error_nm``). Edges of a step reference count: they are part of tracking.
+* steady-state error: RMS over the last period (last 10 % otherwise), leaving out the first
+  millisecond after each jump of the reference.
+* settling time: for the start and for every jump of the reference, the time until the moving
+  RMS of e (1 ms window, restarted at the jump) stays within ``band_nm`` (1 nm, the MSN-400's
+  accuracy) up to the next jump; the largest of these. None if one never settles.
+* overshoot: on every plateau of y_m after a step, the largest excursion of the reading (a
+  centered 1 ms moving average, so that 1/3 nm of sensor noise does not read as overshoot) past
+  the new level in the direction of the step, in % of the step.
+* peak voltage: the largest |voltage| written.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from piezod.runtime.lockstep import RunRecord
+
+BAND_NM = 1.0
+WINDOW_S = 1e-3
+
+
+def _trailing_rms(e: np.ndarray, n: int) -> np.ndarray:
+    sq = np.where(np.isfinite(e), e, 0.0) ** 2
+    c = np.concatenate([[0.0], np.cumsum(sq)])
+    i = np.arange(e.size)
+    start = np.maximum(i - n + 1, 0)
+    return np.sqrt((c[i + 1] - c[start]) / (i + 1 - start))
+
+
+def _settling(t, e, segment_starts, n, band) -> float | None:
+    worst = 0.0
+    bounds = list(segment_starts) + [t.size]
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b <= a:
+            continue
+        mr = _trailing_rms(e[a:b], n)
+        out = np.flatnonzero(mr > band)
+        if out.size == 0:
+            continue
+        if out[-1] == b - a - 1:
+            return None
+        worst = max(worst, float(t[a + out[-1] + 1] - t[a]))
+    return worst
+
+
+def _overshoot(y: np.ndarray, ym: np.ndarray, y0: float, n: int) -> tuple[float, float]:
+    kernel = np.ones(n) / n
+    filled = np.where(np.isfinite(y), y, np.interp(np.arange(y.size), np.flatnonzero(np.isfinite(y)),
+                                                     y[np.isfinite(y)]) if np.any(np.isfinite(y)) else 0.0)
+    smooth = np.convolve(filled, kernel, mode="same")
+    change = np.flatnonzero(np.diff(ym) != 0) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [ym.size]])
+    worst_pct, worst_nm = 0.0, 0.0
+    prev_level = y0
+    for a, b in zip(starts, ends, strict=True):
+        if b - a < 2 * n:  # a ramp sample, or a plateau too short to judge
+            continue
+        level = ym[a]
+        step = level - prev_level
+        prev_level = level
+        if abs(step) < 1e-9:
+            continue
+        inner = smooth[a + n // 2:b - n // 2]
+        past = float(np.max(np.sign(step) * (inner - level)))
+        if past > worst_nm:
+            worst_nm, worst_pct = past, float(100.0 * past / abs(step))
+    return worst_pct, worst_nm
+
+
+def tracking_metrics(run: RunRecord, band_nm: float = BAND_NM) -> dict:
+    traj = run.trajectory
+    t = run["t_s"]
+    y = run["position_nm"]
+    e = y - traj.position_nm(run["measured_at_s"])
+    period = traj.period_s
+    duration = t[-1] + run.dt_s
+    periodic = period is not None and period < duration
+    t_eval = period if periodic else 0.1 * duration
+    window = t >= t_eval
+    last = t >= (duration - period if periodic else 0.9 * duration)
+    jumps = traj.jumps_s()
+    jumps = jumps[(jumps > 0) & (jumps < duration)]
+    near_jump = np.zeros(t.size, dtype=bool)
+    for tj in jumps:
+        near_jump |= (t >= tj) & (t < tj + WINDOW_S)
+    finite = np.isfinite(e)
+    n = max(5, int(round(WINDOW_S / run.dt_s)))
+    seg = np.unique(np.concatenate([[0], np.searchsorted(t, jumps)]))
+    pct, nm = _overshoot(y, run["setpoint_nm"], float(y[0]) if math.isfinite(y[0]) else 0.0, n)
+    w = window & finite
+    ss = last & finite & ~near_jump
+    ref_amp = float(np.max(np.abs(run["setpoint_nm"])))
+    max_err = float(np.max(np.abs(e[w])))
+    return {
+        "rms_error_nm": float(np.sqrt(np.mean(e[w] ** 2))),
+        "max_error_nm": max_err,
+        "max_error_pct_of_amplitude": 100.0 * max_err / ref_amp if ref_amp > 0 else None,
+        "steady_state_error_nm": float(np.sqrt(np.mean(e[ss] ** 2))) if np.any(ss) else None,
+        "transient_max_error_nm": float(np.nanmax(np.abs(e))),
+        "settling_time_s": _settling(t, e, seg, n, band_nm),
+        "overshoot_pct": pct,
+        "overshoot_nm": nm,
+        "peak_voltage_v": float(np.max(np.abs(run["voltage_v"]))),
+        "eval_from_s": float(t_eval),
+        "ticks": int(t.size),
+        "missing_readings": int(np.sum(~finite)),
+    }

@@ -1,0 +1,106 @@
+"""The loop core's safety clamp: whatever the controller asks, the voltage written stays in range
+and within the slew limit (property test, seeded)."""
+
+import math
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from piezod.control.base import Controller
+from piezod.driver import OK, Capabilities, Driver
+from piezod.runtime.loop import LoopCore, SafetyLimits
+from piezod.runtime.ring import SampleRing
+
+DT = 1e-4
+
+
+class FakeRecordingDriver(Driver):
+    """A transport double: accepts any in-range write and records what reached the output."""
+
+    name = "fake-recording"
+
+    def __init__(self):
+        super().__init__()
+        self.written: list[float] = []
+
+    def _open(self, config):
+        return Capabilities(voltage_range_v=(-50.0, 50.0), max_tick_rate_hz=1e5)
+
+    def _start(self):
+        pass
+
+    def _stop(self, safe_voltage_v):
+        pass
+
+    def _close(self):
+        pass
+
+    def _read(self, t, dt):
+        self.position_nm = 0.0
+        self.measured_at_s = t
+        return OK
+
+    def _write(self, t, dt, voltage_v):
+        self.written.append(voltage_v)
+        return OK
+
+
+class ScriptedController(Controller):
+    """Asks for whatever rates it is given, one per tick."""
+
+    name = "scripted"
+
+    def __init__(self, rates):
+        self.rates = list(rates)
+        self.i = 0
+
+    def reset(self, x0_v, y0_nm, dt_s):
+        self.i = 0
+
+    def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v):
+        u = self.rates[self.i % len(self.rates)]
+        self.i += 1
+        return u
+
+    def describe(self):
+        return {"controller": self.name}
+
+
+rates = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1e7, 1e7),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1e300, 0.0]),
+)
+
+
+@given(script=st.lists(rates, min_size=1, max_size=60),
+       lo=st.floats(-20.0, 0.0), span=st.floats(0.1, 30.0), slew=st.floats(1.0, 1e5),
+       x0_frac=st.floats(0.0, 1.0))
+def test_the_loop_never_writes_out_of_range_or_faster_than_the_slew_limit(script, lo, span, slew, x0_frac):
+    hi = lo + span
+    x0 = lo + x0_frac * span
+    d = FakeRecordingDriver()
+    d.open({})
+    d.start()
+    limits = SafetyLimits(voltage_min_v=lo, voltage_max_v=hi, slew_v_per_s=slew)
+    n = 3 * len(script)
+    core = LoopCore(d, ScriptedController(script), np.zeros(n + 1), DT, limits, SampleRing(n), x0_v=x0)
+    for k in range(n):
+        core.tick(k, k * DT)
+    v = np.array([x0] + d.written)
+    assert np.all(np.isfinite(v))
+    assert np.all((v[1:] >= lo) & (v[1:] <= hi))
+    assert np.all(np.abs(np.diff(v)) <= slew * DT * (1 + 1e-12) + 1e-12)
+
+
+def test_a_nan_request_holds_the_voltage():
+    d = FakeRecordingDriver()
+    d.open({})
+    d.start()
+    core = LoopCore(d, ScriptedController([1000.0, math.nan, math.inf]), np.zeros(4), DT,
+                    SafetyLimits(-10, 10, 1e6), SampleRing(3), x0_v=1.0)
+    for k in range(3):
+        core.tick(k, k * DT)
+    assert d.written == [1.1, 1.1, 1.1]
+    assert core.ring.clamped.tolist() == [0, 0, 0]
