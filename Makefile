@@ -32,6 +32,7 @@ test: lint
 bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
 	$(BIN)/python tools/bench/bench_sim.py
+	$(BIN)/python tools/bench/bench_loop.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

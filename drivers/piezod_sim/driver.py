@@ -31,6 +31,7 @@ from piezod.model import kernels
 from piezod.model.profile import Profile, load_profile, parse_mapping
 from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
+from piezod_sim.plate import LATENCY, NEED_NOISE, NOISE_POS, OUT_T, OUT_TRUE, OUT_X, T_PLANT
 
 NOISE_BLOCK = 1 << 15
 SWEEP_SETTLE_TAU = 10.0
@@ -90,6 +91,7 @@ class SimDriver(Driver):
         self._faults: list[FaultConfig] = list(cfg.faults)
         self._stuck_value = math.nan
         self._latency = cfg.sensor.latency_samples
+        self._ps[plate.LATENCY] = self._latency
         self._range_nm = cfg.sensor.range_nm
         self.set_excitation(cfg.excitation_hz)
         self._apply_drive(cfg.safe_voltage_v, 0.0)
@@ -161,9 +163,8 @@ class SimDriver(Driver):
         self._ps[plate.OFFSET_NM] = offset
 
     def _advance(self, t: float) -> None:
+        """Run the plant to t [s] (no-op if already there) and refresh the output sample."""
         ps = self._ps
-        if t <= ps[plate.T_PLANT]:
-            return
         if self._faults:
             self._update_force(t)
         while True:
@@ -172,32 +173,33 @@ class SimDriver(Driver):
                                                self._lock, ps, self._ring, self._noise, t)
             else:
                 status = plate.envelope_advance(self._C, ps, self._ring, self._noise, t)
-            if status != plate.NEED_NOISE:
+            if status != NEED_NOISE:
                 return
             self._rng.standard_normal(out=self._noise)
-            ps[plate.NOISE_POS] = 0.0
+            ps[NOISE_POS] = 0.0
 
     def _take_first_sample(self) -> None:
         self._advance(1e-300)
         if self._ps[plate.HEAD] == 0:  # carrier mode samples on its own grid: force the t = 0 one
             plate._record(self._ps, self._ring, self._noise, 0.0, 0.0, 0.0)
             self._ps[plate.NEXT_K] = 1.0
+            self._advance(1e-300)
 
     # -- per tick ------------------------------------------------------------------------------
     def _read(self, t: float, dt: float) -> TickResult:
-        self._advance(t)
-        latency = self._latency
-        result = OK
+        ps = self._ps
         faults = self._faults
         if faults:
+            latency = self._latency
             for f in faults:
                 if f.start_s <= t < f.start_s + f.duration_s and f.kind == "latency_spike":
                     latency += f.extra_samples
-        head = int(self._ps[plate.HEAD]) - 1
-        j = max(head - latency, head - RING_SAMPLES + 1, 0) % RING_SAMPLES
-        y = self._ring[plate.R_X, j]
-        self.true_position_nm = self._ring[plate.R_TRUE, j]
-        self.measured_at_s = self._ring[plate.R_T, j]
+            ps[LATENCY] = latency
+        self._advance(t)
+        result = OK
+        y = ps[OUT_X]
+        self.true_position_nm = ps[OUT_TRUE]
+        self.measured_at_s = ps[OUT_T]
         rng = self._range_nm
         if faults:
             for f in faults:
@@ -221,7 +223,7 @@ class SimDriver(Driver):
         return result
 
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
-        if t > self._ps[plate.T_PLANT]:
+        if t > self._ps[T_PLANT]:
             self._advance(t)
         self._apply_drive(voltage_v, t)
         return OK

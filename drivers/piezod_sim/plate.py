@@ -44,7 +44,7 @@ from scipy.linalg import expm
 
 # ps: the scalar state shared by both kernels (float64 array)
 T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
-    F_NM, N_CARRIER, FS_CARRIER, N_PS = range(15)
+    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, N_PS = range(19)
 # ring rows
 R_X, R_Y, R_T, R_TRUE = range(4)
 
@@ -126,6 +126,17 @@ def _record(ps, ring, noise, t_s, meas_re, meas_im):
 C_A, C_SLOPE, C_RES, C_E, C_G = range(5)
 
 
+@nb.njit(cache=True, inline="always")
+def _output(ps, ring):
+    """Leave the sample ``LATENCY`` samples before the newest in OUT_X, OUT_TRUE, OUT_T."""
+    R = ring.shape[1]
+    head = int(ps[HEAD]) - 1
+    j = max(head - int(ps[LATENCY]), head - R + 1, 0) % R
+    ps[OUT_X] = ring[R_X, j]
+    ps[OUT_TRUE] = ring[R_TRUE, j]
+    ps[OUT_T] = ring[R_T, j]
+
+
 @nb.njit(cache=True)
 def _env_step(C, h, h_std, F):
     if abs(h - h_std) <= 1e-9 * h_std:
@@ -144,36 +155,72 @@ def envelope_advance(C, ps, ring, noise, t_to):
 
     C rows: A the pole envelopes (updated), a = p − jω, r the residues, and the exact
     one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Returns NEED_NOISE if the noise
-    buffer ran out (refill and call again), else 0.
+    buffer ran out (refill and call again), else 0. The hot loop keeps the ring head and noise
+    cursor in locals and writes them back once (same samples as ``_record``, fewer stores).
     """
     fs = ps[FS]
     h_std = 1.0 / fs
     F = ps[F_NM]
     t = ps[T_PLANT]
+    npoles = C.shape[1]
+    rot = complex(ps[UREF_RE], -ps[UREF_IM]) * ps[INV_GAIN]
     slack = 1e-6 * h_std  # a tick time and a sample time that are equal on paper count as equal
+    k = ps[NEXT_K]
+    head = int(ps[HEAD])
+    pos = int(ps[NOISE_POS])
+    R = ring.shape[1]
+    sigma = ps[NOISE_RMS]
+    res = ps[RESOLUTION]
+    offset = ps[OFFSET_NM]
+    n_noise = noise.shape[0]
+    status = 0
     while True:
-        ts = ps[NEXT_K] / fs
+        ts = k * h_std
         if ts > t_to + slack:
             break
-        if ps[NOISE_POS] + 2 > noise.shape[0]:
-            ps[T_PLANT] = t
-            return NEED_NOISE
-        if ts > t:
-            _env_step(C, ts - t, h_std, F)
-            t = ts
-        elif ts < t:
-            ts = t
+        if pos + 2 > n_noise:
+            status = NEED_NOISE
+            break
         acc = 0j
-        for i in range(C.shape[1]):
-            acc += C[C_A, i]
-        m = complex(ps[UREF_RE], -ps[UREF_IM]) * acc * ps[INV_GAIN]
-        _record(ps, ring, noise, ts, m.real, m.imag)
-        ps[NEXT_K] += 1.0
-    if t_to > t:
+        if ts > t:
+            if abs(ts - t - h_std) <= 1e-9 * h_std:
+                for i in range(npoles):
+                    v = C[C_E, i] * C[C_A, i] + C[C_G, i] * F
+                    C[C_A, i] = v
+                    acc += v
+            else:
+                _env_step(C, ts - t, h_std, F)
+                for i in range(npoles):
+                    acc += C[C_A, i]
+            t = ts
+        else:
+            ts = t
+            for i in range(npoles):
+                acc += C[C_A, i]
+        m = rot * acc
+        x = m.real + offset
+        xn = x + sigma * noise[pos]
+        yn = m.imag + sigma * noise[pos + 1]
+        if res > 0.0:
+            xn = res * math.floor(xn / res + 0.5)
+            yn = res * math.floor(yn / res + 0.5)
+        j = head % R
+        ring[R_X, j] = xn
+        ring[R_Y, j] = yn
+        ring[R_T, j] = ts
+        ring[R_TRUE, j] = x
+        pos += 2
+        head += 1
+        k += 1.0
+    ps[NEXT_K] = k
+    ps[HEAD] = head
+    ps[NOISE_POS] = pos
+    if status == 0 and t_to > t:
         _env_step(C, t_to - t, h_std, F)
         t = t_to
     ps[T_PLANT] = t
-    return 0
+    _output(ps, ring)
+    return status
 
 
 @nb.njit(cache=True)
@@ -224,6 +271,7 @@ def carrier_advance(xi, phi, gam, rot, cs, lock, ps, ring, noise, t_to):
             ps[NEXT_K] += 1.0
     ps[N_CARRIER] = n
     ps[T_PLANT] = max(ps[T_PLANT], t_to)
+    _output(ps, ring)
     if ps[NOISE_POS] + 2 > noise.shape[0] and ps[NEXT_K] / fs <= (n + 1.0) / fc and (n + 1.0) / fc <= t_to:
         return NEED_NOISE
     return 0

@@ -19,7 +19,7 @@ import numpy as np
 
 from piezod.control.base import Controller
 from piezod.driver import Driver, Status
-from piezod.runtime.ring import SampleRing
+from piezod.runtime.ring import N_COLUMNS, SampleRing
 
 DEFAULT_SLEW_V_PER_S = 20_000.0  # 20 V/ms: a common piezo amplifier's small-signal slew
 
@@ -78,16 +78,17 @@ class LoopCore:
         if drv.write(t, dt, cmd).status is Status.OK:
             self.x_v = cmd
         r = self.ring
-        i = r.seq % r.capacity
-        r.tick[i] = k
-        r.t_s[i] = t
-        r.measured_at_s[i] = drv.measured_at_s
-        r.setpoint_nm[i] = ym
-        r.position_nm[i] = y
-        r.voltage_v[i] = self.x_v
-        r.u_v_per_s[i] = u
-        r.z[i] = self.controller.z
-        r.read_status[i] = status
-        r.clamped[i] = clamped
+        f = r.flat
+        j = (r.seq % r.capacity) * N_COLUMNS  # column order: piezod.runtime.ring.COLUMNS
+        f[j] = k
+        f[j + 1] = t
+        f[j + 2] = drv.measured_at_s
+        f[j + 3] = ym
+        f[j + 4] = y
+        f[j + 5] = self.x_v
+        f[j + 6] = u
+        f[j + 7] = self.controller.z
+        f[j + 8] = status
+        f[j + 9] = clamped
         r.seq += 1
         self.ticks += 1

@@ -1,37 +1,47 @@
 """A preallocated ring of per-tick samples: the loop writes, consumers (telemetry, run log,
-metrics) read by sequence number. Columns are numpy arrays; nothing is allocated per push."""
+metrics) read by sequence number. One float64 block of shape (capacity, columns), written by the
+loop through a flat memoryview (the cheapest per-item store Python has); nothing is allocated per
+push."""
 
 from __future__ import annotations
 
 import numpy as np
 
 COLUMNS = (
-    ("tick", np.int64),
-    ("t_s", np.float64),  # the tick's time
-    ("measured_at_s", np.float64),  # when the reading was taken (sensor latency)
-    ("setpoint_nm", np.float64),  # y_m(t)
-    ("position_nm", np.float64),  # the reading (NaN when none)
-    ("voltage_v", np.float64),  # the voltage written this tick
-    ("u_v_per_s", np.float64),  # what the controller asked
-    ("z", np.float64),  # the controller's hysteresis state estimate
-    ("read_status", np.int8),  # piezod.driver.Status of read()
-    ("clamped", np.int8),  # bit 0: voltage range, bit 1: slew rate
+    "tick",  # the tick number (exact in float64 up to 2**53)
+    "t_s",  # the tick's time [s]
+    "measured_at_s",  # when the reading was taken (sensor latency) [s]
+    "setpoint_nm",  # y_m at the reading's instant [nm]
+    "position_nm",  # the reading (NaN when none) [nm]
+    "voltage_v",  # the voltage written this tick [V]
+    "u_v_per_s",  # what the controller asked [V/s]
+    "z",  # the controller's hysteresis state estimate
+    "read_status",  # piezod.driver.Status of read()
+    "clamped",  # bit 0: voltage range, bit 1: slew rate
 )
+N_COLUMNS = len(COLUMNS)
+_INDEX = {name: i for i, name in enumerate(COLUMNS)}
+_INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8}
 
 
 class SampleRing:
-    """capacity samples; ``seq`` counts every push since creation."""
+    """capacity samples; ``seq`` counts every push since creation. The loop writes sample ``seq``
+    at ``flat[(seq % capacity) * N_COLUMNS + column]`` and then increments ``seq``."""
 
     def __init__(self, capacity: int) -> None:
         self.capacity = int(capacity)
         self.seq = 0
-        for name, dtype in COLUMNS:
-            setattr(self, name, np.zeros(self.capacity, dtype=dtype))
+        self.block = np.zeros((self.capacity, N_COLUMNS))
+        self.flat = memoryview(self.block).cast("B").cast("d")
+
+    def column(self, name: str) -> np.ndarray:
+        """The raw column (a view, in ring order)."""
+        return self.block[:, _INDEX[name]]
 
     def columns(self, start_seq: int | None = None) -> dict[str, np.ndarray]:
         """Copies of the samples from start_seq (default: the oldest kept) to the newest."""
         end = self.seq
         first = max(end - self.capacity, 0)
         start = first if start_seq is None else max(start_seq, first)
-        idx = np.arange(start, end) % self.capacity
-        return {name: getattr(self, name)[idx].copy() for name, _ in COLUMNS}
+        rows = self.block[np.arange(start, end) % self.capacity]
+        return {name: rows[:, i].astype(_INTEGER.get(name, np.float64)) for i, name in enumerate(COLUMNS)}

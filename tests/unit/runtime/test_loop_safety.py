@@ -103,4 +103,4 @@ def test_a_nan_request_holds_the_voltage():
     for k in range(3):
         core.tick(k, k * DT)
     assert d.written == [1.1, 1.1, 1.1]
-    assert core.ring.clamped.tolist() == [0, 0, 0]
+    assert core.ring.columns()["clamped"].tolist() == [0, 0, 0]
