@@ -15,13 +15,21 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	@echo "piezod demo (this release: the model core). The full demo - daemon, simulated rig,"
-	@echo "trajectories over Zenoh, a Rerun recording - arrives with the daemon; see README, Status."
+	@echo "piezod demo: the model, the simulated rig and the seed's two experiments, in lockstep."
+	@echo "(The daemon, Zenoh and Rerun parts arrive with their issues; see README, Status.)"
 	@echo
 	$(BIN)/piezocal check profiles/lab-plate.yaml profiles/paper-example2.yaml
 	@echo
 	@echo "Seed Example 1 is not BIBO stable; piezocal check says why and exits 1:"
 	-$(BIN)/piezocal check profiles/paper-example1.yaml
+	@echo
+	@mkdir -p demo
+	$(BIN)/piezocal sweep --plot demo/sweep.png
+	@for traj in square trapezoid; do for ctrl in fl pi open; do \
+	  echo; $(BIN)/piezocal simulate --trajectory $$traj --controller $$ctrl --plot demo/$$traj-$$ctrl.png || exit 1; \
+	done; done
+	@echo
+	@echo "Plots: demo/sweep.png and demo/<trajectory>-<controller>.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -10,7 +10,9 @@ reading was taken (τ_k = t_k − sensor latency), so a sensor's latency is not 
   millisecond after each jump of the reference.
 * settling time: for the start and for every jump of the reference, the time until the moving
   RMS of e (1 ms window, restarted at the jump) stays within ``band_nm`` (1 nm, the MSN-400's
-  accuracy) up to the next jump; the largest of these. None if one never settles.
+  accuracy) up to the next jump; the largest of these. None if one never settles — and, for a
+  periodic reference without jumps, if it settles only in the last period (it has not shown it
+  can track a whole period).
 * overshoot: on every plateau of y_m after a step, the largest excursion of the reading (a
   centered 1 ms moving average, so that 1/3 nm of sensor noise does not read as overshoot) past
   the new level in the direction of the step, in % of the step.
@@ -97,6 +99,9 @@ def tracking_metrics(run: RunRecord, band_nm: float = BAND_NM) -> dict:
     finite = np.isfinite(e)
     n = max(5, int(round(WINDOW_S / run.dt_s)))
     seg = np.unique(np.concatenate([[0], np.searchsorted(t, jumps)]))
+    settling = _settling(t, e, seg, n, band_nm)
+    if settling is not None and periodic and jumps.size == 0 and settling > duration - period:
+        settling = None
     pct, nm = _overshoot(y, run["setpoint_nm"], float(y[0]) if math.isfinite(y[0]) else 0.0, n)
     w = window & finite
     ss = last & finite & ~near_jump
@@ -108,7 +113,7 @@ def tracking_metrics(run: RunRecord, band_nm: float = BAND_NM) -> dict:
         "max_error_pct_of_amplitude": 100.0 * max_err / ref_amp if ref_amp > 0 else None,
         "steady_state_error_nm": float(np.sqrt(np.mean(e[ss] ** 2))) if np.any(ss) else None,
         "transient_max_error_nm": float(np.nanmax(np.abs(e))),
-        "settling_time_s": _settling(t, e, seg, n, band_nm),
+        "settling_time_s": settling,
         "overshoot_pct": pct,
         "overshoot_nm": nm,
         "peak_voltage_v": float(np.max(np.abs(run["voltage_v"]))),
