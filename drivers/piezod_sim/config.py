@@ -79,6 +79,7 @@ class SimConfig(_Strict):
     faults: list[FaultConfig] = Field(default_factory=list)
     safe_voltage_v: float = 0.0
     max_tick_rate_hz: float | None = Field(default=None, gt=0)
+    state_file: str | None = None  # on close, write {voltage_v, time_s} here (tests, demos)
 
     @model_validator(mode="after")
     def _faults_fit_ring(self) -> SimConfig:

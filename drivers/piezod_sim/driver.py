@@ -112,7 +112,12 @@ class SimDriver(Driver):
         self._apply_drive(safe_voltage_v, self._ps[plate.T_PLANT])
 
     def _close(self) -> None:
-        pass
+        if self.config.state_file:
+            import json
+            from pathlib import Path
+
+            Path(self.config.state_file).write_text(json.dumps(
+                {"voltage_v": self.voltage_v, "time_s": self.time_s, "position_nm": self.true_position_nm}))
 
     # -- the plant -----------------------------------------------------------------------------
     def set_excitation(self, frequency_hz: float) -> None:

@@ -1,23 +1,67 @@
-"""piezod: the per-axis daemon. Not in this release: the fixed-rate loop, Zenoh API and Rerun
-recording land with their issues (see README.md, "Status")."""
+"""piezod: the per-axis daemon. ``piezod [--config FILE]``; with no file it runs the embedded
+defaults (sim driver, lab-plate profile, 10 kHz, FL, Zenoh on tcp/127.0.0.1:7447, runs in ./runs).
+Exit codes: 0 stopped cleanly (SIGTERM/SIGINT), 1 the loop failed, 2 bad configuration."""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from piezod import __version__
-from piezod.cli import EXIT_FAILED
+from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED
+from piezod.config import ConfigError, load_config
+from piezod.errors import PiezodError
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="piezod", description=__doc__)
     parser.add_argument("--version", action="version", version=f"piezod {__version__}")
-    parser.add_argument("--config", help="daemon configuration file (YAML)")
-    parser.parse_args(argv)
-    print("piezod: the daemon is not built yet; this release ships the model core and "
-          "`piezocal check`.", file=sys.stderr)
-    return EXIT_FAILED
+    parser.add_argument("--config", metavar="FILE", help="daemon configuration (YAML); see docs/daemon.md")
+    parser.add_argument("--axis", help="override the config's axis name")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config (routers, TLS, ACL, auth)")
+    parser.add_argument("--listen", metavar="ENDPOINT", action="append",
+                        help="Zenoh endpoint to listen on (repeatable); default tcp/127.0.0.1:7447")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = load_config(args.config)
+        updates = {}
+        if args.axis:
+            updates["axis"] = args.axis
+        if args.zenoh_config or args.listen:
+            z = cfg.zenoh.model_copy(update={k: v for k, v in (("config_file", args.zenoh_config),
+                                                                ("listen", args.listen)) if v})
+            updates["zenoh"] = z
+        cfg = type(cfg).model_validate({**cfg.model_dump(), **{k: (v.model_dump() if hasattr(v, "model_dump") else v)
+                                                               for k, v in updates.items()}})
+    except ConfigError as exc:
+        print(f"piezod: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except PiezodError as exc:
+        print(f"piezod: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as exc:  # pydantic on the overrides
+        print(f"piezod: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from piezod.daemon import Daemon
+
+    try:
+        daemon = Daemon(cfg)
+    except PiezodError as exc:  # the profile named by the config
+        print(f"piezod: error: {args.config or '<defaults>'}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    daemon.install_signals()
+    try:
+        daemon.start()
+    except Exception as exc:  # noqa: BLE001 - report and exit non-zero; systemd restarts
+        logging.getLogger("piezod").error("start-up failed: %s", exc)
+        if daemon.blocks is not None:
+            daemon.shutdown()
+        return EXIT_FAILED
+    return daemon.serve()
 
 
 if __name__ == "__main__":

@@ -18,17 +18,17 @@ violates D > 0``). A file with a newer ``spec`` than this version knows is refus
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from piezod.errors import ParameterError, ProfileError
 from piezod.model.params import BoucWenParams
+from piezod.yamlfile import line_of, parse_yaml
 
 SPEC_VERSION = 1
 PROFILES_DIR = Path(__file__).resolve().parents[2] / "profiles"
@@ -162,82 +162,16 @@ def with_mismatch(profile: Profile, pct: float) -> Profile:
                                source=f"{profile.source}; moved by {pct:+g} % (with_mismatch)", path=None)
 
 
-def _line_index(text: str) -> dict[tuple[str, ...], int]:
-    """Map each mapping key path of a YAML document to its 1-based line."""
-    lines: dict[tuple[str, ...], int] = {}
-
-    def walk(node, prefix: tuple[str, ...]) -> None:
-        if isinstance(node, yaml.MappingNode):
-            for key, value in node.value:
-                path = prefix + (str(key.value),)
-                lines[path] = key.start_mark.line + 1
-                walk(value, path)
-        elif isinstance(node, yaml.SequenceNode):
-            for i, item in enumerate(node.value):
-                lines[prefix + (str(i),)] = item.start_mark.line + 1
-                walk(item, prefix + (str(i),))
-
-    try:
-        walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
-    except yaml.YAMLError:
-        pass
-    return lines
-
-
-def _line_of(lines: dict[tuple[str, ...], int], loc: tuple[str, ...]) -> int | None:
-    for end in range(len(loc), 0, -1):
-        if loc[:end] in lines:
-            return lines[loc[:end]]
-    return None
-
-
-def _known_keys(loc: tuple[str, ...]) -> list[str]:
-    model: type[BaseModel] = _ProfileFile
-    for part in loc[:-1]:
-        ann = model.model_fields.get(part)
-        if ann is None or not (isinstance(ann.annotation, type) and issubclass(ann.annotation, BaseModel)):
-            return []
-        model = ann.annotation
-    return list(model.model_fields)
-
-
-def _message(err: dict, loc: tuple[str, ...]) -> str:
-    if err["type"] == "missing":
-        return "required field is missing"
-    if err["type"] == "extra_forbidden":
-        close = difflib.get_close_matches(loc[-1], _known_keys(loc), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        return f"unknown field{hint}; known: {', '.join(_known_keys(loc))}"
-    return err["msg"].removeprefix("Value error, ")
-
-
 def parse_profile(text: str, path: str = "<string>") -> Profile:
     """Parse and validate profile YAML text; ``path`` names it in errors."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ProfileError(path, f"not valid YAML: {problem}",
-                           line=None if mark is None else mark.line + 1) from None
-    if not isinstance(data, dict):
-        raise ProfileError(path, f"a profile is a YAML mapping, got {type(data).__name__}")
-    lines = _line_index(text)
-    try:
-        raw = _ProfileFile.model_validate(data)
-    except ValidationError as exc:
-        # an unknown key is most often a typo of the key reported missing: name the typo
-        order = {"extra_forbidden": 0, "missing": 2}
-        err = min(exc.errors(), key=lambda e: order.get(e["type"], 1))
-        loc = tuple(str(p) for p in err["loc"])
-        raise ProfileError(path, _message(err, loc), field=".".join(loc), line=_line_of(lines, loc)) from None
+    raw, lines = parse_yaml(text, path, _ProfileFile, ProfileError)
     try:
         params = BoucWenParams(**raw.bouc_wen.model_dump())
     except ParameterError as exc:
         # "beta + gamma" is a constraint on two fields: point at the first of them
         first = exc.parameter.split()[0]
         raise ProfileError(path, str(exc), field=f"bouc_wen.{exc.parameter}",
-                           line=_line_of(lines, ("bouc_wen", first))) from None
+                           line=line_of(lines, ("bouc_wen", first))) from None
     return Profile(
         name=raw.name, description=raw.description, source=raw.source, params=params,
         voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),

@@ -1,20 +1,73 @@
-"""Clocks pace the loop. The only module that may read the wall clock (the real-time clock,
-with the daemon). ``wait()`` returns the time [s] of the tick that is due."""
+"""Clocks pace the loop; this is the only module that reads the wall clock.
+
+``wait()`` blocks until the next tick is due and returns its time t [s] (t = k·dt from the
+clock's start). ``lateness_s`` is how late the tick started; ``missed`` counts skipped ticks.
+
+* ``SteppedClock``: tick k at k·dt, at once — lockstep simulation as fast as the CPU allows,
+  through the same loop code.
+* ``RealTimeClock``: absolute deadlines t0 + k·dt on CLOCK_MONOTONIC; sleeps until
+  ``spin_us`` before the deadline, then spins (REFERENCE.md §5: plain sleep is ~100 µs late,
+  pure spinning under SCHED_FIFO trips RT throttling). A deadline missed by more than a period
+  is skipped, not caught up in a burst: the clock jumps to the next future deadline and counts
+  the ticks it skipped.
+* ``DriverClock``: paced by the driver's sample clock (``wait_tick()``), for hardware-timed DAQs.
+"""
 
 from __future__ import annotations
 
+import time
+
 
 class SteppedClock:
-    """Tick k is at t = k·dt, returned at once: lockstep simulation as fast as the CPU allows,
-    through the same loop code the real-time clock drives."""
-
     def __init__(self, dt_s: float) -> None:
         self.dt_s = dt_s
         self.tick = 0
+        self.lateness_s = 0.0
+        self.missed = 0
 
     def wait(self) -> float:
         t = self.tick * self.dt_s
         self.tick += 1
         return t
 
-    lateness_s = 0.0
+
+class RealTimeClock:
+    def __init__(self, dt_s: float, spin_us: float = 60.0) -> None:
+        self.dt_s = dt_s
+        self.spin_s = spin_us * 1e-6
+        self.tick = 0
+        self.lateness_s = 0.0
+        self.missed = 0
+        self._t0 = time.perf_counter()
+
+    def wait(self) -> float:
+        dt = self.dt_s
+        deadline = self._t0 + self.tick * dt
+        now = time.perf_counter()
+        if now - deadline > dt:  # missed: skip to the next deadline still ahead
+            skip = int((now - deadline) / dt)
+            self.missed += skip
+            self.tick += skip
+            deadline += skip * dt
+        sleep_for = deadline - now - self.spin_s
+        if sleep_for > 0:
+            time.sleep(sleep_for)
+        while True:
+            now = time.perf_counter()
+            if now >= deadline:
+                break
+        self.lateness_s = now - deadline
+        t = self.tick * dt
+        self.tick += 1
+        return t
+
+
+class DriverClock:
+    def __init__(self, driver, dt_s: float) -> None:
+        self.driver = driver
+        self.dt_s = dt_s
+        self.lateness_s = 0.0
+        self.missed = 0
+
+    def wait(self) -> float:
+        return self.driver.wait_tick()

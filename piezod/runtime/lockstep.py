@@ -65,7 +65,8 @@ def run_lockstep(driver: Driver, controller: Controller, trajectory: Trajectory,
     ym = trajectory.position_nm(np.clip(t_ref, 0.0, None))
     lo_v, hi_v = driver.capabilities.voltage_range_v
     p_lo, p_hi = profile.voltage_range_v
-    safety = SafetyLimits(voltage_min_v=max(lo_v, p_lo), voltage_max_v=min(hi_v, p_hi), slew_v_per_s=slew_v_per_s)
+    safety = SafetyLimits(voltage_min_v=max(lo_v, p_lo), voltage_max_v=min(hi_v, p_hi), slew_v_per_s=slew_v_per_s,
+                          safe_voltage_v=driver.capabilities.safe_voltage_v)
     x0 = getattr(driver, "voltage_v", driver.capabilities.safe_voltage_v)
     controller.reset(x0, math.nan, dt)
     ring = SampleRing(n_ticks)
@@ -73,4 +74,5 @@ def run_lockstep(driver: Driver, controller: Controller, trajectory: Trajectory,
     clock = SteppedClock(dt)
     for k in range(n_ticks):
         core.tick(k, clock.wait())
+        core.commit()
     return RunRecord(columns=ring.columns(), dt_s=dt, trajectory=trajectory, controller=controller.describe())

@@ -1,13 +1,24 @@
-"""The loop core: one tick = read → sensor check → setpoint → controller → safety clamp →
+"""The loop core: one tick = read → sensor checks → setpoint → controller → safety clamp →
 write → record (DESIGN.md "Data flow").
 
 The same ``LoopCore.tick`` runs under every clock: the stepped clock in lockstep simulation and
 tests, the real-time clock in the daemon. It allocates nothing in steady state beyond Python's
-float objects, never touches the network, the disk or a lock.
+float objects, and never touches the network, the disk or a lock.
 
-Safety clamp (the part of the envelope that acts on every command): the command x_applied + u·dt
-is limited to the voltage range and to the slew rate |Δx| ≤ slew·dt. A non-finite u holds the
-voltage. A failed read passes NaN to the controller, which holds what it knows.
+Modes (set by the daemon's state machine between ticks):
+
+* ``TRACK``: the reference array is followed one sample per tick (a run);
+* ``HOLD``: a fixed setpoint (holding, and streaming — the daemon rewrites it as setpoints come);
+* ``SAFE``: no control; the output moves to the safe voltage at the slew limit, or at once
+  after an emergency stop.
+
+Safety envelope (``SafetyLimits``): every command is clamped to the voltage range and to
+|Δx| ≤ slew·dt (the range wins); a non-finite u holds the voltage. The sensor checks — no valid
+reading for more than ``max_bad_readings`` ticks, the same reading for more than ``stale_ticks``,
+outside ``position_limits_nm``, a jump above ``max_jump_nm``, saturation reported by the driver,
+a driver FAULT — and the tracking check (|y − y_m| above ``max_error_nm`` for more than
+``max_error_ticks``, after ``grace_ticks`` from the start of tracking) switch to SAFE in the same
+tick and leave the reason in ``fault``. A check set to None is off.
 """
 
 from __future__ import annotations
@@ -18,29 +29,39 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezod.control.base import Controller
-from piezod.driver import Driver, Status
+from piezod.driver import Driver, Reason, Status
 from piezod.runtime.ring import N_COLUMNS, SampleRing
+from piezod.runtime.states import Fault
 
 DEFAULT_SLEW_V_PER_S = 20_000.0  # 20 V/ms: a common piezo amplifier's small-signal slew
+
+TRACK, HOLD, SAFE = 0, 1, 2
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """voltage_min_v, voltage_max_v [V]; slew_v_per_s [V/s]."""
+    """voltage_min_v, voltage_max_v [V]; slew_v_per_s [V/s]; the checks (None = off)."""
 
     voltage_min_v: float
     voltage_max_v: float
     slew_v_per_s: float = DEFAULT_SLEW_V_PER_S
+    safe_voltage_v: float = 0.0
+    position_limits_nm: tuple[float, float] | None = None
+    max_error_nm: float | None = None
+    max_error_ticks: int = 20
+    grace_ticks: int = 100
+    max_bad_readings: int | None = None
+    stale_ticks: int | None = None
+    max_jump_nm: float | None = None
 
 
 class LoopCore:
-    """Binds a started driver, a controller, the sampled reference and the safety limits."""
+    """Binds a started driver, a controller, the reference and the safety limits."""
 
     def __init__(self, driver: Driver, controller: Controller, setpoints_nm: np.ndarray, dt_s: float,
                  limits: SafetyLimits, ring: SampleRing, x0_v: float = 0.0) -> None:
         self.driver = driver
         self.controller = controller
-        self.ym = np.ascontiguousarray(setpoints_nm, dtype=np.float64)
         self.dt_s = float(dt_s)
         self.limits = limits
         self.ring = ring
@@ -48,21 +69,125 @@ class LoopCore:
         self._max_step = limits.slew_v_per_s * self.dt_s
         self._lo = limits.voltage_min_v
         self._hi = limits.voltage_max_v
+        self._safe = limits.safe_voltage_v
+        pl = limits.position_limits_nm
+        self._pmin, self._pmax = (-math.inf, math.inf) if pl is None else pl
+        self._max_err = math.inf if limits.max_error_nm is None else limits.max_error_nm
+        self._max_bad = 1 << 62 if limits.max_bad_readings is None else limits.max_bad_readings
+        self._stale_max = 1 << 62 if not limits.stale_ticks else limits.stale_ticks
+        self._max_jump = math.inf if limits.max_jump_nm is None else limits.max_jump_nm
         self.ticks = 0
+        self.fault = Fault.NONE
+        self.state_code = 0
+        self._bad = 0
+        self._stale = 0
+        self._err_run = 0
+        self._y_last = math.nan
+        self._hold = np.zeros(2)
+        self.track(setpoints_nm)
 
-    def tick(self, k: int, t: float) -> None:
-        """Run tick k at time t [s] (k indexes the reference)."""
+    # -- modes, set between ticks --------------------------------------------------------------
+    def track(self, setpoints_nm: np.ndarray) -> None:
+        """Follow setpoints_nm one sample per tick from now (k = 0: this tick's reference)."""
+        self.ref = np.ascontiguousarray(setpoints_nm, dtype=np.float64)
+        self.ref_i = 0
+        self._step = 1
+        self._tracked = 0
+        self.mode = TRACK
+
+    def hold(self, setpoint_nm: float, restart_grace: bool = True) -> None:
+        self._hold[0] = self._hold[1] = setpoint_nm
+        self.ref = self._hold
+        self.ref_i = 0
+        self._step = 0
+        if restart_grace:
+            self._tracked = 0
+        self.mode = HOLD
+
+    def set_hold(self, setpoint_nm: float) -> None:
+        """Move the held setpoint (streaming) without restarting anything."""
+        self._hold[0] = self._hold[1] = setpoint_nm
+
+    def safe(self, immediate: bool = False) -> None:
+        """Bring the output to the safe voltage: at the slew limit, or at once."""
+        self.mode = SAFE
+        if immediate:
+            if self.driver.write(self.ticks * self.dt_s, self.dt_s, self._safe).status is Status.OK:
+                self.x_v = self._safe
+
+    @property
+    def at_safe(self) -> bool:
+        return self.x_v == self._safe
+
+    @property
+    def track_done(self) -> bool:
+        """True once the last reference sample has been the tick's reference."""
+        return self.mode == TRACK and self.ref_i >= self.ref.size - 1
+
+    @property
+    def setpoint_nm(self) -> float:
+        return float(self.ref[min(self.ref_i, self.ref.size - 1)])
+
+    def clear_fault(self) -> None:
+        self.fault = Fault.NONE
+        self._bad = self._stale = self._err_run = 0
+        self._y_last = math.nan
+
+    # -- the tick ------------------------------------------------------------------------------
+    def _set_fault(self, reason: Fault) -> None:
+        if self.fault == Fault.NONE:
+            self.fault = reason
+        self.mode = SAFE
+
+    def tick(self, k: int, t: float, lateness_us: float = 0.0) -> None:
+        """Run tick k at time t [s]; the row is written but not committed (see ``commit``)."""
         dt = self.dt_s
         drv = self.driver
-        status = drv.read(t, dt).status
-        y = drv.position_nm if status is not Status.FAULT else math.nan
-        if y - y != 0.0:  # NaN or ±inf
+        res = drv.read(t, dt)
+        status = res.status
+        y = drv.position_nm
+        if status is not Status.OK or y - y != 0.0:  # a failed read, NaN or ±inf
+            if status is Status.FAULT:
+                self._set_fault(Fault.DRIVER_FAULT)
+            elif res.reason is Reason.SENSOR_SATURATED:
+                self._set_fault(Fault.SENSOR_SATURATED)
             y = math.nan
-        ym = self.ym[k]
-        u = self.controller.update(t, dt, y, ym, self.ym[k + 1], self.x_v)
+            self._bad += 1
+            if self._bad > self._max_bad:
+                self._set_fault(Fault.SENSOR_NONFINITE)
+        else:
+            self._bad = 0
+            if y == self._y_last:
+                self._stale += 1
+                if self._stale > self._stale_max:
+                    self._set_fault(Fault.SENSOR_STALE)
+            else:
+                self._stale = 0
+                if abs(y - self._y_last) > self._max_jump:
+                    self._set_fault(Fault.SENSOR_JUMP)
+            if y < self._pmin or y > self._pmax:
+                self._set_fault(Fault.SENSOR_OUT_OF_RANGE)
+            self._y_last = y
         x = self.x_v
+        mode = self.mode
+        ref = self.ref
+        i = self.ref_i
+        ym = ref[i]
+        if mode != SAFE:
+            u = self.controller.update(t, dt, y, ym, ref[i + 1] if i + 1 < ref.size else ym, x)
+            self.ref_i = i + self._step if i + self._step < ref.size else ref.size - 1
+            self._tracked += 1
+            if y == y and abs(y - ym) > self._max_err and self._tracked > self.limits.grace_ticks:
+                self._err_run += 1
+                if self._err_run > self.limits.max_error_ticks:
+                    self._set_fault(Fault.TRACKING_ERROR)
+                    u = (self._safe - x) / dt
+            else:
+                self._err_run = 0
+        else:
+            u = (self._safe - x) / dt
         clamped = 0
-        if u - u == 0.0:
+        if u - u == 0.0:  # finite
             step = u * dt
             if step > self._max_step:
                 step, clamped = self._max_step, 2
@@ -90,5 +215,12 @@ class LoopCore:
         f[j + 7] = self.controller.z
         f[j + 8] = status
         f[j + 9] = clamped
-        r.seq += 1
+        f[j + 10] = lateness_us
+        f[j + 12] = self.state_code
         self.ticks += 1
+
+    def commit(self, compute_us: float = 0.0) -> None:
+        """Finish the row written by ``tick`` (its compute time) and publish it (seq + 1)."""
+        r = self.ring
+        r.flat[(r.seq % r.capacity) * N_COLUMNS + 11] = compute_us
+        r.seq += 1

@@ -18,20 +18,27 @@ COLUMNS = (
     "z",  # the controller's hysteresis state estimate
     "read_status",  # piezod.driver.Status of read()
     "clamped",  # bit 0: voltage range, bit 1: slew rate
+    "lateness_us",  # how late the tick started against its deadline [µs]
+    "compute_us",  # the tick's own duration [µs]
+    "state",  # piezod.runtime.states.State during the tick
 )
 N_COLUMNS = len(COLUMNS)
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
-_INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8}
+_INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8, "state": np.int8}
 
 
 class SampleRing:
     """capacity samples; ``seq`` counts every push since creation. The loop writes sample ``seq``
     at ``flat[(seq % capacity) * N_COLUMNS + column]`` and then increments ``seq``."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, buffer=None) -> None:
+        """buffer: memory to place the block in (shared memory between processes), or None."""
         self.capacity = int(capacity)
         self.seq = 0
-        self.block = np.zeros((self.capacity, N_COLUMNS))
+        if buffer is None:
+            self.block = np.zeros((self.capacity, N_COLUMNS))
+        else:
+            self.block = np.ndarray((self.capacity, N_COLUMNS), dtype=np.float64, buffer=buffer)
         self.flat = memoryview(self.block).cast("B").cast("d")
 
     def column(self, name: str) -> np.ndarray:

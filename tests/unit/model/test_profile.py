@@ -101,5 +101,5 @@ def test_missing_field_is_named():
 
 
 def test_not_a_mapping():
-    with pytest.raises(ProfileError, match="a profile is a YAML mapping"):
+    with pytest.raises(ProfileError, match="a YAML mapping is needed, got list"):
         parse_profile("- 1\n- 2\n", "list.yaml")

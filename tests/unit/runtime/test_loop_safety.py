@@ -88,6 +88,7 @@ def test_the_loop_never_writes_out_of_range_or_faster_than_the_slew_limit(script
     core = LoopCore(d, ScriptedController(script), np.zeros(n + 1), DT, limits, SampleRing(n), x0_v=x0)
     for k in range(n):
         core.tick(k, k * DT)
+        core.commit()
     v = np.array([x0] + d.written)
     assert np.all(np.isfinite(v))
     assert np.all((v[1:] >= lo) & (v[1:] <= hi))
@@ -102,5 +103,6 @@ def test_a_nan_request_holds_the_voltage():
                     SafetyLimits(-10, 10, 1e6), SampleRing(3), x0_v=1.0)
     for k in range(3):
         core.tick(k, k * DT)
+        core.commit()
     assert d.written == [1.1, 1.1, 1.1]
     assert core.ring.columns()["clamped"].tolist() == [0, 0, 0]

@@ -1,0 +1,14 @@
+"""Zenoh keys of an axis (DESIGN.md "Zenoh API"): lowercase slash paths under piezod/<axis>/."""
+
+from __future__ import annotations
+
+SCHEMA = 1
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def key(axis: str, leaf: str) -> str:
+    return f"piezod/{axis}/{leaf}"
+
+
+STATUS, ALIVE, RUN, CMD, SETPOINT, TELEMETRY, EVENTS, RUNS = (
+    "status", "alive", "run", "cmd", "setpoint", "telemetry", "events", "runs")

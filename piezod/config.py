@@ -1,0 +1,101 @@
+"""The daemon's configuration: YAML (``piezod --config FILE``), validated, with embedded defaults.
+
+``piezod`` with no file runs the sim driver with the lab-plate profile at 10 kHz under the FL
+controller, Zenoh in peer mode on tcp/127.0.0.1:7447 with multicast scouting off, runs in
+./runs. Every field is documented in docs/daemon.md; errors name the file, the line and the field.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from piezod.errors import PiezodError
+from piezod.yamlfile import parse_yaml
+
+
+class ConfigError(PiezodError, ValueError):
+    """A daemon configuration that cannot be used; names the file, the line and the field."""
+
+    def __init__(self, path: str, message: str, *, field: str | None = None, line: int | None = None) -> None:
+        self.path, self.field, self.line = path, field, line
+        where = path if line is None else f"{path}:{line}"
+        super().__init__(f"{where}: {message if field is None else f'{field}: {message}'}")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ControllerConfig(_Strict):
+    kind: Literal["fl", "pi", "open"] = "fl"
+    lambda_per_s: float | None = Field(default=None, gt=0)  # FL: default 0.5 × rate_hz
+    allow_lambda_dt_above_1: bool = False
+
+
+class SafetyConfig(_Strict):
+    slew_v_per_s: float = Field(default=20_000.0, gt=0)
+    safe_voltage_v: float | None = None  # default: the driver's declared safe voltage
+    position_limits_nm: tuple[float, float] | None = None  # default: the profile's reach
+    max_error_nm: float | None = Field(default=20.0, gt=0)
+    max_error_s: float = Field(default=0.002, ge=0)
+    grace_s: float = Field(default=0.01, ge=0)  # after a run/hold/stream starts
+    max_bad_readings: int | None = Field(default=5, ge=0)
+    stale_ticks: int | None = Field(default=200, ge=0)  # 0 or null: off
+    max_jump_nm: float | None = Field(default=100.0, gt=0)
+    stream_timeout_s: float = Field(default=0.1, gt=0)
+
+    @field_validator("position_limits_nm")
+    @classmethod
+    def _ordered(cls, v):
+        if v is not None and not (math.isfinite(v[0]) and math.isfinite(v[1]) and v[0] < v[1]):
+            raise ValueError(f"needs finite min < max, got {list(v)}")
+        return v
+
+
+class RealtimeConfig(_Strict):
+    clock: Literal["realtime", "stepped", "driver"] = "realtime"
+    priority: int = Field(default=0, ge=0, le=99)  # 1–99: SCHED_FIFO at that priority
+    cpu: int | None = Field(default=None, ge=0)  # pin the loop process to this CPU
+    lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
+    spin_us: float = Field(default=60.0, ge=0, le=10_000)  # sleep until deadline − spin_us, then spin
+    stepped_speed: float | None = Field(default=None, gt=0)  # stepped clock: ticks per wall second cap
+
+
+class ZenohConfig(_Strict):
+    config_file: str | None = None  # a Zenoh JSON5 config: routers, other hosts, TLS, ACL, auth
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = Field(default_factory=list)
+
+
+class DaemonConfig(_Strict):
+    axis: str = Field(default="x", pattern=r"^[a-z0-9][a-z0-9_-]{0,31}$")
+    driver: str = "sim"
+    driver_config: dict[str, Any] = Field(default_factory=dict)
+    profile: str = "lab-plate"
+    rate_hz: float = Field(default=10_000.0, gt=0, le=100_000)
+    controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    runs_dir: str = "./runs"
+    ring_seconds: float = Field(default=10.0, gt=0, le=600)
+    watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
+
+
+def load_config(path: str | Path | None) -> DaemonConfig:
+    """The file's configuration, or the embedded defaults for None."""
+    if path is None:
+        return DaemonConfig()
+    src = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(src, "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(src, f"cannot be read: {exc}") from None
+    cfg, _ = parse_yaml(text, src, DaemonConfig, ConfigError, empty_ok=True)
+    return cfg

@@ -1,0 +1,98 @@
+"""YAML files validated by pydantic models, with errors that name the file, the line and the field.
+
+Shared by device profiles and the daemon's configuration: ``parse_yaml(text, path, Model,
+make_error)`` loads the text, validates it, and on failure raises ``make_error(path, message,
+field=..., line=...)`` for the most useful of pydantic's errors (an unknown key first: it is
+most often a typo of the key that is then reported missing).
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def line_index(text: str) -> dict[tuple[str, ...], int]:
+    """Map each mapping key path of a YAML document to its 1-based line."""
+    lines: dict[tuple[str, ...], int] = {}
+
+    def walk(node, prefix: tuple[str, ...]) -> None:
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                path = prefix + (str(key.value),)
+                lines[path] = key.start_mark.line + 1
+                walk(value, path)
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                lines[prefix + (str(i),)] = item.start_mark.line + 1
+                walk(item, prefix + (str(i),))
+
+    try:
+        walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
+    except yaml.YAMLError:
+        pass
+    return lines
+
+
+def line_of(lines: dict[tuple[str, ...], int], loc: tuple[str, ...]) -> int | None:
+    """The line of the deepest existing prefix of loc."""
+    for end in range(len(loc), 0, -1):
+        if loc[:end] in lines:
+            return lines[loc[:end]]
+    return None
+
+
+def _known_keys(root: type[BaseModel], loc: tuple[str, ...]) -> list[str]:
+    model: type[BaseModel] = root
+    for part in loc[:-1]:
+        field = model.model_fields.get(part)
+        ann = None if field is None else field.annotation
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        model = ann
+    return list(model.model_fields)
+
+
+def message(err: dict, loc: tuple[str, ...], root: type[BaseModel]) -> str:
+    """A pydantic error as a sentence a lab engineer can act on."""
+    if err["type"] == "missing":
+        return "required field is missing"
+    if err["type"] == "extra_forbidden":
+        known = _known_keys(root, loc)
+        close = difflib.get_close_matches(loc[-1], known, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return f"unknown field{hint}; known: {', '.join(known)}" if known else "unknown field"
+    return err["msg"].removeprefix("Value error, ")
+
+
+def first_error(exc: ValidationError) -> tuple[dict, tuple[str, ...]]:
+    order = {"extra_forbidden": 0, "missing": 2}
+    err = min(exc.errors(), key=lambda e: order.get(e["type"], 1))
+    return err, tuple(str(p) for p in err["loc"])
+
+
+def parse_yaml(text: str, path: str, model: type[M], make_error: Callable[..., Exception],
+               empty_ok: bool = False) -> tuple[M, dict[tuple[str, ...], int]]:
+    """Validate YAML text against model; returns (instance, line index)."""
+    try:
+        data: Any = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise make_error(path, f"not valid YAML: {problem}", line=None if mark is None else mark.line + 1) from None
+    if data is None and empty_ok:
+        data = {}
+    if not isinstance(data, dict):
+        raise make_error(path, f"a YAML mapping is needed, got {type(data).__name__}")
+    lines = line_index(text)
+    try:
+        return model.model_validate(data), lines
+    except ValidationError as exc:
+        err, loc = first_error(exc)
+        raise make_error(path, message(err, loc, model), field=".".join(loc), line=line_of(lines, loc)) from None

@@ -1,0 +1,159 @@
+"""A real piezod process on loopback: its own Zenoh port, a NOTIFY_SOCKET the test owns, a
+config file written for the test, and a client session subscribed to its events."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import yaml
+
+from piezod.bus.session import open_session
+
+PIEZOD = Path(sys.executable).parent / "piezod"
+START_TIMEOUT_S = 90.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RunningDaemon:
+    def __init__(self, config: dict | None = None, watchdog_usec: int = 100_000) -> None:
+        self.dir = Path(tempfile.mkdtemp(prefix="pzd-"))
+        self.axis = "t" + uuid.uuid4().hex[:8]
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.state_file = self.dir / "sim-state.json"
+        cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
+        cfg.update(config or {})
+        cfg.setdefault("driver_config", {})["state_file"] = str(self.state_file)
+        self.config_path = self.dir / "piezod.yaml"
+        self.config_path.write_text(yaml.safe_dump(cfg))
+        self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.notify.bind(str(self.dir / "notify"))
+        env = {**os.environ, "NOTIFY_SOCKET": str(self.dir / "notify"), "WATCHDOG_USEC": str(watchdog_usec)}
+        self.log = (self.dir / "piezod.log").open("w")
+        self.proc = subprocess.Popen([str(PIEZOD), "--config", str(self.config_path)], env=env,
+                                     stdout=self.log, stderr=subprocess.STDOUT)
+        self.messages: list[tuple[float, str]] = []
+        self.cond = threading.Condition()
+        self.reader = threading.Thread(target=self._read_notify, daemon=True)
+        self.reader.start()
+        self.wait_notify("READY=1", START_TIMEOUT_S)
+        self.session = open_session(connect=[self.endpoint])
+        self.events: queue.Queue = queue.Queue()
+        self.sub = self.session.declare_subscriber(f"piezod/{self.axis}/events",
+                                                   lambda s: self.events.put(json.loads(s.payload.to_bytes())))
+
+    def _read_notify(self) -> None:
+        while True:
+            try:
+                msg = self.notify.recv(4096).decode()
+            except OSError:
+                return
+            with self.cond:
+                self.messages.append((time.monotonic(), msg))
+                self.cond.notify_all()
+
+    def wait_notify(self, line: str, timeout_s: float, after: float | None = None) -> float:
+        """Wait for a notify datagram holding ``line`` received after ``after`` (monotonic time;
+        default: any, from the start). Returns when it arrived."""
+        after = -1.0 if after is None else after
+        deadline = time.monotonic() + timeout_s
+
+        def found():
+            return next((t for t, m in self.messages if t > after and line in m.split("\n")), None)
+
+        with self.cond:
+            while (t := found()) is None:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self.cond.wait(left):
+                    if (t := found()) is not None:
+                        return t
+                    raise AssertionError(
+                        f"no {line!r} from piezod within {timeout_s} s; log:\n{self.log_text()[-3000:]}")
+            return t
+
+    def log_text(self) -> str:
+        self.log.flush()
+        return (self.dir / "piezod.log").read_text()
+
+    def get(self, leaf: str, doc: dict | bytes | None = None, timeout_s: float = 5.0) -> dict:
+        payload = doc if isinstance(doc, bytes | type(None)) else json.dumps(doc).encode()
+        for reply in self.session.get(f"piezod/{self.axis}/{leaf}", payload=payload, timeout=timeout_s):
+            sample = reply.ok if reply.ok is not None else reply.err
+            return json.loads(sample.payload.to_bytes())
+        raise AssertionError(f"no reply on {leaf}")
+
+    def cmd(self, name: str) -> dict:
+        return self.get("cmd", {"schema": 1, "command": name})
+
+    def status(self) -> dict:
+        return self.get("status")
+
+    def wait_event(self, pred, timeout_s: float = 20.0) -> dict:
+        """The first event (from now on) for which pred(event) holds."""
+        while True:
+            try:
+                ev = self.events.get(timeout=timeout_s)
+            except queue.Empty:
+                raise AssertionError(f"no matching event within {timeout_s} s; status {self.status()}") from None
+            if pred(ev):
+                return ev
+
+    def wait_fault(self, code: str, timeout_s: float = 30.0) -> dict:
+        """Fault ``code`` now or later; then the output at the safe voltage. Returns the status."""
+        st = self.status()
+        if st["state"] != "fault":
+            self.wait_event(lambda e: e["kind"] == "state" and e.get("to") == "fault", timeout_s)
+        if self.status()["voltage_v"] != 0.0:
+            self.wait_event(lambda e: e["kind"] == "output_safe", timeout_s)
+        st = self.status()
+        assert st["state"] == "fault" and st["fault"]["code"] == code, st
+        return st
+
+    def terminate(self, timeout_s: float = 2.0) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout=timeout_s)
+
+    def close(self) -> None:
+        try:
+            self.sub.undeclare()
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.notify.close()
+        self.log.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture
+def daemon_factory():
+    made: list[RunningDaemon] = []
+
+    def make(config: dict | None = None, **kw) -> RunningDaemon:
+        d = RunningDaemon(config, **kw)
+        made.append(d)
+        return d
+
+    yield make
+    for d in made:
+        d.close()

@@ -1,0 +1,106 @@
+"""The daemon as systemd runs it: a real piezod process, a real NOTIFY_SOCKET, real signals,
+real Zenoh on loopback. Faults come from the simulated rig or from the envelope's own limits."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+PIEZOD = Path(sys.executable).parent / "piezod"
+
+
+def test_ready_watchdog_and_a_clean_sigterm(daemon_factory):
+    d = daemon_factory(watchdog_usec=100_000)
+    first = d.wait_notify("WATCHDOG=1", 5.0)
+    d.wait_notify("WATCHDOG=1", 5.0, after=first)
+    assert any(m.startswith("STATUS=") for _, m in d.messages if "READY=1" in m.split("\n")) or any(
+        "STATUS=" in m for _, m in d.messages)
+    assert d.terminate(timeout_s=2.0) == 0
+    final = json.loads(d.state_file.read_text())
+    assert final["voltage_v"] == 0.0  # the sim driver's own record of its last output
+    assert "stopped: output at 0 V" in d.log_text()
+
+
+def test_sigterm_during_a_run_brings_the_output_to_safe(daemon_factory):
+    d = daemon_factory()
+    r = d.get("run", {"schema": 1, "trajectory": {"kind": "trapezoid", "duration_s": 5.0}})
+    assert r["ok"], r
+    d.wait_event(lambda e: e["kind"] == "state" and e["to"] == "running")
+    assert d.terminate(timeout_s=2.0) == 0
+    assert json.loads(d.state_file.read_text())["voltage_v"] == 0.0
+
+
+def test_watchdog_stops_when_the_loop_stalls(daemon_factory):
+    d = daemon_factory(watchdog_usec=100_000)  # WATCHDOG=1 every 50 ms while the loop ticks
+    loop_pid = d.status()["loop"]["pid"]
+    d.wait_notify("WATCHDOG=1", 5.0)
+    os.kill(loop_pid, signal.SIGSTOP)
+    stopped = time.monotonic()
+    try:
+        # one more may come from ticks made between the last check and the stop
+        try:
+            last = d.wait_notify("WATCHDOG=1", 0.2, after=stopped)
+        except AssertionError:
+            last = stopped
+        with pytest.raises(AssertionError, match="no 'WATCHDOG=1'"):
+            d.wait_notify("WATCHDOG=1", 0.6, after=last)
+    finally:
+        os.kill(loop_pid, signal.SIGCONT)
+    d.wait_notify("WATCHDOG=1", 5.0, after=time.monotonic())
+
+
+def test_sensor_nan_faults_to_safe_with_a_reason(daemon_factory):
+    d = daemon_factory({"driver_config": {"faults": [{"kind": "dropout", "start_s": 4.0, "duration_s": 0.05}]}})
+    st = d.wait_fault("sensor_nonfinite")
+    assert "no valid reading" in st["fault"]["text"]
+
+
+def test_stuck_sensor_faults(daemon_factory):
+    d = daemon_factory({"driver_config": {"faults": [{"kind": "stuck", "start_s": 4.0, "duration_s": 1.0}]}})
+    d.wait_fault("sensor_stale")
+
+
+def test_tracking_error_faults(daemon_factory):
+    # open loop leaves the hysteresis error (~10 nm on the trapezoid): above a 3 nm limit
+    d = daemon_factory({"controller": {"kind": "open"}, "safety": {"max_error_nm": 3.0}})
+    assert d.get("run", {"schema": 1, "trajectory": {"kind": "trapezoid", "duration_s": 1.0}})["ok"]
+    st = d.wait_fault("tracking_error")
+    assert st["run"] is None  # the run ended with the fault
+
+
+def test_streaming_watchdog_faults(daemon_factory):
+    d = daemon_factory({"safety": {"stream_timeout_s": 0.05}})
+    assert d.cmd("stream")["ok"]
+    d.session.put(f"piezod/{d.axis}/setpoint", json.dumps({"schema": 1, "position_nm": 20.0}))
+    st = d.wait_fault("stream_watchdog")
+    assert st["setpoint_nm"] == 20.0  # the streamed setpoint had been taken
+
+
+def test_estop_then_reset_returns_to_idle(daemon_factory):
+    d = daemon_factory()
+    assert d.cmd("stream")["ok"]
+    assert d.cmd("estop")["state"] == "fault"
+    assert d.status()["fault"]["code"] == "estop" and d.status()["voltage_v"] == 0.0
+    refused = d.cmd("stream")
+    assert not refused["ok"] and refused["code"] == "in_fault"
+    assert d.cmd("reset")["state"] == "idle"
+    assert d.status()["fault"] is None
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("rate_hz: -5\n", "rate_hz"),
+    ("safety:\n  slew_v_per_sec: 10\n", "safety.slew_v_per_sec: unknown field (did you mean 'slew_v_per_s'?)"),
+    ("controller:\n  kind: pid\n", "controller.kind"),
+    ("profile: no-such-profile\n", "no-such-profile"),
+])
+def test_a_bad_config_exits_2_naming_the_field(tmp_path, text, needle):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    r = subprocess.run([str(PIEZOD), "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert needle in r.stderr and str(cfg) in r.stderr
