@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
 	$(BIN)/python tools/bench/bench_sim.py
 	$(BIN)/python tools/bench/bench_loop.py
+	$(BIN)/python tools/bench/bench_rt.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

@@ -33,7 +33,7 @@ from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
 from piezod_sim.plate import LATENCY, NEED_NOISE, NOISE_POS, OUT_T, OUT_TRUE, OUT_X, T_PLANT
 
-NOISE_BLOCK = 1 << 15
+NOISE_BLOCK = 1 << 11  # refilled in ~20 µs: small enough not to stall a tick
 SWEEP_SETTLE_TAU = 10.0
 SWEEP_AVERAGE_SAMPLES = 32
 

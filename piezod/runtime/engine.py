@@ -28,6 +28,7 @@ any        shutdown (SIGTERM)                           stopping → exit
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -360,6 +361,10 @@ def loop_main(cfg_data: dict, names, conn) -> None:
         for w in rt.apply(cfg.realtime.priority, cfg.realtime.cpu, cfg.realtime.lock_memory):
             conn.send(("warning", w))
         engine = Engine(cfg, blocks, conn)
+        # the loop makes no reference cycles: keep the collector from pausing it
+        gc.collect()
+        gc.freeze()
+        gc.disable()
         engine.run(make_clock(cfg, engine.driver))
     except BaseException as exc:  # noqa: BLE001 - report why the loop died, then let the daemon see it
         blocks.h[H_READY] = -1.0

@@ -128,7 +128,7 @@ def test_msn400_noise_resolution_and_latency():
 
 
 def test_noise_buffer_refills_without_breaking_the_stream():
-    # 1 MHz sensor × 0.5 s = 500 000 samples: the 32 768-sample noise block refills many times
+    # 1 MHz sensor × 0.5 s = 500 000 samples: the 2 048-sample noise block refills many times
     d = started(sensor={"rate_hz": 1e6, "noise_rms_nm": 1.0, "resolution_nm": 0.0})
     d.write(0.0, DT, 2.0)
     y, true, _ = run(d, np.full(5000, 2.0))

@@ -1,0 +1,106 @@
+"""make bench: the real-time loop — the daemon's loop process under its real-time clock, sim
+driver, FL controller, a trajectory running — at 1 kHz and 10 kHz.
+
+Figures from the loop's own sample ring (every tick's lateness against its absolute deadline)
+and counters: p50 / p99 / max lateness, missed deadlines (ticks skipped because one ran more than a
+period late), and the loop process's CPU share. The baseline, measured in the same run, is the same
+loop at normal priority (sleep-then-spin, unpinned). Then two real-time configurations, each for
+the full window: SCHED_FIFO priority 80 pinned to CPU 1 with memory locked, sleeping until 60 µs
+before each deadline (what tools/systemd/piezod@.service grants; the REFERENCE's measured best on
+bare metal), and a dedicated core: pinned to CPU 1 at normal priority, spinning the whole period
+(SCHED_FIFO cannot spin: RT throttling stalls it 50 ms a second). Telemetry and run logging run in the
+daemon's process once they exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import threading
+import time
+
+import numpy as np
+
+from piezod.config import DaemonConfig
+from piezod.daemon import Daemon
+from piezod.runtime.ring import COLUMNS
+from piezod.runtime.shm import H_MISSED, H_PID, H_SAMPLE_SEQ
+
+LATE = COLUMNS.index("lateness_us")
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+CONFIGS = {
+    "normal priority (baseline)": {},
+    "SCHED_FIFO 80, CPU 1, mlock": {"priority": 80, "cpu": 1, "lock_memory": True},
+    "dedicated CPU 1, spin": {"cpu": 1, "lock_memory": True, "spin_us": 10_000},
+}
+
+
+def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
+    cfg = DaemonConfig.model_validate({
+        "axis": f"bench{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 5,
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]},
+        "realtime": realtime,
+        "safety": {"max_error_nm": None},
+    })
+    d = Daemon(cfg)
+    d.start()
+    th = threading.Thread(target=d.serve, daemon=True)
+    th.start()
+    try:
+        d.submit_run({"kind": "trapezoid", "duration_s": seconds + 10})
+        time.sleep(1.0)  # let the run settle in, then measure a window of `seconds`
+        h = d.blocks.h
+        pid = int(h[H_PID])
+        seq0, missed0, cpu0, t0 = int(h[H_SAMPLE_SEQ]), h[H_MISSED], cpu_s(pid), time.monotonic()
+        time.sleep(seconds)
+        seq1, missed1, cpu1, t1 = int(h[H_SAMPLE_SEQ]), h[H_MISSED], cpu_s(pid), time.monotonic()
+        idx = np.arange(seq0, seq1) % d.ring.capacity
+        late = d.ring.block[idx, LATE].copy()
+    finally:
+        d.stop_event.set()
+        th.join(timeout=5)
+    ticks = seq1 - seq0
+    missed = missed1 - missed0
+    return {"ticks": ticks, "missed": int(missed), "missed_pct": 100 * missed / max(1, ticks + missed),
+            "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)), "max": float(late.max()),
+            "cpu_pct": 100 * (cpu1 - cpu0) / (t1 - t0)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seconds", type=float, default=30.0, help="measured window per goal run")
+    ap.add_argument("--baseline-seconds", type=float, default=10.0)
+    args = ap.parse_args()
+    print(f"bench_rt: the daemon's loop process, sim + FL running a trapezoid; {args.seconds:g} s windows "
+          f"(baseline {args.baseline_seconds:g} s)")
+    print(f"{'rate':>7} {'configuration':<34}{'ticks':>9}{'missed':>8}{'missed %':>10}{'p50 us':>8}{'p99 us':>8}"
+          f"{'max us':>9}{'CPU %':>7}")
+    port = 27400 + os.getpid() % 1000
+    for rate in (1_000.0, 10_000.0):
+        results = {}
+        for name, rt in CONFIGS.items():
+            secs = args.baseline_seconds if not rt else args.seconds
+            results[name] = r = measure(rate, secs, rt, port)
+            port += 1
+            print(f"{rate:>7g} {name:<34}{r['ticks']:>9}{r['missed']:>8}{r['missed_pct']:>10.4f}{r['p50']:>8.2f}"
+                  f"{r['p99']:>8.1f}{r['max']:>9.1f}{r['cpu_pct']:>7.1f}", flush=True)
+        base = results["normal priority (baseline)"]
+        for name in list(CONFIGS)[1:]:
+            r = results[name]
+            if rate == 10_000.0:
+                ok = r["missed_pct"] <= 0.01 and r["p99"] <= 50
+                verdict = f"missed <= 0.01 % and p99 <= 50 us: {'met' if ok else 'NOT met'}"
+            else:
+                verdict = f"none missed: {'met' if r['missed'] == 0 else 'NOT met'}"
+            print(f"        {name}: goal {verdict}; p99 {r['p99'] / max(base['p99'], 1e-9):.2f}x the baseline's")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+# /etc/piezod/x.yaml — one axis. Every field is optional; these are the defaults unless noted.
+# Full reference: docs/daemon.md.
+axis: x
+driver: sim                      # an installed driver (piezod_sim: sim; piezod_nidaqmx: nidaqmx)
+driver_config: {}                # passed to the driver's open(): see docs/sim.md
+profile: lab-plate               # name of a shipped profile or a path
+rate_hz: 10000
+controller:
+  kind: fl                       # fl | pi | open
+  lambda_per_s: null             # FL: default 0.5 x rate_hz (lambda*dt = 0.5)
+safety:
+  slew_v_per_s: 20000
+  position_limits_nm: null       # default: the profile's reach, +-10 %
+  max_error_nm: 20
+  max_error_s: 0.002
+  grace_s: 0.01
+  max_bad_readings: 5
+  stale_ticks: 200
+  max_jump_nm: 100
+  stream_timeout_s: 0.1
+realtime:
+  clock: realtime
+  priority: 80                   # not the default (0): SCHED_FIFO, granted by LimitRTPRIO
+  cpu: 1                         # not the default (null): keep the loop off the daemon's core
+  lock_memory: true              # not the default (false)
+  spin_us: 60
+zenoh:
+  listen: ["tcp/127.0.0.1:7447"] # one port per axis on one host: give the next axis 7448, …
+  config_file: null              # see tools/zenoh/ for routers, TLS, ACL
+runs_dir: /var/lib/piezod/runs
