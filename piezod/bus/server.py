@@ -6,15 +6,22 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 
+import numpy as np
 import zenoh
 
-from piezod.bus import keys
+from piezod.bus import keys, telemetry
 from piezod.bus.codec import RequestError, decode_request, encode
 from piezod.bus.session import open_session
+from piezod.runtime.ring import COLUMNS as RING_COLUMNS
+from piezod.runtime.shm import H_SAMPLE_SEQ, H_T0_UNIX
 
 log = logging.getLogger("piezod.bus")
+
+BATCH_S = 0.02  # 20 ms batches: 200 samples at 10 kHz
+MAX_BATCH = 10_000
 
 
 class BusServer:
@@ -45,6 +52,13 @@ class BusServer:
             th.start()
             self.threads.append(th)
         th = threading.Thread(target=self._setpoints, name="zenoh-setpoint", daemon=True)
+        th.start()
+        self.threads.append(th)
+        # telemetry: reliable, and blocking rather than dropping under congestion — every sample once
+        self.telemetry_pub = s.declare_publisher(
+            self.k(keys.TELEMETRY), congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        th = threading.Thread(target=self._telemetry, name="telemetry", daemon=True)
         th.start()
         self.threads.append(th)
         self.alive = s.liveliness().declare_token(self.k(keys.ALIVE))
@@ -92,6 +106,38 @@ class BusServer:
                 self.daemon.put_setpoint(float(value))
             except RequestError as exc:
                 self.daemon.publish_event({"kind": "warning", "text": f"setpoint ignored: {exc.message}"})
+
+    def _telemetry(self) -> None:
+        """Every BATCH_S, publish the samples the loop committed since the last batch."""
+        d = self.daemon
+        h = d.blocks.h
+        ring = d.ring
+        cap = ring.capacity
+        sent = int(h[H_SAMPLE_SEQ])  # clients get what happens from now on
+        last_v = math.nan
+        while not self.closed.wait(BATCH_S):
+            end = int(h[H_SAMPLE_SEQ])
+            if end <= sent:
+                continue
+            lost = end - sent > cap - 1
+            if lost:
+                sent = end - (cap - 1)
+            while sent < end:
+                n = min(end - sent, MAX_BATCH)
+                rows = ring.block[np.arange(sent, sent + n) % cap]
+                cols = {name: rows[:, i] for i, name in enumerate(RING_COLUMNS)}
+                v = cols["voltage_v"]
+                prev = np.concatenate([[v[0] if last_v != last_v else last_v], v[:-1]])
+                out = {**cols, "error_nm": cols["position_nm"] - cols["setpoint_nm"],
+                       "voltage_rate_v_per_s": (v - prev) / d.dt}
+                last_v = float(v[-1])
+                try:
+                    self.telemetry_pub.put(telemetry.encode(sent, d.dt, h[H_T0_UNIX], out, lost=lost))
+                except Exception:  # noqa: BLE001 - closing
+                    return
+                lost = False
+                sent += n
+            self.telemetry_sent = sent
 
     def _publish_event(self, doc: dict) -> None:
         if not self.closed.is_set():

@@ -1,21 +1,146 @@
-"""piezoctl: the command-line client of a running piezod. Not in this release: it needs the
-daemon and its Zenoh API (see README.md, "Status")."""
+"""piezoctl: the command-line client of a running piezod (built on piezod.client).
+
+    piezoctl [--axis X] [--connect ENDPOINT] [--zenoh-config FILE] [--json] COMMAND
+    status | run FILE|square|trapezoid [--follow] [--start-at UNIX] | stop | hold | estop | reset
+    | stream [--from FILE] | runs | alive
+
+Exit codes: 0 ok, 1 the daemon refused or a run did not finish, 2 bad input or no daemon.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import signal
 import sys
+import time
 
 from piezod import __version__
-from piezod.cli import EXIT_FAILED
+from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+
+
+def _print(doc, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(doc, indent=2))
+        return
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            if k != "schema":
+                print(f"{k:<14}{json.dumps(v) if isinstance(v, dict | list) else v}")
+    else:
+        print(doc)
+
+
+def cmd_run(c, args) -> int:
+    from piezod.client import ClientError
+
+    if not args.follow:
+        _print(c.run(args.trajectory, args.start_at), args.json)
+        return EXIT_OK
+    last = [time.monotonic()]
+
+    def progress(batch):
+        now = time.monotonic()
+        if now - last[0] >= 0.25 and batch.n and not args.json:
+            e = batch["error_nm"]
+            ok = e[e == e]
+            rms = float(math.sqrt((ok**2).mean())) if ok.size else float("nan")
+            print(f"  t = {batch['t_s'][-1]:9.3f} s   error rms {rms:8.3f} nm   "
+                  f"voltage {batch['voltage_v'][-1]:7.3f} V", flush=True)
+            last[0] = now
+
+    try:
+        res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
+    except ClientError as exc:
+        raise exc
+    e = res.telemetry["error_nm"]
+    ok = e[e == e]
+    summary = {"run_id": res.run["run_id"], "end": res.end_event["kind"], "cause": res.end_event.get("cause"),
+               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size),
+               "rms_error_nm": float(math.sqrt((ok**2).mean())) if ok.size else None,
+               "max_error_nm": float(abs(ok).max()) if ok.size else None,
+               "peak_voltage_v": float(abs(res.telemetry["voltage_v"]).max()) if res.seq.size else None}
+    _print(summary, args.json)
+    return EXIT_OK if res.finished else EXIT_FAILED
+
+
+def cmd_stream(c, args) -> int:
+    """Stream setpoints [nm], one per line, from a file or stdin, paced by optional 't_s,position_nm'."""
+    src = open(args.source) if args.source and args.source != "-" else sys.stdin
+    _print(c.stream(), args.json)
+    t0 = time.monotonic()
+    for line in src:
+        line = line.strip()
+        if not line or line.startswith("#") or line.startswith("t_s"):
+            continue
+        parts = line.split(",")
+        if len(parts) == 2:
+            t, y = float(parts[0]), float(parts[1])
+            delay = t0 + t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        else:
+            y = float(parts[0])
+        c.setpoint(y)
+    _print(c.hold(), args.json)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="piezoctl", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"piezoctl {__version__}")
+    p.add_argument("--axis", default="x")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    p.add_argument("--json", action="store_true")
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("status", help="state, profile, controller, loop statistics, current run")
+    r = sub.add_parser("run", help="submit a trajectory (square, trapezoid, or a YAML/JSON/CSV file)")
+    r.add_argument("trajectory")
+    r.add_argument("--follow", action="store_true", help="show progress and the live error; wait for the end")
+    r.add_argument("--start-at", type=float, metavar="UNIX", help="start at this unix time (several axes together)")
+    for name in ("stop", "hold", "estop", "reset"):
+        sub.add_parser(name, help=f"{name} the axis")
+    s = sub.add_parser("stream", help="stream setpoints from a file or stdin (one per line, or t_s,position_nm)")
+    s.add_argument("source", nargs="?", default="-")
+    sub.add_parser("runs", help="the run index")
+    sub.add_parser("alive", help="the axes whose daemons are up")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="piezoctl", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"piezoctl {__version__}")
-    parser.parse_args(argv)
-    print("piezoctl: there is no daemon to talk to yet; see README.md, Status.", file=sys.stderr)
-    return EXIT_FAILED
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)
+    args = build_parser().parse_args(argv)
+    from piezod.client import Client, ClientError
+
+    try:
+        with Client(args.axis, args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
+            if args.command == "status":
+                _print(c.status(), args.json)
+            elif args.command == "run":
+                return cmd_run(c, args)
+            elif args.command in ("stop", "hold", "estop", "reset"):
+                _print(c.command(args.command), args.json)
+            elif args.command == "stream":
+                return cmd_stream(c, args)
+            elif args.command == "runs":
+                _print({"runs": c.runs()}, True)
+            elif args.command == "alive":
+                _print({"axes": c.alive()}, args.json)
+    except ClientError as exc:
+        print(f"piezoctl: {exc}" + (f" (field {exc.field})" if exc.field else ""), file=sys.stderr)
+        return EXIT_BAD_INPUT if exc.code in ("no_daemon", "trajectory", "bad_json", "bad_field", "schema",
+                                              "bad_request", "unknown_command") else EXIT_FAILED
+    except (OSError, ValueError) as exc:
+        print(f"piezoctl: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # noqa: BLE001 - e.g. a trajectory file that does not parse
+        print(f"piezoctl: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return EXIT_OK
 
 
 if __name__ == "__main__":

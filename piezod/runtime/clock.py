@@ -20,6 +20,7 @@ import time
 
 class SteppedClock:
     def __init__(self, dt_s: float) -> None:
+        self.t0_unix = time.time()
         self.dt_s = dt_s
         self.tick = 0
         self.lateness_s = 0.0
@@ -39,6 +40,7 @@ class RealTimeClock:
         self.lateness_s = 0.0
         self.missed = 0
         self._t0 = time.perf_counter()
+        self.t0_unix = time.time() - (time.perf_counter() - self._t0)  # unix time of t = 0
 
     def wait(self) -> float:
         dt = self.dt_s
@@ -66,6 +68,7 @@ class DriverClock:
     def __init__(self, driver, dt_s: float) -> None:
         self.driver = driver
         self.dt_s = dt_s
+        self.t0_unix = time.time()
         self.lateness_s = 0.0
         self.missed = 0
 

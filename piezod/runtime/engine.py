@@ -70,6 +70,7 @@ from piezod.runtime.shm import (
     H_SP_SEQ,
     H_STATE,
     H_T,
+    H_T0_UNIX,
     H_TICKS,
     H_VOLTAGE,
     SharedBlocks,
@@ -302,6 +303,7 @@ class Engine:
         core = self.core
         perf = time.perf_counter
         parent = os.getppid()
+        h[H_T0_UNIX] = clock.t0_unix
         h[H_READY] = 1.0
         while not self.exit:
             t = clock.wait()

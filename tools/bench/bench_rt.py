@@ -8,7 +8,8 @@ loop at normal priority (sleep-then-spin, unpinned). Then two real-time configur
 the full window: SCHED_FIFO priority 80 pinned to CPU 1 with memory locked, sleeping until 60 µs
 before each deadline (what tools/systemd/piezod@.service grants; the REFERENCE's measured best on
 bare metal), and a dedicated core: pinned to CPU 1 at normal priority, spinning the whole period
-(SCHED_FIFO cannot spin: RT throttling stalls it 50 ms a second). Telemetry and run logging run in the
+(SCHED_FIFO cannot spin: RT throttling stalls it 50 ms a second). Last, the real-time clock alone
+with empty ticks under each real-time configuration: the floor this machine allows. Telemetry and run logging run in the
 daemon's process once they exist.
 """
 
@@ -73,6 +74,35 @@ def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
             "cpu_pct": 100 * (cpu1 - cpu0) / (t1 - t0)}
 
 
+def _clock_only(rate_hz: float, seconds: float, realtime: dict, out) -> None:
+    from piezod.runtime import rt
+    from piezod.runtime.clock import RealTimeClock
+
+    rt.apply(realtime.get("priority", 0), realtime.get("cpu"), realtime.get("lock_memory", False))
+    clock = RealTimeClock(1.0 / rate_hz, realtime.get("spin_us", 60.0))
+    n = int(seconds * rate_hz)
+    late = np.empty(n)
+    for i in range(n):
+        clock.wait()
+        late[i] = clock.lateness_s * 1e6
+    out.put((late, clock.missed))
+
+
+def clock_floor(rate_hz: float, seconds: float, realtime: dict) -> dict:
+    """The real-time clock alone, empty ticks, in its own process: what this machine allows."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_clock_only, args=(rate_hz, seconds, realtime, q))
+    p.start()
+    late, missed = q.get()
+    p.join()
+    return {"ticks": late.size, "missed": int(missed), "missed_pct": 100 * missed / (late.size + missed),
+            "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)), "max": float(late.max()),
+            "cpu_pct": float("nan")}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=30.0, help="measured window per goal run")
@@ -91,6 +121,10 @@ def main() -> None:
             port += 1
             print(f"{rate:>7g} {name:<34}{r['ticks']:>9}{r['missed']:>8}{r['missed_pct']:>10.4f}{r['p50']:>8.2f}"
                   f"{r['p99']:>8.1f}{r['max']:>9.1f}{r['cpu_pct']:>7.1f}", flush=True)
+        for name in list(CONFIGS)[1:]:
+            r = clock_floor(rate, args.baseline_seconds, CONFIGS[name])
+            print(f"{rate:>7g} {'  clock alone, ' + name.split(',')[0]:<34}{r['ticks']:>9}{r['missed']:>8}"
+                  f"{r['missed_pct']:>10.4f}{r['p50']:>8.2f}{r['p99']:>8.1f}{r['max']:>9.1f}{'':>7}", flush=True)
         base = results["normal priority (baseline)"]
         for name in list(CONFIGS)[1:]:
             r = results[name]

@@ -1,0 +1,260 @@
+"""piezod.client: the Python client of a piezod axis over Zenoh (docs/protocol.md is the contract;
+this is its reference user, as is piezoctl).
+
+    from piezod.client import Client
+    with Client("x") as c:                      # tcp/127.0.0.1:7447 by default
+        print(c.status()["state"])
+        result = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.1})
+        print(result.telemetry["error_nm"].std())
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from piezod.bus import keys, telemetry
+from piezod.bus.keys import SCHEMA
+from piezod.bus.session import open_session
+from piezod.errors import PiezodError
+
+
+class ClientError(PiezodError, RuntimeError):
+    """A refused request: ``code``, ``field`` and the daemon's message."""
+
+    def __init__(self, code: str, message: str, field: str | None = None) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code, self.field, self.message = code, field, message
+
+
+class TelemetryGap(PiezodError, RuntimeError):
+    """Samples were lost between two batches (sequence numbers not contiguous)."""
+
+
+@dataclass
+class RunResult:
+    """A finished (or ended) run: the accept reply, the final event, and every tick's sample."""
+
+    run: dict
+    end_event: dict
+    telemetry: dict[str, np.ndarray]
+    seq: np.ndarray
+    events: list[dict] = field(default_factory=list)
+
+    @property
+    def finished(self) -> bool:
+        return self.end_event.get("kind") == "run_finished"
+
+
+def trajectory_spec(traj) -> dict:
+    """A spec mapping from a mapping, a piezod Trajectory, a shipped name or a spec/CSV file."""
+    if isinstance(traj, dict):
+        return traj
+    if hasattr(traj, "spec") and not isinstance(traj, str | Path):
+        if traj.kind == "table":
+            return {"kind": "table", "points": np.column_stack([traj.t_s, traj.position_nm_]).tolist(),
+                    "interpolation": traj.interpolation, "duration_s": traj.duration_s}
+        return traj.spec()
+    from piezod.control.trajectory import PAPER, load_trajectory
+
+    if str(traj) in PAPER:
+        return PAPER[str(traj)].spec()
+    return trajectory_spec(load_trajectory(traj))
+
+
+class Client:
+    def __init__(self, axis: str = "x", connect: list[str] | None = None, config_file: str | None = None,
+                 timeout_s: float = 5.0) -> None:
+        self.axis = axis
+        self.timeout_s = timeout_s
+        self.session = open_session(None, connect or [keys.DEFAULT_ENDPOINT], config_file)
+        self._subs = []
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for s in self._subs:
+            try:
+                s.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self.session.close()
+
+    def key(self, leaf: str) -> str:
+        return keys.key(self.axis, leaf)
+
+    # -- requests ------------------------------------------------------------------------------
+    def request(self, leaf: str, doc: dict | None = None) -> dict:
+        payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
+        for reply in self.session.get(self.key(leaf), payload=payload, timeout=self.timeout_s):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            err = json.loads(reply.err.payload.to_bytes())
+            if isinstance(err, dict) and "code" in err:
+                raise ClientError(err["code"], err.get("message", ""), err.get("field"))
+            raise ClientError("error", str(err))
+        raise ClientError("no_daemon", f"no piezod answered on {self.key(leaf)} within {self.timeout_s} s")
+
+    def status(self) -> dict:
+        return self.request(keys.STATUS)
+
+    def runs(self) -> list[dict]:
+        return self.request(keys.RUNS)["runs"]
+
+    def run(self, trajectory, start_at: float | None = None) -> dict:
+        """Submit a run; returns the accept reply (run_id, duration_s, ticks) or raises ClientError."""
+        doc = {"trajectory": trajectory_spec(trajectory)}
+        if start_at is not None:
+            doc["start_at"] = start_at
+        return self.request(keys.RUN, doc)
+
+    def command(self, name: str) -> dict:
+        return self.request(keys.CMD, {"command": name})
+
+    def stop(self) -> dict:
+        return self.command("stop")
+
+    def hold(self) -> dict:
+        return self.command("hold")
+
+    def estop(self) -> dict:
+        return self.command("estop")
+
+    def reset(self) -> dict:
+        return self.command("reset")
+
+    def stream(self) -> dict:
+        """Enter streaming mode; then send setpoints with ``setpoint`` faster than the watchdog."""
+        return self.command("stream")
+
+    def setpoint(self, position_nm: float) -> None:
+        self.session.put(self.key(keys.SETPOINT), json.dumps({"schema": SCHEMA, "position_nm": position_nm}))
+
+    # -- subscriptions -------------------------------------------------------------------------
+    def on_events(self, fn: Callable[[dict], None]):
+        sub = self.session.declare_subscriber(self.key(keys.EVENTS), lambda s: fn(json.loads(s.payload.to_bytes())))
+        self._subs.append(sub)
+        return sub
+
+    def on_telemetry(self, fn: Callable[[telemetry.TelemetryBatch], None]):
+        sub = self.session.declare_subscriber(self.key(keys.TELEMETRY),
+                                              lambda s: fn(telemetry.decode(s.payload.to_bytes())))
+        self._subs.append(sub)
+        return sub
+
+    def events(self, timeout_s: float | None = None) -> Iterator[dict]:
+        q: queue.Queue = queue.Queue()
+        self.on_events(q.put)
+        while True:
+            try:
+                yield q.get(timeout=timeout_s)
+            except queue.Empty:
+                return
+
+    def alive(self) -> list[str]:
+        """Axes whose daemons are running (their liveliness tokens)."""
+        out = []
+        for reply in self.session.liveliness().get("piezod/*/alive", timeout=self.timeout_s):
+            if reply.ok is not None:
+                out.append(str(reply.ok.key_expr).split("/")[1])
+        return out
+
+    def run_and_wait(self, trajectory, start_at: float | None = None, timeout_s: float | None = None,
+                     on_progress: Callable[[telemetry.TelemetryBatch], None] | None = None) -> RunResult:
+        """Run a trajectory, collect every tick's telemetry while it runs, return when it ends."""
+        batches: list[telemetry.TelemetryBatch] = []
+        events: queue.Queue = queue.Queue()
+        cond = threading.Condition()
+
+        def on_batch(b):
+            with cond:
+                batches.append(b)
+                cond.notify_all()
+            if on_progress is not None:
+                on_progress(b)
+
+        def wait_batch(pred, timeout):
+            with cond:
+                if not cond.wait_for(lambda: batches and pred(batches[-1]), timeout):
+                    raise ClientError("no_telemetry", f"no telemetry from {self.axis} within {timeout} s")
+
+        tsub = self.on_telemetry(on_batch)
+        esub = self.on_events(events.put)
+        try:
+            # the daemon publishes telemetry all the time: a first batch proves the subscription is live
+            wait_batch(lambda b: True, self.timeout_s)
+            accepted = self.run(trajectory, start_at)
+            run_id = accepted["run_id"]
+            wait = timeout_s if timeout_s is not None else accepted["duration_s"] + 30.0 + (
+                max(0.0, start_at - time.time()) if start_at else 0.0)
+            deadline = time.monotonic() + wait
+            seen: list[dict] = []
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ClientError("timeout", f"run {run_id} did not end within {wait:.3g} s")
+                try:
+                    ev = events.get(timeout=left)
+                except queue.Empty:
+                    continue
+                if ev.get("run_id") == run_id:
+                    seen.append(ev)
+                    if ev["kind"] in ("run_finished", "run_ended"):
+                        end = ev
+                        break
+            # the batch holding the run's last tick follows its end event by at most one batch period
+            wait_batch(lambda b: b.n and b["t_s"][-1] >= end["t_s"], self.timeout_s)
+        finally:
+            tsub.undeclare()
+            esub.undeclare()
+            self._subs = [s for s in self._subs if s not in (tsub, esub)]
+        with cond:
+            cols, seq = _run_samples(batches, seen, end)
+        return RunResult(run=accepted, end_event=end, telemetry=cols, seq=seq, events=seen)
+
+
+def concat(batches: list[telemetry.TelemetryBatch]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Join batches into columns; raises TelemetryGap if a sequence number is missing."""
+    if not batches:
+        return {name: np.empty(0) for name, _ in telemetry.COLUMNS}, np.empty(0, dtype=np.int64)
+    batches = sorted(batches, key=lambda b: b.first_seq)
+    for a, b in zip(batches[:-1], batches[1:], strict=True):
+        if b.first_seq != a.first_seq + a.n or b.lost:
+            raise TelemetryGap(f"samples {a.first_seq + a.n}..{b.first_seq - 1} were lost")
+    seq = np.concatenate([b.seq for b in batches])
+    return {name: np.concatenate([b[name] for b in batches]) for name, _ in telemetry.COLUMNS}, seq
+
+
+def _run_samples(batches, events, end):
+    """The samples of a run: from the tick its run_started event names to the end event's."""
+    cols, seq = concat(batches)
+    start = next((e for e in events if e["kind"] == "run_started"), None)
+    if start is None or not seq.size:
+        return cols, seq
+    t = cols["t_s"]
+    keep = (t >= start["t_s"] - 1e-12) & (t <= end["t_s"] + 1e-12)
+    return {k: v[keep] for k, v in cols.items()}, seq[keep]
+
+
+def wait_until(pred: Callable[[], bool], timeout_s: float) -> bool:
+    """Poll pred until it holds (a helper for scripts; piezod's own code never needs it)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+__all__ = ["Client", "ClientError", "RunResult", "TelemetryGap", "concat", "trajectory_spec", "wait_until"]
