@@ -48,6 +48,7 @@ from piezod.runtime.shm import (
     H_SP_NM,
     H_SP_SEQ,
     H_STATE,
+    H_T0_UNIX,
     H_VOLTAGE,
     SharedBlocks,
 )
@@ -293,7 +294,7 @@ class Daemon:
         kind = Event(int(kind))
         info = self.runs.get(int(run))
         doc = {"kind": kind.name.lower(), "seq": int(row[0]), "t_s": float(t),
-               "run_id": info.run_id if info else None}
+               "unix_s": float(self.blocks.h[H_T0_UNIX] + t), "run_id": info.run_id if info else None}
         if kind is Event.OUTPUT_SAFE:
             doc["voltage_v"] = float(self.blocks.h[H_VOLTAGE])
         if kind is Event.STATE:

@@ -143,6 +143,8 @@ class Engine:
         self.await_safe = False
         self.k = 0
         self.late_max_us = 0.0
+        self.t0_unix = time.time()
+        self.t = 0.0  # the current tick's time [s]; self.k its index on the clock (gaps where missed)
         self.event_seq = 0
         h = blocks.h
         h[H_PID] = os.getpid()
@@ -153,7 +155,7 @@ class Engine:
         ev = self.blocks.events
         i = self.event_seq % EVENT_CAPACITY
         self.event_seq += 1
-        ev[i, :] = (self.event_seq, self.k * self.dt, kind, frm, to, cause, run, fault)
+        ev[i, :] = (self.event_seq, self.t, kind, frm, to, cause, run, fault)
         self.blocks.h[H_EVENT_SEQ] = self.event_seq
 
     def go(self, to: State, cause: int, fault: Fault = Fault.NONE) -> None:
@@ -197,8 +199,10 @@ class Engine:
         core = self.core
         if cmd is Command.RUN:
             run_num, shm_name, n, start_at = msg[1], msg[2], msg[3], msg[4]
-            # a common start time (several axes): the tick whose time is the first at or after it
-            start_tick = self.k if start_at is None else self.k + max(0, math.ceil((start_at - time.time()) / self.dt))
+            # a common start time (several axes): the first tick whose nominal time is at or after it
+            start_tick = self.k
+            if start_at is not None:
+                start_tick = max(self.k, math.ceil((start_at - self.t0_unix) / self.dt - 1e-9))
             shm = attach_block(shm_name)
             ref = np.ndarray((n,), dtype=np.float64, buffer=shm.buf)
             if self.run_shm is not None:
@@ -292,8 +296,6 @@ class Engine:
         if self.await_safe and core.at_safe:
             self.await_safe = False
             self.emit(Event.OUTPUT_SAFE, self.state, self.state, 0, 0, core.fault)
-        if self.pending is not None and self.pending[2] <= self.k:
-            self.start_pending(CAUSE_ARMED_START)
         if self.shutdown_at is not None and (core.at_safe or self.k - self.shutdown_at > SHUTDOWN_RAMP_S / self.dt):
             self.exit = True
 
@@ -303,11 +305,18 @@ class Engine:
         core = self.core
         perf = time.perf_counter
         parent = os.getppid()
+        self.t0_unix = clock.t0_unix
         h[H_T0_UNIX] = clock.t0_unix
         h[H_READY] = 1.0
+        executed = 0
+        dt = self.dt
         while not self.exit:
             t = clock.wait()
             start = perf()
+            self.t = t
+            self.k = int(t / dt + 0.5)
+            if self.pending is not None and self.pending[2] <= self.k and self.state is not State.FAULT:
+                self.start_pending(CAUSE_ARMED_START)  # an armed run starts on its tick, not after it
             late_us = clock.lateness_s * 1e6
             if late_us > self.late_max_us:
                 self.late_max_us = late_us
@@ -315,8 +324,8 @@ class Engine:
             self.after_tick()
             if h[H_CMD_SEQ] != self.cmd_seen:
                 self.poll_commands()
-            self.k += 1
-            h[H_HEARTBEAT] = self.k
+            executed += 1
+            h[H_HEARTBEAT] = executed
             h[H_VOLTAGE] = core.x_v
             h[H_POSITION] = self.driver.position_nm
             h[H_SETPOINT] = core.setpoint_nm
@@ -325,8 +334,8 @@ class Engine:
             h[H_LATE_MAX_US] = self.late_max_us
             core.commit((perf() - start) * 1e6)
             h[H_SAMPLE_SEQ] = self.ring.seq
-            h[H_TICKS] = self.k
-            if self.k % 4096 == 0 and os.getppid() != parent and self.shutdown_at is None:
+            h[H_TICKS] = executed
+            if executed % 4096 == 0 and os.getppid() != parent and self.shutdown_at is None:
                 self.handle((Command.SHUTDOWN,))  # the daemon died: bring the output to safe and end
 
     def close(self) -> None:

@@ -33,11 +33,13 @@ def free_port() -> int:
 
 
 class RunningDaemon:
-    def __init__(self, config: dict | None = None, watchdog_usec: int = 100_000) -> None:
+    def __init__(self, config: dict | None = None, watchdog_usec: int = 100_000, endpoint: str | None = None,
+                 client_config: str | None = None) -> None:
+        """endpoint/client_config: when the daemon's Zenoh config file sets the endpoint and the
+        test's own session needs credentials."""
         self.dir = Path(tempfile.mkdtemp(prefix="pzd-"))
         self.axis = "t" + uuid.uuid4().hex[:8]
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.state_file = self.dir / "sim-state.json"
         cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
         cfg.update(config or {})
@@ -55,7 +57,7 @@ class RunningDaemon:
         self.reader = threading.Thread(target=self._read_notify, daemon=True)
         self.reader.start()
         self.wait_notify("READY=1", START_TIMEOUT_S)
-        self.session = open_session(connect=[self.endpoint])
+        self.session = open_session(connect=[self.endpoint], config_file=client_config)
         self.events: queue.Queue = queue.Queue()
         self.sub = self.session.declare_subscriber(f"piezod/{self.axis}/events",
                                                    lambda s: self.events.put(json.loads(s.payload.to_bytes())))
@@ -143,6 +145,11 @@ class RunningDaemon:
         self.notify.close()
         self.log.close()
         shutil.rmtree(self.dir, ignore_errors=True)
+
+
+@pytest.fixture
+def free_tcp_port():
+    return free_port()
 
 
 @pytest.fixture

@@ -1,0 +1,154 @@
+"""The Zenoh API over real sessions on loopback: runs, telemetry exactly once, refusals that do
+not disturb a run, two axes starting together."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from piezod.client import Client, ClientError, concat
+
+
+def client_for(d) -> Client:
+    return Client(d.axis, connect=[d.endpoint])
+
+
+def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
+    d = daemon_factory()
+    with client_for(d) as c:
+        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
+    assert res.finished and res.end_event["cause"] == "trajectory finished"
+    seq = res.seq
+    assert seq.size >= 2000  # 0.2 s at 10 kHz
+    np.testing.assert_array_equal(np.diff(seq), 1)  # no gap, no duplicate
+    # ticks are 100 µs apart; a missed deadline skips whole ticks (counted in status), never a sample
+    steps = np.diff(res.telemetry["t_s"]) / 1e-4
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+    assert np.all(np.round(steps) >= 1)
+    err = res.telemetry["error_nm"]
+    steady = res.telemetry["t_s"] >= res.telemetry["t_s"][0] + 0.02
+    assert np.sqrt(np.nanmean(err[steady] ** 2)) < 1.0  # FL on the rig, through the daemon
+
+
+def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):
+    d = daemon_factory()
+    got = []
+    with client_for(d) as c:
+        c.on_telemetry(got.append)
+        first = d.status()["loop"]["ticks"]
+        # a run makes a known stretch of ticks to wait for, event-driven
+        c.run_and_wait({"kind": "sine", "amplitude_nm": 20, "frequency_hz": 50, "duration_s": 0.1})
+    cols, seq = concat(got)
+    assert seq.size > 1000 and seq[0] >= first - 10_000
+    np.testing.assert_array_equal(np.diff(seq), 1)
+    assert all(b.n <= 2000 for b in got)  # batches of 10-100 ms at 10 kHz: 100-1000 samples (+ catch-up)
+
+
+BAD = [
+    (b"{not json", "bad_json", None),
+    (b'"a string"', "bad_request", None),
+    (json.dumps({"schema": 2, "trajectory": {"kind": "square"}}).encode(), "schema", "schema"),
+    (json.dumps({"schema": 1, "trajectory": {"kind": "wobble"}}).encode(), "trajectory", "trajectory.kind"),
+    (json.dumps({"schema": 1, "trajectory": {"kind": "sine", "amplitude_nm": "NaN"}}).encode(), "trajectory",
+     "trajectory.amplitude_nm"),
+    (json.dumps({"schema": 1, "trajectory": {"kind": "table", "points": [[0, 0], [0.01, 400]]}}).encode(),
+     "trajectory", "trajectory.position_nm"),
+    (json.dumps({"schema": 1, "trajectory": {"kind": "table", "points": [[i * 1e-4, 0] for i in range(200_001)]}}
+                ).encode(), "trajectory", "trajectory.points"),
+    (b'{"schema":1,"trajectory":{"kind":"table","points":[' + b"[0,0]," * 10_000_000 + b"[1,0]]}}", "too_large",
+     None),
+]
+
+
+def test_bad_requests_are_refused_and_the_run_is_not_disturbed(daemon_factory):
+    d = daemon_factory()
+    with client_for(d) as c:
+        accepted = c.run({"kind": "trapezoid", "duration_s": 1.5})
+        d.wait_event(lambda e: e["kind"] == "run_started")
+        for payload, code, field in BAD:
+            reply = d.get("run", payload, timeout_s=30.0)
+            assert not reply["ok"] and reply["code"] == code, reply
+            assert reply["field"] == field
+        busy = d.get("run", {"schema": 1, "trajectory": {"kind": "square"}})
+        assert busy["code"] == "busy"
+        bad_cmd = d.get("cmd", {"schema": 1, "command": "selfdestruct"})
+        assert bad_cmd["code"] == "unknown_command"
+        st = d.status()
+        assert st["state"] == "running" and st["run"]["run_id"] == accepted["run_id"]
+        end = d.wait_event(lambda e: e["kind"] in ("run_finished", "run_ended"))
+        assert end["kind"] == "run_finished" and end["run_id"] == accepted["run_id"]
+
+
+def test_a_garbage_setpoint_is_ignored_with_a_warning(daemon_factory):
+    d = daemon_factory()
+    assert d.cmd("stream")["ok"]
+    d.session.put(f"piezod/{d.axis}/setpoint", b"\x00\xffgarbage")
+    ev = d.wait_event(lambda e: e["kind"] == "warning")
+    assert "setpoint ignored" in ev["text"]
+    d.session.put(f"piezod/{d.axis}/setpoint", json.dumps({"schema": 1, "position_nm": 1e6}))
+    ev = d.wait_event(lambda e: e["kind"] == "warning")
+    assert "position_nm" in ev["text"]
+
+
+def test_client_errors_carry_code_and_field(daemon_factory):
+    d = daemon_factory()
+    with client_for(d) as c, pytest.raises(ClientError) as err:
+        c.run({"kind": "square", "high_nm": 500})
+    assert err.value.code == "trajectory" and err.value.field == "trajectory.high_nm"
+
+
+def test_two_axes_with_a_common_start_time_begin_within_one_tick(daemon_factory):
+    a, b = daemon_factory(), daemon_factory()
+    start_at = time.time() + 1.0
+    with client_for(a) as ca, client_for(b) as cb:
+        ca.run({"kind": "square", "duration_s": 0.05}, start_at=start_at)
+        cb.run({"kind": "square", "duration_s": 0.05}, start_at=start_at)
+        ea = a.wait_event(lambda e: e["kind"] == "run_started")
+        eb = b.wait_event(lambda e: e["kind"] == "run_started")
+    assert abs(ea["unix_s"] - eb["unix_s"]) <= 1e-4  # one tick at 10 kHz
+    assert 0.0 <= ea["unix_s"] - start_at < 1e-4 + 1e-6
+
+
+def test_a_client_written_from_the_protocol_alone(daemon_factory):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    d = daemon_factory()
+    script = Path(__file__).resolve().parents[2] / "tools" / "examples" / "plain_zenoh_client.py"
+    assert "import piezod" not in script.read_text() and "from piezod" not in script.read_text()
+    r = subprocess.run([sys.executable, "-I", str(script), d.endpoint], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert d.axis in out["axes"] and out["state"] == "idle"
+    assert out["end"] == "run_finished" and out["contiguous"] and not out["piezod_imported"]
+
+
+def test_the_acl_lets_only_the_operator_start_a_run(daemon_factory, tmp_path, free_tcp_port):
+    """A real Zenoh ACL (tools/zenoh/daemon-acl.json5), not a check in piezod's code."""
+    from pathlib import Path
+
+    zdir = Path(__file__).resolve().parents[2] / "tools" / "zenoh"
+    port = free_tcp_port
+    creds = str(zdir / "credentials.txt")
+
+    def adapted(name):
+        text = (zdir / name).read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+        out = tmp_path / name
+        out.write_text(text.replace("tools/zenoh/credentials.txt", creds))
+        return str(out)
+
+    d = daemon_factory({"zenoh": {"config_file": adapted("daemon-acl.json5")}}, endpoint=f"tcp/127.0.0.1:{port}",
+                       client_config=adapted("client-operator.json5"))
+    trajectory = {"kind": "square", "duration_s": 0.05}
+    with Client(d.axis, config_file=adapted("client-viewer.json5"), timeout_s=2.0) as viewer:
+        assert viewer.status()["state"] == "idle"  # watching is allowed
+        with pytest.raises(ClientError) as err:
+            viewer.run(trajectory)
+        assert err.value.code == "no_daemon"  # the ACL dropped the query: no reply at all
+        with pytest.raises(ClientError):
+            viewer.estop()
+    assert d.status()["state"] == "idle" and d.status()["run"] is None
+    with Client(d.axis, config_file=adapted("client-operator.json5")) as operator:
+        assert operator.run(trajectory)["ok"]
