@@ -15,21 +15,22 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	@echo "piezod demo: the model, the simulated rig and the seed's two experiments, in lockstep."
-	@echo "(The daemon, Zenoh and Rerun parts arrive with their issues; see README, Status.)"
+	@echo "piezod demo: the daemon on the simulated rig runs the seed's two experiments over Zenoh."
 	@echo
-	$(BIN)/piezocal check profiles/lab-plate.yaml profiles/paper-example2.yaml
+	$(BIN)/python tools/demo.py
 	@echo
-	@echo "Seed Example 1 is not BIBO stable; piezocal check says why and exits 1:"
-	-$(BIN)/piezocal check profiles/paper-example1.yaml
-	@echo
+	@echo "The same trapezoid in lockstep simulation, FL against its baselines (plots in demo/):"
 	@mkdir -p demo
-	$(BIN)/piezocal sweep --plot demo/sweep.png
-	@for traj in square trapezoid; do for ctrl in fl pi open; do \
-	  echo; $(BIN)/piezocal simulate --trajectory $$traj --controller $$ctrl --plot demo/$$traj-$$ctrl.png || exit 1; \
-	done; done
+	@for ctrl in fl pi open; do \
+	  $(BIN)/piezocal simulate --trajectory trapezoid --controller $$ctrl --plot demo/trapezoid-$$ctrl.png | head -3 || exit 1; \
+	done
 	@echo
-	@echo "Plots: demo/sweep.png and demo/<trajectory>-<controller>.png"
+	@echo "The profiles: the default is class I; seed Example 1 is rejected (exit 1, reason given):"
+	$(BIN)/piezocal check profiles/lab-plate.yaml | tail -4
+	-$(BIN)/piezocal check profiles/paper-example1.yaml | tail -1
+	@echo
+	$(BIN)/piezocal sweep --plot demo/sweep.png | head -1
+	@echo "Plots: demo/sweep.png, demo/trapezoid-{fl,pi,open}.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -41,6 +42,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
 	$(BIN)/python tools/bench/bench_sim.py
 	$(BIN)/python tools/bench/bench_loop.py
+	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_rt.py
 
 clean:
