@@ -1,0 +1,40 @@
+"""piezoctl against a real daemon: the commands a lab engineer types."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+PIEZOCTL = Path(sys.executable).parent / "piezoctl"
+
+
+def ctl(d, *args, timeout=120):
+    return subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_status_run_follow_commands_and_errors(daemon_factory, tmp_path):
+    d = daemon_factory()
+    st = ctl(d, "--json", "status")
+    assert st.returncode == 0 and json.loads(st.stdout)["state"] == "idle"
+    spec = tmp_path / "sine.yaml"
+    spec.write_text("kind: sine\namplitude_nm: 30\nfrequency_hz: 100\nduration_s: 0.1\n")
+    run = ctl(d, "--json", "run", str(spec), "--follow")
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout)
+    assert summary["end"] == "run_finished" and summary["ticks"] >= 1000 and summary["rms_error_nm"] < 1.0
+    assert ctl(d, "--json", "stop").returncode == 0
+    assert json.loads(ctl(d, "--json", "alive").stdout)["axes"] == [d.axis]
+    runs = json.loads(ctl(d, "runs").stdout)["runs"]
+    assert runs and runs[-1]["state"] == "finished"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("kind: square\nhigh_nm: 999\n")
+    r = ctl(d, "run", str(bad))
+    assert r.returncode == 2 and "trajectory.high_nm" in r.stderr
+    assert ctl(d, "reset").returncode == 1  # not in fault: refused by the daemon
+
+
+def test_no_daemon_exits_2(free_tcp_port):
+    r = subprocess.run([str(PIEZOCTL), "--connect", f"tcp/127.0.0.1:{free_tcp_port}", "--timeout", "1", "status"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no_daemon" in r.stderr
