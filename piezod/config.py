@@ -71,6 +71,12 @@ class ZenohConfig(_Strict):
     connect: list[str] = Field(default_factory=list)
 
 
+class RerunConfig(_Strict):
+    enabled: bool = True  # one .rrd per run under runs_dir/<axis>/
+    live_url: str | None = None  # also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
+    flush_s: float = Field(default=0.5, gt=0, le=1.0)  # the file is flushed at least this often
+
+
 class DaemonConfig(_Strict):
     axis: str = Field(default="x", pattern=r"^[a-z0-9][a-z0-9_-]{0,31}$")
     driver: str = "sim"
@@ -82,6 +88,7 @@ class DaemonConfig(_Strict):
     realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     runs_dir: str = "./runs"
+    rerun: RerunConfig = Field(default_factory=RerunConfig)
     ring_seconds: float = Field(default=10.0, gt=0, le=600)
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
 

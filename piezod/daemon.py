@@ -20,8 +20,11 @@ import numpy as np
 from piezod import __version__
 from piezod.bus.codec import RequestError
 from piezod.config import DaemonConfig
+from piezod.control import make_controller
 from piezod.control.trajectory import TrajectoryError, from_spec, validate
 from piezod.model.profile import load_profile
+from piezod.runlog.index import RunIndex
+from piezod.runlog.logger import RunLogger
 from piezod.runtime.engine import CAUSE_AT_SAFE, CAUSE_COMMAND_BASE, CAUSE_FAULT, CAUSE_RUN_DONE, loop_main
 from piezod.runtime.lockstep import reference_offset_s, trajectory_limits
 from piezod.runtime.notify import Notifier
@@ -81,6 +84,8 @@ class RunInfo:
     shm: shared_memory.SharedMemory
     state: str = "accepted"
     ended: str | None = None
+    metrics: dict | None = None
+    logged_ticks: int | None = None
 
 
 class Daemon:
@@ -105,6 +110,13 @@ class Daemon:
         self.started_wall = time.time()
         self.exit_code = 0
         self.last_voltage_v = math.nan
+        self.index = RunIndex(cfg.runs_dir, cfg.axis)
+        opts = {}
+        if cfg.controller.kind == "fl":
+            opts = {"lambda_per_s": cfg.controller.lambda_per_s,
+                    "allow_lambda_dt_above_1": cfg.controller.allow_lambda_dt_above_1}
+        self.controller_desc = make_controller(cfg.controller.kind, self.profile, self.dt, **opts).describe()
+        self.logger = None
 
     # -- start-up ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -131,6 +143,11 @@ class Daemon:
 
         self.bus = BusServer(self)
         self.bus.start()
+        if self.cfg.rerun.enabled:
+            for run_id in self.index.recover():
+                log.warning("run %s was cut short by a crash; its recording was given a footer", run_id)
+            self.logger = RunLogger(self)
+            self.logger.start()
         self.notifier.send("READY=1", f"STATUS={self.status_line()}", f"MAINPID={os.getpid()}")
         log.info("piezod %s axis %s ready: driver %s, profile %s, %s at %g Hz, loop pid %d",
                  __version__, self.cfg.axis, self.cfg.driver, self.profile.name, self.cfg.controller.kind,
@@ -189,6 +206,8 @@ class Daemon:
                 time.sleep(0.002)
         self.drain_events()
         self.last_voltage_v = h[H_VOLTAGE]
+        if self.logger is not None:
+            self.logger.stop()  # writes what is left, closes open runs as ended by the shutdown
         self.proc.join(timeout=0.5)
         if self.proc.is_alive():
             log.error("the loop process did not exit; terminating it")
@@ -248,9 +267,13 @@ class Daemon:
             del self.runs[num]
             _release(shm)
             raise RequestError(REFUSAL_CODE[result], f"run refused: the daemon is {self.state_name()}")
+        if self.cfg.rerun.enabled:
+            self.index.started(run_id, self.cfg.axis, info.spec, traj.duration_s,
+                               {"profile": self.profile.name, "controller": self.controller_desc})
         self._forget_old_runs()
         return {"ok": True, "run_id": run_id, "start_at": start_at, "duration_s": traj.duration_s,
-                "ticks": n_ticks, "trajectory": traj.spec()}
+                "ticks": n_ticks, "trajectory": traj.spec(),
+                "file": str(self.index.rrd_path(run_id)) if self.cfg.rerun.enabled else None}
 
     def _forget_old_runs(self) -> None:
         for num in sorted(self.runs)[:-8]:
@@ -358,8 +381,20 @@ class Daemon:
         }
 
     def runs_index(self) -> list[dict]:
-        return [{"run_id": r.run_id, "state": r.state, "ended": r.ended, "duration_s": r.duration_s,
-                 "trajectory": r.spec} for r in self.runs.values()]
+        """The index on disk (every run of this axis, also before this start), with the live state
+        of this process's runs."""
+        live = {r.run_id: r for r in self.runs.values()}
+        out = []
+        for doc in self.index.runs():
+            r = live.pop(doc["run_id"], None)
+            if r is not None and doc["outcome"] == "incomplete":  # not ended yet, or its record not closed yet
+                doc["outcome"] = r.state if r.ended is None else f"{r.state}: {r.ended}"
+            out.append(doc)
+        for r in live.values():  # rerun logging off: only what this process knows
+            out.append({"run_id": r.run_id, "axis": self.cfg.axis, "trajectory": r.spec, "duration_s": r.duration_s,
+                        "outcome": r.state if r.ended is None else f"{r.state}: {r.ended}", "metrics": r.metrics,
+                        "file": None, "ticks": r.logged_ticks})
+        return out
 
     def install_signals(self) -> None:
         def handler(signum, frame):

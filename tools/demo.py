@@ -78,8 +78,9 @@ def main() -> int:
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(timeout=10)
         print(f"piezod exited with {code}.")
-        print("Each run will be replayable in the Rerun viewer once run logging lands: "
-              "rerun runs/x/<run_id>.rrd (run ids: " + ", ".join(r.run["run_id"] for _, r, *_ in results) + ")")
+        print("Each run is recorded for the Rerun viewer; open one with:")
+        for _, r, *_ in results:
+            print(f"  rerun {os.path.relpath(r.run['file'])}        (or: .venv/bin/piezoctl replay {r.run['run_id']})")
         return 0 if code == 0 else 1
     finally:
         if proc.poll() is None:

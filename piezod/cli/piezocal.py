@@ -9,6 +9,7 @@ import json
 import math
 import signal
 import sys
+import time
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
@@ -197,6 +198,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         return _fail("simulate", str(exc))
     m = tracking_metrics(run)
     noise = driver.config.sensor.noise_rms_nm
+    if args.rrd:
+        from piezod.runlog.recorder import RunRecorder
+
+        cols = dict(run.columns)
+        cols["error_nm"] = cols["position_nm"] - traj.position_nm(cols["measured_at_s"])
+        rid = f"simulate-{time.strftime('%Y%m%dT%H%M%S')}"
+        rec = RunRecorder(args.rrd, rid, "x", {
+            "profile": profile.name, "controller": controller.describe(), "trajectory": traj.spec(), "driver": "sim",
+            "driver_config": {"fidelity": args.fidelity, "seed": args.seed}, "rate_hz": args.rate,
+            "mismatch_pct": args.mismatch, "source": "piezocal simulate (lockstep)"}, 0.0)
+        rec.event(0.0, f"piezocal simulate: {traj.kind} with {args.controller}")
+        rec.write(cols)
+        figures = {k: m[k] for k in ("rms_error_nm", "max_error_nm")}
+        rec.event(float(cols["t_s"][-1]), "run finished: " + json.dumps(figures))
+        rec.close()
     desc = controller.describe()
     floor = None
     if args.controller == "fl":
@@ -216,6 +232,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                       subtitle=f"rms error {m['rms_error_nm']:.3g} nm, max {m['max_error_nm']:.3g} nm, "
                       f"noise {noise:.3g} nm rms")
         doc["plot"] = args.plot
+    if args.rrd:
+        doc["rrd"] = args.rrd
     if args.json:
         print(json.dumps(_json_safe(doc), indent=2,
                          default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
@@ -295,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=float, metavar="S", help="run length [s] (default: the trajectory's)")
     sim.add_argument("--fidelity", choices=["envelope", "carrier"], default="envelope")
     sim.add_argument("--plot", metavar="FILE.png", help="y, y_m, e and the voltage against time")
+    sim.add_argument("--rrd", metavar="FILE.rrd", help="also record the run for the Rerun viewer")
     sim.add_argument("--json", action="store_true", help="print one JSON document")
     sim.set_defaults(func=cmd_simulate)
     return parser

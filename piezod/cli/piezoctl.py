@@ -87,6 +87,30 @@ def cmd_stream(c, args) -> int:
     return EXIT_OK
 
 
+def cmd_replay(c, args) -> int:
+    import os
+    from pathlib import Path
+
+    if args.runs_dir:
+        from piezod.runlog.index import RunIndex
+
+        runs = RunIndex(args.runs_dir, args.axis).runs()
+    else:
+        runs = c.runs()
+    entry = next((r for r in runs if r["run_id"] == args.run_id), None)
+    if entry is None or not entry.get("file"):
+        known = ", ".join(r["run_id"] for r in runs[-5:]) or "none"
+        print(f"piezoctl replay: no recording for run {args.run_id!r}; latest runs: {known}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    rerun = Path(sys.executable).parent / "rerun"
+    cmd = [str(rerun) if rerun.exists() else "rerun", entry["file"]]
+    if args.print:
+        print(f"rerun {entry['file']}")
+        return EXIT_OK
+    os.execvp(cmd[0], cmd)
+    return EXIT_FAILED
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezoctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -107,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("stream", help="stream setpoints from a file or stdin (one per line, or t_s,position_nm)")
     s.add_argument("source", nargs="?", default="-")
     sub.add_parser("runs", help="the run index")
+    rp = sub.add_parser("replay", help="open a run's recording in the Rerun viewer")
+    rp.add_argument("run_id")
+    rp.add_argument("--print", action="store_true", help="print the command instead of running it")
+    rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     sub.add_parser("alive", help="the axes whose daemons are up")
     return p
 
@@ -128,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                 return cmd_stream(c, args)
             elif args.command == "runs":
                 _print({"runs": c.runs()}, True)
+            elif args.command == "replay":
+                return cmd_replay(c, args)
             elif args.command == "alive":
                 _print({"axes": c.alive()}, args.json)
     except ClientError as exc:

@@ -73,8 +73,8 @@ from piezod.runtime.shm import (
     H_T0_UNIX,
     H_TICKS,
     H_VOLTAGE,
+    MappedBlock,
     SharedBlocks,
-    attach_block,
 )
 from piezod.runtime.states import ACCEPTS, Command, Event, Fault, Refusal, State
 
@@ -125,6 +125,8 @@ class Engine:
         self.controller = make_controller(cfg.controller.kind, self.profile, self.dt, **opts)
         self.limits = safety_limits(cfg, self.profile, caps)
         x0 = float(getattr(self.driver, "voltage_v", self.limits.safe_voltage_v))
+        # compile the controller's kernels now, not on the first tick of the first run
+        self.controller.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
         self.controller.reset(x0, math.nan, self.dt)
         self.ring = SampleRing(blocks.capacity, buffer=blocks.samples_buf)
         self.core = LoopCore(self.driver, self.controller, np.zeros(2), self.dt, self.limits, self.ring, x0_v=x0)
@@ -174,6 +176,7 @@ class Engine:
             return
         self.emit(kind, self.state, self.state, cause, self.run_num, fault)
         self.run_ref = None
+        self.core.run_code = 0
         self.blocks.h[H_RUN] = 0
 
     # -- commands ------------------------------------------------------------------------------
@@ -200,17 +203,13 @@ class Engine:
         if cmd is Command.RUN:
             run_num, shm_name, n, start_at = msg[1], msg[2], msg[3], msg[4]
             # a common start time (several axes): the first tick whose nominal time is at or after it
-            start_tick = self.k
+            start_tick = self.k + 1  # commands are read after a tick: the run starts on the next one
             if start_at is not None:
-                start_tick = max(self.k, math.ceil((start_at - self.t0_unix) / self.dt - 1e-9))
-            shm = attach_block(shm_name)
-            ref = np.ndarray((n,), dtype=np.float64, buffer=shm.buf)
-            if self.run_shm is not None:
-                self.run_shm.close()
-            self.run_shm = shm
+                start_tick = max(start_tick, math.ceil((start_at - self.t0_unix) / self.dt - 1e-9))
+            block = MappedBlock(shm_name)
+            ref = block.array(n)
+            self.run_shm = block
             self.pending = (run_num, ref, start_tick)
-            if start_tick <= self.k:
-                self.start_pending(cause)
         elif cmd is Command.STREAM:
             core.hold(self._here(), restart_grace=True)
             self.sp_seen = int(self.blocks.h[H_SP_SEQ])
@@ -259,6 +258,7 @@ class Engine:
         h[H_RUN_N] = ref.size - 1
         h[H_RUN_START_TICK] = self.k
         self.core.track(ref)
+        self.core.run_code = run_num
         self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num)
         self.go(State.RUNNING, cause)
 
@@ -276,6 +276,7 @@ class Engine:
             if core.track_done:
                 self.emit(Event.RUN_FINISHED, st, State.HOLDING, CAUSE_RUN_DONE, self.run_num)
                 self.run_ref = None
+                core.run_code = 0
                 self.blocks.h[H_RUN] = 0
                 core.hold(core.setpoint_nm, restart_grace=False)
                 self.go(State.HOLDING, CAUSE_RUN_DONE)

@@ -10,7 +10,8 @@ Modes (set by the daemon's state machine between ticks):
 * ``TRACK``: the reference array is followed one sample per tick (a run);
 * ``HOLD``: a fixed setpoint (holding, and streaming — the daemon rewrites it as setpoints come);
 * ``SAFE``: no control; the output moves to the safe voltage at the slew limit, or at once
-  after an emergency stop.
+  after an emergency stop. The controller is still called (and ignored) so that its observer
+  keeps following the applied voltage.
 
 Safety envelope (``SafetyLimits``): every command is clamped to the voltage range and to
 |Δx| ≤ slew·dt (the range wins); a non-finite u holds the voltage. The sensor checks — no valid
@@ -79,6 +80,7 @@ class LoopCore:
         self.ticks = 0
         self.fault = Fault.NONE
         self.state_code = 0
+        self.run_code = 0
         self._bad = 0
         self._stale = 0
         self._err_run = 0
@@ -185,6 +187,9 @@ class LoopCore:
             else:
                 self._err_run = 0
         else:
+            # the controller still sees every tick (its observer follows the applied voltage);
+            # the output ramps to the safe voltage whatever it asks
+            self.controller.update(t, dt, y, ym, ym, x)
             u = (self._safe - x) / dt
         clamped = 0
         if u - u == 0.0:  # finite
@@ -217,6 +222,7 @@ class LoopCore:
         f[j + 9] = clamped
         f[j + 10] = lateness_us
         f[j + 12] = self.state_code
+        f[j + 13] = self.run_code
         self.ticks += 1
 
     def commit(self, compute_us: float = 0.0) -> None:

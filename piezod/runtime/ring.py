@@ -21,10 +21,11 @@ COLUMNS = (
     "lateness_us",  # how late the tick started against its deadline [µs]
     "compute_us",  # the tick's own duration [µs]
     "state",  # piezod.runtime.states.State during the tick
+    "run",  # the run number the tick belongs to (0: none)
 )
 N_COLUMNS = len(COLUMNS)
 _INDEX = {name: i for i, name in enumerate(COLUMNS)}
-_INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8, "state": np.int8}
+_INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8, "state": np.int8, "run": np.int64}
 
 
 class SampleRing:

@@ -67,6 +67,31 @@ class SharedBlocks:
                 shm.unlink()
 
 
+class MappedBlock:
+    """A block the daemon owns, mapped read-only by the loop process while it runs: a plain mmap
+    of /dev/shm/<name>, so attaching costs an open and an mmap — no resource-tracker round trip
+    (which, the first time, starts a tracker process: milliseconds on the loop path)."""
+
+    def __init__(self, name: str) -> None:
+        import mmap
+        import os
+
+        fd = os.open(f"/dev/shm/{name.lstrip('/')}", os.O_RDONLY)
+        try:
+            self.mm = mmap.mmap(fd, 0, prot=mmap.PROT_READ)
+        finally:
+            os.close(fd)
+
+    def array(self, n: int) -> np.ndarray:
+        return np.ndarray((n,), dtype=np.float64, buffer=self.mm)
+
+    def close(self) -> None:
+        try:
+            self.mm.close()
+        except BufferError:  # an array still views it; the mapping goes with the last reference
+            pass
+
+
 def attach_block(name: str) -> shared_memory.SharedMemory:
     """Attach to a block the daemon owns. The loop process is spawned by the daemon and shares
     its resource tracker, so attaching registers nothing new and the daemon's unlink settles it."""

@@ -43,6 +43,7 @@ class RunningDaemon:
         self.state_file = self.dir / "sim-state.json"
         cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
         cfg.update(config or {})
+        self.axis = cfg["axis"]
         cfg.setdefault("driver_config", {})["state_file"] = str(self.state_file)
         self.config_path = self.dir / "piezod.yaml"
         self.config_path.write_text(yaml.safe_dump(cfg))

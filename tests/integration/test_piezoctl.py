@@ -26,7 +26,7 @@ def test_status_run_follow_commands_and_errors(daemon_factory, tmp_path):
     assert ctl(d, "--json", "stop").returncode == 0
     assert json.loads(ctl(d, "--json", "alive").stdout)["axes"] == [d.axis]
     runs = json.loads(ctl(d, "runs").stdout)["runs"]
-    assert runs and runs[-1]["state"] == "finished"
+    assert runs and runs[-1]["outcome"].startswith("finished")
     bad = tmp_path / "bad.yaml"
     bad.write_text("kind: square\nhigh_nm: 999\n")
     r = ctl(d, "run", str(bad))

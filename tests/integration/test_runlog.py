@@ -1,0 +1,128 @@
+"""Every run recorded to Rerun: real .rrd files read back with Rerun's own reader, ``rerun rrd
+verify`` on each, a kill -9 mid-run, and the run index."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from piezod.client import Client
+from piezod.runlog.index import RunIndex
+from piezod.runlog.read import read_run
+
+RERUN = Path(sys.executable).parent / "rerun"
+PIEZOCAL = Path(sys.executable).parent / "piezocal"
+PIEZOCTL = Path(sys.executable).parent / "piezoctl"
+
+
+def verify(path: Path, footers: bool = True) -> None:
+    args = [] if footers else ["--check-footers", "false"]
+    r = subprocess.run([str(RERUN), "rrd", "verify", *args, str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_factory):
+    d = daemon_factory()
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
+        live = next(r for r in c.runs() if r["run_id"] == res.run["run_id"])
+    assert live["outcome"].startswith("finished")
+    assert d.terminate() == 0  # closes the recording
+    runs = RunIndex(d.dir / "runs", d.axis).runs()  # the index outlives the daemon
+    path = Path(res.run["file"])
+    assert path.exists() and path.parent.name == d.axis and path.name == f"{res.run['run_id']}.rrd"
+    verify(path)
+    f = read_run(path)
+    assert f.application_id == "piezod" and f.recording_id == res.run["run_id"]
+    props = f.properties
+    assert props["axis"] == d.axis and props["profile"] == "lab-plate" and props["driver"] == "sim"
+    assert props["controller"]["controller"] == "fl" and props["controller"]["lambda_dt"] == 0.5
+    assert props["trajectory"]["kind"] == "trapezoid" and "version" in props
+    assert {"time", "tick"} <= f.timelines
+    a = d.axis
+    tick, t, setpoint = f.scalars[f"{a}/position/setpoint"]
+    n = res.seq.size
+    np.testing.assert_array_equal(tick, np.arange(n))  # every tick of the run, once
+    # the same values the client received live, tick by tick
+    np.testing.assert_array_equal(setpoint, res.telemetry["setpoint_nm"])
+    np.testing.assert_array_equal(f.scalars[f"{a}/voltage"][2], res.telemetry["voltage_v"])
+    np.testing.assert_allclose(t, res.telemetry["t_s"] - res.telemetry["t_s"][0], atol=1e-9)
+    for entity in ("position/measured", "error", "hysteresis/z", "loop/lateness_us", "loop/compute_us"):
+        assert f.scalars[f"{a}/{entity}"][0].size == n
+    loop_tick, loop_pts = f.points[f"{a}/hysteresis/loop"]
+    assert loop_tick.size == n
+    np.testing.assert_array_equal(loop_pts[:, 0], res.telemetry["voltage_v"].astype(np.float32))
+    assert any("started" in x for x in f.texts) and any("finished" in x for x in f.texts)
+    entry = next(r for r in runs if r["run_id"] == res.run["run_id"])
+    assert entry["outcome"].startswith("finished") and entry["ticks"] == n and entry["file"] == str(path)
+    assert entry["metrics"]["rms_error_nm"] < 1.0
+
+
+def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_factory):
+    d = daemon_factory()
+    reached = threading.Event()
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        started = {}
+        c.on_events(lambda e: started.setdefault("t", e["t_s"]) if e["kind"] == "run_started" else None)
+
+        def on_batch(b):
+            if "t" in started and b.n and b["t_s"][-1] - started["t"] > 2.5:
+                reached.set()
+
+        c.on_telemetry(on_batch)
+        run = c.run({"kind": "sine", "amplitude_nm": 50, "frequency_hz": 10, "duration_s": 30})
+        assert reached.wait(60)
+        os.kill(d.proc.pid, signal.SIGKILL)
+        d.proc.wait(timeout=10)
+    path = Path(run["file"])
+    verify(path, footers=False)  # a killed writer leaves no footer; the data must load all the same
+    f = read_run(path)
+    tick = f.scalars[f"{d.axis}/position/setpoint"][0]
+    # flushed at least every second: more than 1.5 s of the 2.5 s before the kill, no gaps
+    assert tick.size > 15_000
+    np.testing.assert_array_equal(tick, np.arange(tick.size))
+    runs = RunIndex(d.dir / "runs", d.axis).runs()
+    assert runs[-1]["run_id"] == run["run_id"] and runs[-1]["outcome"] == "incomplete"
+    # the next start of the daemon gives the file its footer; the run stays marked incomplete
+    again = daemon_factory({"axis": d.axis, "runs_dir": str(d.dir / "runs")})
+    assert again.status()["state"] == "idle"
+    verify(path)
+    assert read_run(path).scalars[f"{d.axis}/position/setpoint"][0].size == tick.size
+    after = RunIndex(d.dir / "runs", d.axis).runs()[-1]
+    assert after["outcome"] == "incomplete" and after["recovered"]
+
+
+def test_piezocal_simulate_writes_an_rrd(tmp_path):
+    out = tmp_path / "sim.rrd"
+    r = subprocess.run([str(PIEZOCAL), "simulate", "--trajectory", "square", "--json", "--rrd", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    verify(out)
+    f = read_run(out)
+    tick = f.scalars["x/position/setpoint"][0]
+    assert tick.size == json.loads(r.stdout)["ticks"] == 801
+    assert f.properties["controller"]["controller"] == "fl" and f.properties["driver"] == "sim"
+
+
+def test_piezoctl_replay_opens_the_file_in_rerun(daemon_factory):
+    d = daemon_factory()
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        res = c.run_and_wait({"kind": "square", "duration_s": 0.05})
+    r = subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", res.run["run_id"],
+                        "--print"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"rerun {res.run['file']}"
+    bad = subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", "nope", "--print"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "nope" in bad.stderr
+
+
+@pytest.fixture(autouse=True)
+def _no_rerun_analytics(monkeypatch):
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
