@@ -108,6 +108,7 @@ class Capabilities:
     hardware_clock: bool = False  # wait_tick() paces the loop from the device's sample clock
     sweep: bool = False  # sweep(frequencies_hz) for the excitation frequency
     acquire: bool = False  # acquire(waveform_v, rate_hz) for identification data
+    sensor_delay_s: float = 0.0  # the sensor's latency, when the driver knows it
 
 
 @dataclass(frozen=True)

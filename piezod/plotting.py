@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -59,6 +60,28 @@ def plot_tracking(path: str | Path, t_s, setpoint_nm, position_nm, error_nm, vol
     for a in ax:
         a.grid(True, alpha=0.3)
     fig.suptitle(title + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_identification(path, t_s, voltage_v, measured_nm, fitted_nm, *, title: str) -> Path:
+    """The measured and fitted hysteresis loops (position [nm] vs voltage [V]) and the residual."""
+    path = Path(path)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.8), dpi=120, gridspec_kw={"width_ratios": [3, 2]})
+    ax[0].plot(voltage_v, measured_nm, ".", ms=1.5, color="tab:blue", alpha=0.5, label="measured")
+    ax[0].plot(voltage_v, fitted_nm, "-", lw=0.8, color="tab:red", label="identified model")
+    ax[0].set_xlabel("voltage [V]")
+    ax[0].set_ylabel("displacement [nm]")
+    ax[0].legend(loc="upper left")
+    r = measured_nm - fitted_nm
+    ax[1].plot(t_s, r, lw=0.5, color="0.3")
+    ax[1].set_xlabel("time [s]")
+    ax[1].set_ylabel(f"residual [nm] (rms {np.sqrt(np.mean(r**2)):.3g})")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -80,7 +80,8 @@ def main() -> int:
         print(f"piezod exited with {code}.")
         print("Each run is recorded for the Rerun viewer; open one with:")
         for _, r, *_ in results:
-            print(f"  rerun {os.path.relpath(r.run['file'])}    (or: .venv/bin/piezoctl replay --runs-dir runs {r.run['run_id']})")
+            print(f"  rerun {os.path.relpath(r.run['file'])}    "
+                  f"(or: .venv/bin/piezoctl replay --runs-dir runs {r.run['run_id']})")
         return 0 if code == 0 else 1
     finally:
         if proc.poll() is None:

@@ -103,6 +103,7 @@ class SimDriver(Driver):
             hardware_clock=False,
             sweep=True,
             acquire=True,
+            sensor_delay_s=cfg.sensor.latency_samples / cfg.sensor.rate_hz,
         )
 
     def _start(self) -> None:

@@ -10,6 +10,7 @@ import math
 import signal
 import sys
 import time
+from pathlib import Path
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
@@ -185,7 +186,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         elif args.lam is not None:
             raise ControllerConfigError("--lambda applies to --controller fl only")
         controller = make_controller(args.controller, profile, dt, **options)
-        twin = with_mismatch(profile, args.mismatch)
+        twin = with_mismatch(load_profile(args.twin) if args.twin else profile, args.mismatch)
         driver = SimDriver()
         sensor = {"seed": args.seed}
         if args.noise is not None:
@@ -255,6 +256,150 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _parse_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--range {text!r}: MIN:MAX in volts, e.g. -10:10") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"--range {text!r}: needs finite MIN < MAX")
+    return lo, hi
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from piezod.identify.data import excitation, write_csv
+    from piezod.identify.modes import find_modes
+
+    try:
+        config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
+        driver = create_driver(args.driver)
+        with driver:
+            caps = driver.open(config)
+            if not caps.acquire:
+                raise UnsupportedError(f"driver {args.driver!r} cannot acquire a block")
+            lo, hi = _parse_range(args.range) if args.range else caps.voltage_range_v
+            if lo < caps.voltage_range_v[0] or hi > caps.voltage_range_v[1]:
+                raise ValueError(f"--range {lo:g}:{hi:g} V is outside the driver's {caps.voltage_range_v} V")
+            if args.cycles < 1 or args.points < 50:
+                raise ValueError("--cycles must be >= 1 and --points >= 50")
+            driver.start()
+            settings = {"piezocal": "collect", "driver": args.driver, "driver_config": config,
+                        "range_v": [lo, hi], "cycles": args.cycles, "rate_hz": args.rate,
+                        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "delay_s": caps.sensor_delay_s}
+            if caps.sweep and not args.no_sweep:
+                f0 = getattr(driver, "excitation_hz", 215e3)
+                sw = driver.sweep(np.linspace(0.7 * f0, 1.3 * f0, 121), 0.5 * max(abs(lo), abs(hi)))
+                modes = find_modes(sw.frequency_hz, sw.magnitude_nm)
+                if modes.modes and modes.base.q_estimate:
+                    b = modes.base
+                    settings.update(base_mode_hz=b.frequency_hz, q=b.q_estimate,
+                                    lag_s=b.q_estimate / (math.pi * b.frequency_hz))
+                driver.write(getattr(driver, "time_s", 0.0), 1.0 / args.rate, 0.5 * (lo + hi))
+            wave = excitation(lo, hi, args.cycles, args.points)
+            block = driver.acquire(wave, args.rate)
+    except (DriverNotFoundError, DriverConfigError, UnsupportedError, ProfileError, ValueError) as exc:
+        return _fail("collect", str(exc))
+    settings["samples"] = int(block.t_s.size)
+    write_csv(args.out, block.t_s - block.t_s[0], block.voltage_v, block.position_nm, settings)
+    doc = {"out": args.out, "samples": int(block.t_s.size), "duration_s": float(block.t_s[-1] - block.t_s[0]),
+           "range_v": [lo, hi], **{k: settings[k] for k in ("lag_s", "base_mode_hz", "q", "delay_s") if k in settings}}
+    print(json.dumps(doc, indent=2) if args.json else
+          f"wrote {args.out}: {doc['samples']} samples over {doc['duration_s']:.3g} s, {lo:g} .. {hi:g} V")
+    return EXIT_OK
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    import numpy as np
+    import yaml
+
+    from piezod.identify.data import DataError, read_csv
+    from piezod.identify.pso import identify, identify_paper, noise_floor_nm
+    from piezod.model.loops import hysteresis_ratio
+    from piezod.model.profile import parse_mapping
+    from piezod.model.stability import classify
+
+    try:
+        data = read_csv(args.data)
+    except DataError as exc:
+        return _fail("identify", str(exc))
+    if args.particles < 2 or args.iters < 1:
+        return _fail("identify", "--particles must be >= 2 and --iters >= 1")
+    if args.n_fixed is not None and not (math.isfinite(args.n_fixed) and args.n_fixed >= 1):
+        return _fail("identify", f"--n-fixed {args.n_fixed}: n >= 1")
+    x, y = data.voltage_v, data.displacement_nm
+    noise = noise_floor_nm(y)
+    t0 = time.perf_counter()
+    if args.space == "paper":
+        p, rmse, hist = identify_paper(x, y, args.particles, args.iters, args.seed, verbose=not args.json)
+        report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
+        params = p
+        q = p.normalized()
+    else:
+        res = identify(x, y, args.n_fixed, args.particles, args.iters, args.seed, verbose=not args.json)
+        q = res.polished.params
+        params = q.paper()
+        rmse = res.polished.rmse_nm
+        report = {"space": "normalized", "pso_rmse_nm": res.pso.rmse_nm, "pso": res.pso.params.as_dict(),
+                  "polished_rmse_nm": rmse, "relative_std_errors": res.std_errors, "weakly_identified": res.weak,
+                  "evaluations": res.evaluations, "history_rmse_nm": res.history}
+    wall = time.perf_counter() - t0
+    lo, hi = data.settings.get("range_v", [float(x.min()), float(x.max())])
+    stab = classify(params)
+    ratio = hysteresis_ratio(params, lo, hi)
+    name = args.name or Path(args.out).stem
+    fit = {"rmse_nm": rmse, "nrmse": rmse / float(np.ptp(y)), "noise_floor_nm": noise, "samples": int(x.size)}
+    mapping = {
+        "spec": 1, "name": name,
+        "description": f"identified by piezocal identify from {Path(args.data).name}",
+        "source": f"piezocal identify --data {args.data} (sha256 {data.sha256[:16]}...), {time.strftime('%Y-%m-%d')}",
+        "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": [float(lo), float(hi)], "z_init": 0.0,
+        "bouc_wen": params.as_dict(),
+        "dynamics": {"lag_s": float(data.settings.get("lag_s", 0.0)),
+                     "delay_s": float(data.settings.get("delay_s", 0.0))},
+        "provenance": {"data_file": str(args.data), "data_sha256": data.sha256, "collect": data.settings,
+                       "identify": {"space": args.space, "particles": args.particles, "iters": args.iters,
+                                    "seed": args.seed, "n_fixed": args.n_fixed},
+                       "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fit": fit, "normalized": q.as_dict()},
+    }
+    try:
+        parse_mapping(mapping, args.out)  # what the daemon and piezocal check will load
+    except ProfileError as exc:
+        return _fail("identify", f"the identified profile does not validate: {exc}")
+    header = "# written by piezocal identify; see provenance\n"
+    Path(args.out).write_text(header + yaml.safe_dump(mapping, sort_keys=False))
+    doc = {"out": args.out, **fit, "wall_s": wall, "class": stab.bw_class, "bibo_stable": stab.bibo_stable,
+           "hysteresis_ratio": ratio, "normalized": q.as_dict(), "paper": params.as_dict(), **report}
+    if args.plot:
+        from piezod.model.simulate import simulate
+        from piezod.plotting import plot_identification
+
+        plot_identification(args.plot, data.t_s, x, y, simulate(params, x).y_nm, title=f"piezocal identify: {name}")
+        doc["plot"] = args.plot
+    if args.json:
+        print(json.dumps(_json_safe({k: v for k, v in doc.items() if k != "history_rmse_nm"} |
+                                    {"history_rmse_nm": doc.get("history_rmse_nm")}), indent=2))
+    else:
+        print(f"\nidentified {args.out} in {wall:.2f} s ({args.space} space, "
+              f"{args.particles} particles x {args.iters})")
+        print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {fit['nrmse']:.3g}; noise floor in the data {noise:.4g} nm")
+        if args.space != "paper":
+            print(f"  swarm        RMSE {report['pso_rmse_nm']:.4g} nm; polished {rmse:.4g} nm")
+            print("  normalized   " + ", ".join(f"{k} = {v:.6g} (+-{100 * res.std_errors.get(k, 0):.2g} %)"
+                                               for k, v in q.as_dict().items() if k in res.std_errors or k == "n"))
+            if res.weak:
+                print(f"  weakly identified by this excitation: {', '.join(res.weak)}")
+        print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in params.as_dict().items()))
+        print(f"  class        {stab.bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else
+              f"  class        {stab.bw_class}")
+    if rmse > 2.0 * max(noise, 1e-12):
+        print(f"piezocal identify: the model leaves {rmse:.3g} nm rms, twice the data's noise ({noise:.3g} nm): "
+              "the fit is poor", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="piezocal", description=__doc__)
     parser.add_argument("--version", action="version", version=f"piezocal {__version__}")
@@ -314,8 +459,35 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--fidelity", choices=["envelope", "carrier"], default="envelope")
     sim.add_argument("--plot", metavar="FILE.png", help="y, y_m, e and the voltage against time")
     sim.add_argument("--rrd", metavar="FILE.rrd", help="also record the run for the Rerun viewer")
+    sim.add_argument("--twin", metavar="PROFILE", help="the twin's true profile (default: --profile itself, "
+                     "moved by --mismatch)")
     sim.add_argument("--json", action="store_true", help="print one JSON document")
     sim.set_defaults(func=cmd_simulate)
+    col = sub.add_parser("collect", help="record identification data: the full-range excitation with minor loops")
+    col.add_argument("--driver", default="sim")
+    col.add_argument("--driver-config", metavar="FILE.yaml")
+    col.add_argument("--out", required=True, metavar="FILE.csv")
+    col.add_argument("--range", metavar="MIN:MAX", help="voltage range [V] (default: the driver's)")
+    col.add_argument("--cycles", type=int, default=2, help="full-range cycles before the minor loops (default 2)")
+    col.add_argument("--points", type=int, default=1000, help="samples per full-range sweep (default 1000)")
+    col.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
+                     help="sample rate (default 1000: each sample settles the plate's 59 us envelope)")
+    col.add_argument("--no-sweep", action="store_true", help="do not measure the base mode's lag first")
+    col.add_argument("--json", action="store_true")
+    col.set_defaults(func=cmd_collect)
+    idf = sub.add_parser("identify", help="identify a profile from collected data (PSO + local polish)")
+    idf.add_argument("--data", required=True, metavar="FILE.csv")
+    idf.add_argument("--out", required=True, metavar="PROFILE.yaml")
+    idf.add_argument("--name", help="the profile's name (default: the file's stem)")
+    idf.add_argument("--n-fixed", type=float, metavar="N", help="fix the Bouc-Wen exponent n")
+    idf.add_argument("--particles", type=int, default=30)
+    idf.add_argument("--iters", type=int, default=40)
+    idf.add_argument("--seed", type=int, default=0)
+    idf.add_argument("--space", choices=["normalized", "paper"], default="normalized",
+                     help="search the 5 identifiable numbers (default) or the seed's 7")
+    idf.add_argument("--plot", metavar="FILE.png", help="measured vs fitted loop and the residual")
+    idf.add_argument("--json", action="store_true")
+    idf.set_defaults(func=cmd_identify)
     return parser
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -75,6 +75,7 @@ class _ProfileFile(_Strict):
     z_init: float = 0.0
     bouc_wen: _BoucWen
     dynamics: _Dynamics = Field(default_factory=_Dynamics)
+    provenance: dict[str, Any] | None = None  # identification: data file hash, settings, date, fit
 
     @field_validator("spec")
     @classmethod
@@ -128,6 +129,7 @@ class Profile:
     z_init: float
     path: Path | None = None
     dynamics: Dynamics = Dynamics()
+    provenance: dict | None = None
 
 
 def profile_mapping(profile: Profile) -> dict:
@@ -137,6 +139,7 @@ def profile_mapping(profile: Profile) -> dict:
         "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": list(profile.voltage_range_v),
         "z_init": profile.z_init, "bouc_wen": profile.params.as_dict(),
         "dynamics": {"lag_s": profile.dynamics.lag_s, "delay_s": profile.dynamics.delay_s},
+        **({"provenance": profile.provenance} if profile.provenance else {}),
     }
 
 
@@ -176,7 +179,7 @@ def parse_profile(text: str, path: str = "<string>") -> Profile:
         name=raw.name, description=raw.description, source=raw.source, params=params,
         voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),
         z_init=raw.z_init, path=None if path == "<string>" else Path(path),
-        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s),
+        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s), provenance=raw.provenance,
     )
 
 
