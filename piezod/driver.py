@@ -205,6 +205,11 @@ class Driver(abc.ABC):
             return error(Reason.OUTPUT_OUT_OF_RANGE)
         return self._write(t, dt, voltage_v)
 
+    @staticmethod
+    def availability() -> str | None:
+        """None when the driver can run on this host, else why not and how to fix it."""
+        return None
+
     def wait_tick(self) -> float:
         """Block until the device's next sample clock edge; return its time [s]."""
         raise UnsupportedError(f"driver {self.name!r} has no hardware clock")
@@ -263,3 +268,15 @@ def driver_class(name: str) -> type[Driver]:
 
 def create_driver(name: str) -> Driver:
     return driver_class(name)()
+
+
+def describe_drivers() -> dict[str, str]:
+    """Every installed driver: "available", or why it cannot run here (e.g. a missing extra)."""
+    out = {}
+    for name in sorted(available_drivers()):
+        try:
+            why = driver_class(name).availability()
+        except Exception as exc:  # noqa: BLE001 - a broken plug-in must not hide the others
+            why = f"cannot be loaded: {exc}"
+        out[name] = "available" if why is None else f"unavailable: {why}"
+    return out

@@ -267,6 +267,9 @@ class Engine:
         core = self.core
         st = self.state
         if core.fault != Fault.NONE and st is not State.FAULT:
+            text = getattr(self.driver, "last_error", "")
+            if text:  # a driver's own words (NI-DAQmx's error text): sent once, at the fault
+                self.conn.send(("warning", f"driver: {text}"))
             self.pending = None
             self.end_run(Event.RUN_ENDED, CAUSE_FAULT, core.fault)
             self.go(State.FAULT, CAUSE_FAULT, core.fault)

@@ -34,7 +34,7 @@ def free_port() -> int:
 
 class RunningDaemon:
     def __init__(self, config: dict | None = None, watchdog_usec: int = 100_000, endpoint: str | None = None,
-                 client_config: str | None = None) -> None:
+                 client_config: str | None = None, env: dict | None = None) -> None:
         """endpoint/client_config: when the daemon's Zenoh config file sets the endpoint and the
         test's own session needs credentials."""
         self.dir = Path(tempfile.mkdtemp(prefix="pzd-"))
@@ -44,12 +44,14 @@ class RunningDaemon:
         cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
         cfg.update(config or {})
         self.axis = cfg["axis"]
-        cfg.setdefault("driver_config", {})["state_file"] = str(self.state_file)
+        if cfg.get("driver", "sim") == "sim":
+            cfg.setdefault("driver_config", {})["state_file"] = str(self.state_file)
         self.config_path = self.dir / "piezod.yaml"
         self.config_path.write_text(yaml.safe_dump(cfg))
         self.notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.notify.bind(str(self.dir / "notify"))
-        env = {**os.environ, "NOTIFY_SOCKET": str(self.dir / "notify"), "WATCHDOG_USEC": str(watchdog_usec)}
+        env = {**os.environ, "NOTIFY_SOCKET": str(self.dir / "notify"), "WATCHDOG_USEC": str(watchdog_usec),
+               **(env or {})}
         self.log = (self.dir / "piezod.log").open("w")
         self.proc = subprocess.Popen([str(PIEZOD), "--config", str(self.config_path)], env=env,
                                      stdout=self.log, stderr=subprocess.STDOUT)

@@ -1,0 +1,32 @@
+"""The daemon on the NI-DAQmx driver, paced by the DAQ's sample clock (realtime.clock: driver),
+with the FakeTask package standing in for nidaqmx in the daemon's own process."""
+
+from pathlib import Path
+
+from piezod.client import Client
+
+FAKES = str(Path(__file__).resolve().parents[1] / "fakes")
+CONFIG = {"driver": "nidaqmx", "driver_config": {"rate_hz": 2000.0, "nm_per_v": 100.0}, "rate_hz": 2000.0,
+          "realtime": {"clock": "driver"}, "safety": {"max_error_nm": 10.0}}
+
+
+def test_a_trajectory_runs_on_the_daq_clock(daemon_factory):
+    d = daemon_factory(CONFIG, env={"PYTHONPATH": FAKES})
+    st = d.status()
+    assert st["driver"] == "nidaqmx" and st["rate_hz"] == 2000.0
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
+    assert res.finished
+    t = res.telemetry["t_s"]
+    steps = (t[1:] - t[:-1]) * 2000.0
+    assert abs(steps - 1.0).max() < 1e-6  # every tick on the DAQ's own clock: k / rate
+    err = res.telemetry["error_nm"]
+    assert abs(err[t - t[0] >= 0.02]).max() < 3.0
+
+
+def test_a_late_sample_faults_to_the_safe_output_with_nis_text(daemon_factory):
+    d = daemon_factory(CONFIG, env={"PYTHONPATH": FAKES, "FAKE_NIDAQMX_LATE_AT": "3000"})
+    st = d.wait_fault("driver_fault")
+    assert st["voltage_v"] == 0.0
+    log = d.log_text()
+    assert "driver: " in log and "-209802" in log
