@@ -14,40 +14,18 @@ import dataclasses
 import statistics
 import time
 
+from bench_sim import NullDriver  # the contract-only baseline, shared with bench_sim
+
 from piezod.control import make_controller
 from piezod.control.base import Controller
 from piezod.control.metrics import tracking_metrics
 from piezod.control.trajectory import PAPER
-from piezod.driver import OK, Capabilities, Driver
+from piezod.driver import Driver
 from piezod.model.profile import load_profile, profile_mapping, with_mismatch
 from piezod.runtime.lockstep import run_lockstep
 from piezod_sim import SimDriver
 
 RATE = 10_000.0
-
-
-class NullDriver(Driver):
-    name = "null"
-
-    def _open(self, config):
-        return Capabilities(voltage_range_v=(-10.0, 10.0), max_tick_rate_hz=1e6)
-
-    def _start(self):
-        pass
-
-    def _stop(self, safe_voltage_v):
-        pass
-
-    def _close(self):
-        pass
-
-    def _read(self, t, dt):
-        self.position_nm = 0.0
-        self.measured_at_s = t
-        return OK
-
-    def _write(self, t, dt, voltage_v):
-        return OK
 
 
 class NullController(Controller):

@@ -36,6 +36,8 @@ class NullDriver(Driver):
         pass
 
     def _read(self, t, dt):
+        self.position_nm = 0.0
+        self.measured_at_s = t
         return OK
 
     def _write(self, t, dt, voltage_v):
