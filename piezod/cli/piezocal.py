@@ -371,12 +371,30 @@ def cmd_identify(args: argparse.Namespace) -> int:
     Path(args.out).write_text(header + yaml.safe_dump(mapping, sort_keys=False))
     doc = {"out": args.out, **fit, "wall_s": wall, "class": stab.bw_class, "bibo_stable": stab.bibo_stable,
            "hysteresis_ratio": ratio, "normalized": q.as_dict(), "paper": params.as_dict(), **report}
-    if args.plot:
+    if args.plot or args.rrd:
         from piezod.model.simulate import simulate
+
+        fitted = simulate(params, x)
+    if args.plot:
         from piezod.plotting import plot_identification
 
-        plot_identification(args.plot, data.t_s, x, y, simulate(params, x).y_nm, title=f"piezocal identify: {name}")
+        plot_identification(args.plot, data.t_s, x, y, fitted.y_nm, title=f"piezocal identify: {name}")
         doc["plot"] = args.plot
+    if args.rrd:
+        from piezod.runlog.recorder import RunRecorder
+
+        nan = np.full(x.size, np.nan)
+        rec = RunRecorder(args.rrd, f"identify-{name}", "x", {
+            "profile": name, "controller": {"controller": "none (identification data)"},
+            "trajectory": {"kind": "collected data", "file": str(args.data), "sha256": data.sha256},
+            "driver": data.settings.get("driver", "unknown"), "fit": fit, "normalized": q.as_dict(),
+            "source": "piezocal identify: position/measured is the data, position/setpoint the identified model"},
+            float(data.t_s[0]))
+        rec.write({"t_s": data.t_s, "position_nm": y, "setpoint_nm": fitted.y_nm, "error_nm": y - fitted.y_nm,
+                   "voltage_v": x, "z": fitted.z, "lateness_us": nan, "compute_us": nan})
+        rec.event(float(data.t_s[-1]), f"identified: RMSE {rmse:.4g} nm, noise floor {noise:.4g} nm")
+        rec.close()
+        doc["rrd"] = args.rrd
     if args.json:
         print(json.dumps(_json_safe({k: v for k, v in doc.items() if k != "history_rmse_nm"} |
                                     {"history_rmse_nm": doc.get("history_rmse_nm")}), indent=2))
@@ -486,6 +504,7 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--space", choices=["normalized", "paper"], default="normalized",
                      help="search the 5 identifiable numbers (default) or the seed's 7")
     idf.add_argument("--plot", metavar="FILE.png", help="measured vs fitted loop and the residual")
+    idf.add_argument("--rrd", metavar="FILE.rrd", help="record data, model and residual for the Rerun viewer")
     idf.add_argument("--json", action="store_true")
     idf.set_defaults(func=cmd_identify)
     return parser

@@ -106,3 +106,20 @@ def test_the_paper_space_runs_and_writes_a_valid_profile(chain, tmp_path):
     doc = json.loads(r.stdout)
     assert doc["space"] == "paper" and doc["rmse_nm"] >= 0.99 * normalized["rmse_nm"]
     assert load_profile(out).params.n >= 1
+
+
+def test_identify_can_record_its_fit_for_rerun(chain, tmp_path):
+    from piezod.runlog.read import read_run
+
+    _, data, _, _, _ = chain
+    out = tmp_path / "fit.rrd"
+    r = piezocal("identify", "--data", str(data), "--out", str(tmp_path / "p.yaml"), "--json", "--rrd", str(out))
+    assert r.returncode == 0, r.stderr
+    f = read_run(out)
+    measured = f.scalars["x/position/measured"][2]
+    model = f.scalars["x/position/setpoint"][2]
+    assert measured.size == model.size == sum(1 for ln in data.read_text().splitlines() if ln[:1].isdigit())
+    from piezod.identify.pso import warmup_index
+
+    k0 = warmup_index(f.scalars["x/voltage"][2])  # before it the plate's unknown initial state shows
+    assert abs((measured - model)[k0:].std() - SIGMA) < 0.1 * SIGMA  # the residual is the sensor noise
