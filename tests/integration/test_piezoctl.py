@@ -38,3 +38,15 @@ def test_no_daemon_exits_2(free_tcp_port):
     r = subprocess.run([str(PIEZOCTL), "--connect", f"tcp/127.0.0.1:{free_tcp_port}", "--timeout", "1", "status"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no_daemon" in r.stderr
+
+
+def test_stream_setpoints_from_a_file(daemon_factory, tmp_path):
+    d = daemon_factory()
+    sp = tmp_path / "setpoints.csv"
+    # t_s,position_nm paced lines: 25 nm for 50 ms, then 10 nm, well inside the 0.1 s watchdog
+    sp.write_text("t_s,position_nm\n" + "".join(f"{i * 0.01:.2f},{25.0 if i < 5 else 10.0}\n" for i in range(10)))
+    r = ctl(d, "--json", "stream", str(sp))
+    assert r.returncode == 0, r.stderr
+    st = d.status()
+    assert st["state"] == "holding" and st["setpoint_nm"] == 10.0  # the last streamed setpoint, held
+    assert abs(st["position_nm"] - 10.0) < 3.0
