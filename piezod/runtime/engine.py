@@ -153,11 +153,11 @@ class Engine:
         h[H_STATE] = self.state
 
     # -- events and transitions ----------------------------------------------------------------
-    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0) -> None:
+    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None) -> None:
         ev = self.blocks.events
         i = self.event_seq % EVENT_CAPACITY
         self.event_seq += 1
-        ev[i, :] = (self.event_seq, self.t, kind, frm, to, cause, run, fault)
+        ev[i, :] = (self.event_seq, self.t if t is None else t, kind, frm, to, cause, run, fault)
         self.blocks.h[H_EVENT_SEQ] = self.event_seq
 
     def go(self, to: State, cause: int, fault: Fault = Fault.NONE) -> None:
@@ -249,7 +249,7 @@ class Engine:
         return y if y == y else self.core.setpoint_nm
 
     def start_pending(self, cause: int) -> None:
-        run_num, ref, _ = self.pending
+        run_num, ref, start_tick = self.pending
         self.pending = None
         self.run_num = run_num
         self.run_ref = ref
@@ -257,9 +257,11 @@ class Engine:
         h[H_RUN] = run_num
         h[H_RUN_N] = ref.size - 1
         h[H_RUN_START_TICK] = self.k
-        self.core.track(ref)
+        # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
+        start_tick = min(start_tick, self.k)
+        self.core.track(ref, k0=start_tick)
         self.core.run_code = run_num
-        self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num)
+        self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num, t=start_tick * self.dt)
         self.go(State.RUNNING, cause)
 
     # -- after each tick -----------------------------------------------------------------------

@@ -78,6 +78,7 @@ class LoopCore:
         self._stale_max = 1 << 62 if not limits.stale_ticks else limits.stale_ticks
         self._max_jump = math.inf if limits.max_jump_nm is None else limits.max_jump_nm
         self.ticks = 0
+        self._k0 = None
         self.fault = Fault.NONE
         self.state_code = 0
         self.run_code = 0
@@ -89,10 +90,12 @@ class LoopCore:
         self.track(setpoints_nm)
 
     # -- modes, set between ticks --------------------------------------------------------------
-    def track(self, setpoints_nm: np.ndarray) -> None:
-        """Follow setpoints_nm one sample per tick from now (k = 0: this tick's reference)."""
+    def track(self, setpoints_nm: np.ndarray, k0: int | None = None) -> None:
+        """Follow setpoints_nm from clock tick k0 (default: the next tick): sample i belongs to tick
+        k0 + i, so a skipped (missed) tick skips its sample and the trajectory keeps to the clock."""
         self.ref = np.ascontiguousarray(setpoints_nm, dtype=np.float64)
         self.ref_i = 0
+        self._k0 = k0
         self._step = 1
         self._tracked = 0
         self.mode = TRACK
@@ -173,7 +176,14 @@ class LoopCore:
         x = self.x_v
         mode = self.mode
         ref = self.ref
-        i = self.ref_i
+        if mode == TRACK:
+            if self._k0 is None:
+                self._k0 = k
+            i = k - self._k0
+            if i >= ref.size:
+                i = ref.size - 1
+        else:
+            i = self.ref_i
         ym = ref[i]
         if mode != SAFE:
             u = self.controller.update(t, dt, y, ym, ref[i + 1] if i + 1 < ref.size else ym, x)
