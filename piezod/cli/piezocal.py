@@ -102,6 +102,18 @@ def _load_yaml_mapping(path: str) -> dict:
     return data
 
 
+def _open_driver(args: argparse.Namespace, capability: str, what: str):
+    """The driver named by --driver, opened with --driver-config; refuses one without ``capability``.
+    Returns (driver, capabilities, config); the caller closes the driver (``with driver:``)."""
+    config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
+    driver = create_driver(args.driver)
+    caps = driver.open(config)
+    if not getattr(caps, capability):
+        driver.close()
+        raise UnsupportedError(f"driver {args.driver!r} cannot {what}")
+    return driver, caps, config
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -112,12 +124,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      "0 < from < to and at least 3 points")
     freqs = np.linspace(args.f_from, args.f_to, args.points)
     try:
-        config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
-        driver = create_driver(args.driver)
+        driver, _, _ = _open_driver(args, "sweep", "sweep")
         with driver:
-            caps = driver.open(config)
-            if not caps.sweep:
-                raise UnsupportedError(f"driver {args.driver!r} cannot sweep")
             driver.start()
             result = driver.sweep(freqs, args.amplitude)
     except (DriverNotFoundError, DriverConfigError, UnsupportedError, ProfileError) as exc:
@@ -273,12 +281,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from piezod.identify.modes import find_modes
 
     try:
-        config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
-        driver = create_driver(args.driver)
+        driver, caps, config = _open_driver(args, "acquire", "acquire a block")
         with driver:
-            caps = driver.open(config)
-            if not caps.acquire:
-                raise UnsupportedError(f"driver {args.driver!r} cannot acquire a block")
             lo, hi = _parse_range(args.range) if args.range else caps.voltage_range_v
             if lo < caps.voltage_range_v[0] or hi > caps.voltage_range_v[1]:
                 raise ValueError(f"--range {lo:g}:{hi:g} V is outside the driver's {caps.voltage_range_v} V")
