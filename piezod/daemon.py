@@ -313,11 +313,12 @@ class Daemon:
             self.publish_event(self.describe_event(row))
 
     def describe_event(self, row) -> dict:
-        _, t, kind, frm, to, cause, run, fault = row
+        _, t, kind, frm, to, cause, run, fault, unix = row
         kind = Event(int(kind))
         info = self.runs.get(int(run))
         doc = {"kind": kind.name.lower(), "seq": int(row[0]), "t_s": float(t),
-               "unix_s": float(self.blocks.h[H_T0_UNIX] + t), "run_id": info.run_id if info else None}
+               "unix_s": float(unix if unix else self.blocks.h[H_T0_UNIX] + t),
+               "run_id": info.run_id if info else None}
         if kind is Event.OUTPUT_SAFE:
             doc["voltage_v"] = float(self.blocks.h[H_VOLTAGE])
         if kind is Event.STATE:

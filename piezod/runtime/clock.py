@@ -40,6 +40,7 @@ class RealTimeClock:
         self.lateness_s = 0.0
         self.missed = 0
         self._t0 = time.perf_counter()
+        self.t0_perf = self._t0  # perf_counter time of t = 0: tick k is due at t0_perf + k·dt
         self.t0_unix = time.time() - (time.perf_counter() - self._t0)  # unix time of t = 0
 
     def wait(self) -> float:

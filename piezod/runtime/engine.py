@@ -147,18 +147,28 @@ class Engine:
         self.late_max_us = 0.0
         self.t0_unix = time.time()
         self.t = 0.0  # the current tick's time [s]; self.k its index on the clock (gaps where missed)
+        self.clock = None
         self.event_seq = 0
         h = blocks.h
         h[H_PID] = os.getpid()
         h[H_STATE] = self.state
 
     # -- events and transitions ----------------------------------------------------------------
-    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None) -> None:
+    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None,
+             unix: float = 0.0) -> None:
         ev = self.blocks.events
         i = self.event_seq % EVENT_CAPACITY
         self.event_seq += 1
-        ev[i, :] = (self.event_seq, self.t if t is None else t, kind, frm, to, cause, run, fault)
+        ev[i, :] = (self.event_seq, self.t if t is None else t, kind, frm, to, cause, run, fault, unix)
         self.blocks.h[H_EVENT_SEQ] = self.event_seq
+
+    def unix_of_tick(self, k: int) -> float:
+        """The wall-clock time of tick k's deadline, on the mapping measured now (the host's wall clock
+        may be slewed against the monotonic one since the loop started)."""
+        t0_perf = getattr(self.clock, "t0_perf", None)
+        if t0_perf is None:
+            return self.t0_unix + k * self.dt
+        return time.time() - (time.perf_counter() - (t0_perf + k * self.dt))
 
     def go(self, to: State, cause: int, fault: Fault = Fault.NONE) -> None:
         if to in (State.FAULT, State.STOPPING):
@@ -205,7 +215,9 @@ class Engine:
             # a common start time (several axes): the first tick whose nominal time is at or after it
             start_tick = self.k + 1  # commands are read after a tick: the run starts on the next one
             if start_at is not None:
-                start_tick = max(start_tick, math.ceil((start_at - self.t0_unix) / self.dt - 1e-9))
+                # the first tick whose deadline, on the wall clock as it reads now, is at or after start_at
+                k_at = self.k + (start_at - self.unix_of_tick(self.k)) / self.dt
+                start_tick = max(start_tick, math.ceil(k_at - 1e-9))
             block = MappedBlock(shm_name)
             ref = block.array(n)
             self.run_shm = block
@@ -261,7 +273,8 @@ class Engine:
         start_tick = min(start_tick, self.k)
         self.core.track(ref, k0=start_tick)
         self.core.run_code = run_num
-        self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num, t=start_tick * self.dt)
+        self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num, t=start_tick * self.dt,
+                  unix=self.unix_of_tick(start_tick))
         self.go(State.RUNNING, cause)
 
     # -- after each tick -----------------------------------------------------------------------
@@ -311,6 +324,7 @@ class Engine:
         core = self.core
         perf = time.perf_counter
         parent = os.getppid()
+        self.clock = clock
         self.t0_unix = clock.t0_unix
         h[H_T0_UNIX] = clock.t0_unix
         h[H_READY] = 1.0

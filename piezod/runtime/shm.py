@@ -4,7 +4,8 @@
   heartbeat, state, fault, progress, statistics and the sample/event sequence numbers; the
   daemon publishes command and setpoint sequence numbers (after writing what they announce).
 * ``samples``: the per-tick ring (``piezod.runtime.ring``), written by the loop.
-* ``events``: a ring of fixed event records [seq, t_s, kind, from, to, cause, run, fault].
+* ``events``: a ring of fixed event records [seq, t_s, kind, from, to, cause, run, fault, unix_s]
+  (unix_s 0 when not given: the daemon then uses t0_unix + t_s).
 
 x86's store order and CPython's in-order execution make "write the data, then bump the
 sequence number" visible in that order to the reader.
@@ -22,7 +23,7 @@ from piezod.runtime.ring import N_COLUMNS
  H_SP_SEQ, H_SP_NM, H_VOLTAGE, H_POSITION, H_MISSED, H_TICKS, H_SAMPLE_SEQ, H_EVENT_SEQ, H_T, H_EXITED,
  H_LATE_MAX_US, H_PID, H_SETPOINT, H_RUN_START_TICK, H_T0_UNIX, N_HEADER) = range(26)
 N_HEADER_SLOTS = 32
-EVENT_FIELDS = 8
+EVENT_FIELDS = 9
 EVENT_CAPACITY = 1024
 
 
