@@ -1,4 +1,4 @@
-"""THE plug-in contract that drivers implement (DESIGN.md, "The driver contract").
+"""THE plug-in contract that drivers implement (docs/driver.md).
 
 Lifecycle, as ros2_control's hardware_interface, enforced here rather than left to drivers::
 
@@ -15,6 +15,15 @@ Lifecycle, as ros2_control's hardware_interface, enforced here rather than left 
   the measurement in ``position_nm`` (NaN when there is none) and its time in
   ``measured_at_s``. Results are interned singletons: a tick allocates nothing for them.
 * Time reaches a driver only as (t, dt) [s]; a simulated driver advances on that alone.
+* What callers read is declared here, not guessed with ``getattr``: ``voltage_v`` (the output
+  last applied [V], NaN until known), ``last_error`` (the device's own words for its last
+  error, "" if none) and ``excitation_hz`` (the excitation frequency [Hz] where the driver has
+  one, else None).
+* FAULT means "cannot go on until it is reset": ``recover()`` is that reset (as ros2_control's
+  ``on_error``). It drives the safe output and clears what the device latched; the daemon calls
+  it on ``reset``. ``safe_output(config)`` is the recovery path when the process that held the
+  device is gone: a fresh instance opens the device, drives the safe output and closes, so a
+  real DAQ does not hold its last voltage.
 
 Capabilities are declared, not guessed (``Capabilities``). Drivers register under the entry-point
 group ``piezod.drivers``; ``available_drivers()`` lists the installed ones and ``driver_class``
@@ -109,6 +118,8 @@ class Capabilities:
     sweep: bool = False  # sweep(frequencies_hz) for the excitation frequency
     acquire: bool = False  # acquire(waveform_v, rate_hz) for identification data
     sensor_delay_s: float = 0.0  # the sensor's latency, when the driver knows it
+    hardware_watchdog: bool = False  # the device drives the safe output by itself when not petted
+    watchdog_timeout_s: float | None = None  # how long the device waits for a pet before it goes safe [s]
 
 
 @dataclass(frozen=True)
@@ -143,10 +154,17 @@ class Driver(abc.ABC):
 
     def __init__(self) -> None:
         self.state = State.CLOSED
-        self.position_nm = math.nan
-        self.measured_at_s = math.nan
+        self.position_nm = math.nan  # the last reading [nm] (NaN when there is none)
+        self.measured_at_s = math.nan  # when it was taken [s]
+        self.voltage_v = math.nan  # the output last applied [V] (NaN until the driver knows it)
+        self.last_error = ""  # the device's own words for its last error
         self.capabilities: Capabilities | None = None
         self._v_lo = self._v_hi = 0.0
+
+    @property
+    def excitation_hz(self) -> float | None:
+        """The excitation frequency [Hz] where the driver has one (a resonant drive), else None."""
+        return None
 
     # -- lifecycle ------------------------------------------------------------------------
     def open(self, config: Mapping[str, Any] | None = None) -> Capabilities:
@@ -181,6 +199,26 @@ class Driver(abc.ABC):
         if self.state is State.OPEN:
             self._close()
         self.state = State.CLOSED
+
+    def recover(self) -> None:
+        """Leave a FAULT: drive the safe output and clear what the device latched (the reset that
+        FAULT promises). Needs a started driver; raises ``LifecycleError`` otherwise, and the
+        driver's own error when the device cannot be recovered."""
+        self._require_started("recover")
+        self._recover(self.capabilities.safe_voltage_v)
+        self.last_error = ""
+
+    @classmethod
+    def safe_output(cls, config: Mapping[str, Any] | None = None) -> float:
+        """The recovery path after the process that held the device died: a fresh instance opens
+        the device, drives the safe output and closes it. Returns the safe voltage [V]."""
+        drv = cls()
+        drv.open(config)
+        try:
+            drv._force_safe(drv.capabilities.safe_voltage_v)
+        finally:
+            drv.close()
+        return drv.capabilities.safe_voltage_v
 
     def __enter__(self) -> Driver:
         return self
@@ -237,6 +275,16 @@ class Driver(abc.ABC):
     @abc.abstractmethod
     def _read(self, t: float, dt: float) -> TickResult: ...
 
+    def _recover(self, safe_voltage_v: float) -> None:
+        """Clear a device fault (default: stop and start again, which drives the safe output)."""
+        self._stop(safe_voltage_v)
+        self._start()
+
+    def _force_safe(self, safe_voltage_v: float) -> None:
+        """Drive the safe output on a just-opened device (default: start, then stop)."""
+        self._start()
+        self._stop(safe_voltage_v)
+
     @abc.abstractmethod
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult: ...
 
@@ -247,6 +295,14 @@ class Driver(abc.ABC):
 
     def _require_started(self, action: str) -> None:
         self._require(State.STARTED, action)
+
+
+def config_error(driver: str, exc: Any) -> DriverConfigError:
+    """A pydantic ValidationError on a driver's config as a DriverConfigError naming the field:
+    ``<driver> driver config: <field.path>: <constraint>``."""
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"]) or "config"
+    return DriverConfigError(f"{driver} driver config: {loc}: {err['msg']}")
 
 
 def available_drivers() -> dict[str, metadata.EntryPoint]:

@@ -2,6 +2,6 @@
 vibrometer emulator. Imports only piezod.driver, piezod.errors and piezod.model."""
 
 from piezod_sim.config import FaultConfig, ModeConfig, SensorConfig, SimConfig
-from piezod_sim.driver import SimDriver
+from piezod_sim.driver import SimDriver, read_state
 
-__all__ = ["FaultConfig", "ModeConfig", "SensorConfig", "SimConfig", "SimDriver"]
+__all__ = ["FaultConfig", "ModeConfig", "SensorConfig", "SimConfig", "SimDriver", "read_state"]

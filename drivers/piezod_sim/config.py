@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from piezod.driver import DriverConfigError
+from piezod.driver import config_error
 
 RING_SAMPLES = 512
 
@@ -79,7 +79,7 @@ class SimConfig(_Strict):
     faults: list[FaultConfig] = Field(default_factory=list)
     safe_voltage_v: float = 0.0
     max_tick_rate_hz: float | None = Field(default=None, gt=0)
-    state_file: str | None = None  # on close, write {voltage_v, time_s} here (tests, demos)
+    state_file: str | None = None  # the output register, mapped: see driver.open_register (tests, demos)
 
     @model_validator(mode="after")
     def _faults_fit_ring(self) -> SimConfig:
@@ -95,6 +95,4 @@ def parse_config(config: dict) -> SimConfig:
     try:
         return SimConfig.model_validate(config)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"]) or "config"
-        raise DriverConfigError(f"sim driver config: {loc}: {err['msg']}") from None
+        raise config_error("sim", exc) from None

@@ -33,6 +33,7 @@ from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
 from piezod_sim.plate import LATENCY, NEED_NOISE, NOISE_POS, OUT_T, OUT_TRUE, OUT_X, T_PLANT
 
+REG_VOLTAGE_V, REG_TIME_S, REG_POSITION_NM, REG_SIZE = 0, 1, 2, 4
 NOISE_BLOCK = 1 << 11  # refilled in ~20 µs: small enough not to stall a tick
 SWEEP_SETTLE_TAU = 10.0
 SWEEP_AVERAGE_SAMPLES = 32
@@ -50,7 +51,13 @@ class SimDriver(Driver):
         self.profile: Profile | None = None
         self.voltage_v = 0.0
         self.true_position_nm = math.nan
-        self.excitation_hz = math.nan
+        self._excitation_hz = math.nan
+        self._register: np.ndarray | None = None
+
+    @property
+    def excitation_hz(self) -> float:
+        """The excitation frequency [Hz] (the plate's base mode by default)."""
+        return self._excitation_hz
 
     # -- lifecycle hooks ---------------------------------------------------------------------
     def _open(self, config: dict[str, Any]) -> Capabilities:
@@ -93,6 +100,8 @@ class SimDriver(Driver):
         self._latency = cfg.sensor.latency_samples
         self._ps[plate.LATENCY] = self._latency
         self._range_nm = cfg.sensor.range_nm
+        if cfg.state_file:
+            self._register = open_register(cfg.state_file)
         self.set_excitation(cfg.excitation_hz)
         self._apply_drive(cfg.safe_voltage_v, 0.0)
         self._take_first_sample()
@@ -113,12 +122,15 @@ class SimDriver(Driver):
         self._apply_drive(safe_voltage_v, self._ps[plate.T_PLANT])
 
     def _close(self) -> None:
-        if self.config.state_file:
-            import json
-            from pathlib import Path
+        if self._register is not None:
+            self._register[REG_TIME_S] = self.time_s
+            self._register[REG_POSITION_NM] = self.true_position_nm
+            self._register = None  # the mapping goes with the array
 
-            Path(self.config.state_file).write_text(json.dumps(
-                {"voltage_v": self.voltage_v, "time_s": self.time_s, "position_nm": self.true_position_nm}))
+    def _recover(self, safe_voltage_v: float) -> None:
+        """Clear the injected faults and drive the safe output."""
+        self.clear_faults()
+        self._stop(safe_voltage_v)
 
     # -- the plant -----------------------------------------------------------------------------
     def set_excitation(self, frequency_hz: float) -> None:
@@ -126,7 +138,7 @@ class SimDriver(Driver):
         if not (math.isfinite(frequency_hz) and frequency_hz > 0):
             raise DriverConfigError(f"excitation_hz = {frequency_hz!r} must be a positive frequency")
         cfg = self.config
-        self.excitation_hz = float(frequency_hz)
+        self._excitation_hz = float(frequency_hz)
         w = 2 * math.pi * frequency_hz
         h = complex(plate.response(frequency_hz, cfg.modes))
         u = h / abs(h)
@@ -158,6 +170,8 @@ class SimDriver(Driver):
             self._z = z
         self._x_v = voltage_v
         self.voltage_v = voltage_v
+        if self._register is not None:  # the amplifier's input, outside this process (a memory store)
+            self._register[REG_VOLTAGE_V] = voltage_v
         if self._faults:
             self._update_force(t)
         else:
@@ -311,3 +325,28 @@ class SimDriver(Driver):
             self.read(float(t[i]), dt)
             y[i] = self.position_nm
         return Acquisition(t_s=t, voltage_v=v.copy(), position_nm=y)
+
+
+def open_register(path: str) -> np.ndarray:
+    """The sim's output register: ``state_file`` mapped as float64 [voltage_v, time_s, position_nm,
+    spare]. Written on every drive, it outlives the process like a real amplifier's input: a
+    killed loop leaves its last voltage there until something drives the safe output."""
+    import mmap
+    import os
+
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if os.fstat(fd).st_size < REG_SIZE * 8:
+            os.ftruncate(fd, 0)
+            os.write(fd, np.full(REG_SIZE, np.nan).tobytes())  # real blocks: no SIGBUS on a full disk
+        mm = mmap.mmap(fd, REG_SIZE * 8)
+    finally:
+        os.close(fd)
+    return np.ndarray((REG_SIZE,), dtype=np.float64, buffer=mm)
+
+
+def read_state(path: str) -> dict:
+    """What the sim's output register holds: {voltage_v, time_s, position_nm} (tests, demos)."""
+    raw = np.frombuffer(open(path, "rb").read(REG_SIZE * 8), dtype=np.float64)
+    return {"voltage_v": float(raw[REG_VOLTAGE_V]), "time_s": float(raw[REG_TIME_S]),
+            "position_nm": float(raw[REG_POSITION_NM])}
