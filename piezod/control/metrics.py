@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from piezod.runtime.lockstep import RunRecord
+from piezod.control.record import RunRecord
 
 BAND_NM = 1.0
 WINDOW_S = 1e-3

@@ -7,11 +7,11 @@ under the real-time clock.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from piezod.control.base import Controller
+from piezod.control.record import RunRecord
 from piezod.control.trajectory import Trajectory, TrajectoryLimits, validate
 from piezod.driver import Driver
 from piezod.model.loops import major_loop
@@ -19,19 +19,6 @@ from piezod.model.profile import Profile
 from piezod.runtime.clock import SteppedClock
 from piezod.runtime.loop import DEFAULT_SLEW_V_PER_S, LoopCore, SafetyLimits
 from piezod.runtime.ring import SampleRing
-
-
-@dataclass(frozen=True)
-class RunRecord:
-    """Every tick of a lockstep run: columns of ``piezod.runtime.ring.COLUMNS``, shape (N,)."""
-
-    columns: dict[str, np.ndarray]
-    dt_s: float
-    trajectory: Trajectory
-    controller: dict
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.columns[name]
 
 
 def trajectory_limits(profile: Profile, dt_s: float, slew_v_per_s: float = DEFAULT_SLEW_V_PER_S,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from piezod.control.metrics import tracking_metrics
+from piezod.control.record import RunRecord
 from piezod.control.trajectory import Square, Staircase
-from piezod.runtime.lockstep import RunRecord
 
 DT = 1e-4
 
