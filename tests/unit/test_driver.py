@@ -6,8 +6,6 @@ import pytest
 
 from piezod.driver import (
     OK,
-    Capabilities,
-    Driver,
     DriverNotFoundError,
     LifecycleError,
     Reason,
@@ -19,49 +17,25 @@ from piezod.driver import (
     driver_class,
     error,
 )
+from piezod.testing import RecordingDriver
 
 
-class FakeOutputDriver(Driver):
-    """A transport double: records every voltage that reaches the 'hardware'."""
-
-    name = "fake-output"
-
-    def __init__(self):
-        super().__init__()
-        self.hardware_v: list[float] = []
-
-    def _open(self, config):
-        return Capabilities(voltage_range_v=(-5.0, 5.0), max_tick_rate_hz=1e4, safe_voltage_v=0.5)
-
-    def _start(self):
-        pass
-
-    def _stop(self, safe_voltage_v):
-        self.hardware_v.append(safe_voltage_v)
-
-    def _close(self):
-        pass
-
-    def _read(self, t, dt):
-        self.position_nm = 1.0
-        return OK
-
-    def _write(self, t, dt, voltage_v):
-        self.hardware_v.append(voltage_v)
-        return OK
+def recording() -> RecordingDriver:
+    """A driver whose output_v lists every voltage that reached the 'hardware'."""
+    return RecordingDriver(voltage_range_v=(-5.0, 5.0), max_tick_rate_hz=1e4, safe_voltage_v=0.5, position_nm=1.0)
 
 
 def test_write_before_start_is_refused_and_touches_nothing():
-    d = FakeOutputDriver()
+    d = recording()
     assert d.write(0.0, 1e-4, 1.0) is error(Reason.NOT_STARTED)
     d.open({})
     r = d.write(0.0, 1e-4, 1.0)
     assert r.status is Status.ERROR and r.reason is Reason.NOT_STARTED
-    assert d.hardware_v == []
+    assert d.output_v == []
 
 
 def test_lifecycle_order_is_enforced():
-    d = FakeOutputDriver()
+    d = recording()
     with pytest.raises(LifecycleError, match="start\\(\\) needs state open"):
         d.start()
     d.open({})
@@ -71,16 +45,16 @@ def test_lifecycle_order_is_enforced():
     assert d.write(0.0, 1e-4, 2.0) is OK
     d.stop()
     assert d.state is State.OPEN
-    assert d.hardware_v == [2.0, 0.5]  # stop drives the declared safe output
+    assert d.output_v == [2.0, 0.5]  # stop drives the declared safe output
     assert d.write(1e-4, 1e-4, 2.0).reason is Reason.NOT_STARTED
 
 
 def test_close_stops_first():
-    d = FakeOutputDriver()
+    d = recording()
     d.open({})
     d.start()
     d.close()
-    assert d.state is State.CLOSED and d.hardware_v == [0.5]
+    assert d.state is State.CLOSED and d.output_v == [0.5]
     d.close()  # harmless twice
 
 
@@ -89,11 +63,11 @@ def test_close_stops_first():
                                                  (5.01, Reason.OUTPUT_OUT_OF_RANGE),
                                                  (-7.0, Reason.OUTPUT_OUT_OF_RANGE)])
 def test_write_refuses_what_the_hardware_must_never_see(voltage, reason):
-    d = FakeOutputDriver()
+    d = recording()
     d.open({})
     d.start()
     assert d.write(0.0, 1e-4, voltage) is error(reason)
-    assert d.hardware_v == []
+    assert d.output_v == []
 
 
 def test_results_are_interned():
@@ -103,7 +77,7 @@ def test_results_are_interned():
 
 
 def test_undeclared_capabilities_raise():
-    d = FakeOutputDriver()
+    d = recording()
     d.open({})
     with pytest.raises(UnsupportedError):
         d.wait_tick()

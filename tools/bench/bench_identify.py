@@ -21,13 +21,12 @@ from scipy.interpolate import interp1d
 
 from piezod.identify.data import excitation
 from piezod.identify.pso import identify, identify_paper
+from piezod.testing import started
 from piezod_sim import SimDriver
 
 
 def collect(points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    d = SimDriver()
-    d.open({})
-    d.start()
+    d = started(SimDriver())
     b = d.acquire(excitation(-10.0, 10.0, 2, points), 1000.0)
     return b.t_s - b.t_s[0], b.voltage_v, b.position_nm
 

@@ -14,38 +14,19 @@ import dataclasses
 import statistics
 import time
 
-from bench_sim import NullDriver  # the contract-only baseline, shared with bench_sim
-
 from piezod.control import make_controller
-from piezod.control.base import Controller
 from piezod.control.metrics import tracking_metrics
 from piezod.control.trajectory import PAPER
-from piezod.driver import Driver
 from piezod.model.profile import load_profile, profile_mapping, with_mismatch
 from piezod.runtime.lockstep import run_lockstep
+from piezod.testing import NullController, NullDriver, started
 from piezod_sim import SimDriver
 
 RATE = 10_000.0
 
 
-class NullController(Controller):
-    name = "null"
-
-    def reset(self, x0_v, y0_nm, dt_s):
-        pass
-
-    def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v):
-        return 0.0
-
-    def describe(self):
-        return {"controller": self.name}
-
-
 def sim(twin) -> SimDriver:
-    d = SimDriver()
-    d.open({"profile": profile_mapping(twin), "sensor": {"seed": 0}})
-    d.start()
-    return d
+    return started(SimDriver(), {"profile": profile_mapping(twin), "sensor": {"seed": 0}})
 
 
 def ticks_per_s(make_driver, make_ctrl, traj, profile, repeats=5) -> float:
@@ -65,7 +46,7 @@ def main() -> None:
     dt = 1.0 / RATE
     long = dataclasses.replace(PAPER["trapezoid"], duration_s=1.0)
     print(f"bench_loop: lockstep ticks of 1 s of the trapezoid at {RATE:g} Hz, median of 5")
-    base = ticks_per_s(lambda: _started(NullDriver()), NullController, long, lab)
+    base = ticks_per_s(lambda: started(NullDriver()), NullController, long, lab)
     print(f"{'loop with':<36}{'ticks/s':>12}{'vs null':>10}")
     print(f"{'null driver, null controller':<36}{base:>12,.0f}{1.0:>9.2f}x")
     for name in ("fl", "pi", "open"):
@@ -88,12 +69,6 @@ def main() -> None:
                 print(f"{tname:<11}{cname:<11}{label:<13}{m['rms_error_nm']:>8.3f}{m['max_error_nm']:>8.2f}"
                       f"{m['max_error_pct_of_amplitude']:>7.1f}{'never' if st is None else f'{st * 1e3:.1f}':>10}"
                       f"{m['overshoot_pct']:>12.1f}{m['peak_voltage_v']:>8.2f}")
-
-
-def _started(d: Driver) -> Driver:
-    d.open({})
-    d.start()
-    return d
 
 
 if __name__ == "__main__":

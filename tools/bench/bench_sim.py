@@ -12,36 +12,11 @@ import time
 
 import numpy as np
 
-from piezod.driver import OK, Capabilities, Driver
+from piezod.driver import Driver
+from piezod.testing import NullDriver, started
 from piezod_sim import SimDriver
 
 DT = 1e-4
-
-
-class NullDriver(Driver):
-    """The baseline: the contract's lifecycle checks and nothing else."""
-
-    name = "null"
-
-    def _open(self, config):
-        return Capabilities(voltage_range_v=(-10.0, 10.0), max_tick_rate_hz=1e6)
-
-    def _start(self):
-        pass
-
-    def _stop(self, safe_voltage_v):
-        pass
-
-    def _close(self):
-        pass
-
-    def _read(self, t, dt):
-        self.position_nm = 0.0
-        self.measured_at_s = t
-        return OK
-
-    def _write(self, t, dt, voltage_v):
-        return OK
 
 
 def per_tick_us(driver: Driver, ticks: int, blocks: int) -> float:
@@ -63,18 +38,13 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=20_000)
     ap.add_argument("--blocks", type=int, default=7)
     args = ap.parse_args()
-    null = NullDriver()
-    null.open({})
-    null.start()
-    base = per_tick_us(null, args.ticks, args.blocks)
+    base = per_tick_us(started(NullDriver()), args.ticks, args.blocks)
     print(f"bench_sim: {args.ticks} lockstep ticks at {1 / DT:g} Hz per block, "
           f"median of {args.blocks} blocks")
     print(f"{'driver':<34}{'us/tick':>10}{'vs null':>10}{'real-time factor':>18}")
     print(f"{'null (contract only)':<34}{base:>10.2f}{1.0:>9.1f}x{DT * 1e6 / base:>17.0f}x")
     for fidelity in ("envelope", "carrier"):
-        d = SimDriver()
-        d.open({"fidelity": fidelity})
-        d.start()
+        d = started(SimDriver(), {"fidelity": fidelity})
         per_tick_us(d, 200, 1)  # warm up (numba cache load)
         us = per_tick_us(d, args.ticks, args.blocks)
         goal = "   goal <= 20 us: " + ("met" if us <= 20 else "NOT met") if fidelity == "envelope" else ""

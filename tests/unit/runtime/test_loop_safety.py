@@ -8,42 +8,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from piezod.control.base import Controller
-from piezod.driver import OK, Capabilities, Driver
 from piezod.runtime.loop import LoopCore, SafetyLimits
 from piezod.runtime.ring import SampleRing
+from piezod.testing import RecordingDriver, started
 
 DT = 1e-4
-
-
-class FakeRecordingDriver(Driver):
-    """A transport double: accepts any in-range write and records what reached the output."""
-
-    name = "fake-recording"
-
-    def __init__(self):
-        super().__init__()
-        self.written: list[float] = []
-
-    def _open(self, config):
-        return Capabilities(voltage_range_v=(-50.0, 50.0), max_tick_rate_hz=1e5)
-
-    def _start(self):
-        pass
-
-    def _stop(self, safe_voltage_v):
-        pass
-
-    def _close(self):
-        pass
-
-    def _read(self, t, dt):
-        self.position_nm = 0.0
-        self.measured_at_s = t
-        return OK
-
-    def _write(self, t, dt, voltage_v):
-        self.written.append(voltage_v)
-        return OK
 
 
 class ScriptedController(Controller):
@@ -80,9 +49,7 @@ rates = st.one_of(
 def test_the_loop_never_writes_out_of_range_or_faster_than_the_slew_limit(script, lo, span, slew, x0_frac):
     hi = lo + span
     x0 = lo + x0_frac * span
-    d = FakeRecordingDriver()
-    d.open({})
-    d.start()
+    d = started(RecordingDriver(voltage_range_v=(-50.0, 50.0), max_tick_rate_hz=1e5))
     limits = SafetyLimits(voltage_min_v=lo, voltage_max_v=hi, slew_v_per_s=slew)
     n = 3 * len(script)
     core = LoopCore(d, ScriptedController(script), np.zeros(n + 1), DT, limits, SampleRing(n), x0_v=x0)
@@ -96,9 +63,7 @@ def test_the_loop_never_writes_out_of_range_or_faster_than_the_slew_limit(script
 
 
 def test_a_nan_request_holds_the_voltage():
-    d = FakeRecordingDriver()
-    d.open({})
-    d.start()
+    d = started(RecordingDriver(voltage_range_v=(-50.0, 50.0), max_tick_rate_hz=1e5))
     core = LoopCore(d, ScriptedController([1000.0, math.nan, math.inf]), np.zeros(4), DT,
                     SafetyLimits(-10, 10, 1e6), SampleRing(3), x0_v=1.0)
     for k in range(3):

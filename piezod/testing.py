@@ -1,0 +1,123 @@
+"""Test doubles of the driver and controller contracts, one copy for the tests and the benches.
+
+As ros2_control's ``mock_components`` ship beside its interfaces, these ship beside
+``piezod.driver`` and ``piezod.control.base``: a device with no physics that honours the
+contract, named for what it does. They are *mocks* in the sense of docs/driver.md (the transport
+replaced, nothing simulated); the simulated rig with physics is the ``sim`` driver.
+
+* ``NullDriver``: the contract's lifecycle checks and nothing else (the bench's baseline).
+* ``RecordingDriver``: a ``NullDriver`` that records every voltage that reaches its output.
+* ``NullController``: asks for no change of the voltage, ever (u = 0 V/s).
+
+No module of piezod imports this one (an import-linter contract keeps it so).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from piezod.control.base import Controller
+from piezod.driver import OK, Capabilities, Driver, TickResult
+
+
+class NullDriver(Driver):
+    """A driver that does nothing but what the base class enforces.
+
+    ``read(t, dt)`` gives ``position_nm`` [nm] (0 by default) measured at ``t`` [s]; ``write``
+    accepts every voltage the contract lets through and drives nothing; ``voltage_v`` [V] says
+    what it was last given (the safe voltage from ``open``). Its per-tick cost is the contract's
+    own overhead, the baseline the benches divide by.
+
+    voltage_range_v: (min, max) [V] declared in ``Capabilities``; max_tick_rate_hz [Hz];
+    safe_voltage_v [V], what ``stop()`` drives.
+    """
+
+    name = "null"
+
+    def __init__(self, voltage_range_v: tuple[float, float] = (-10.0, 10.0), max_tick_rate_hz: float = 1e6,
+                 safe_voltage_v: float = 0.0, position_nm: float = 0.0) -> None:
+        super().__init__()
+        self._caps = Capabilities(voltage_range_v=voltage_range_v, max_tick_rate_hz=max_tick_rate_hz,
+                                  safe_voltage_v=safe_voltage_v)
+        self._reading_nm = position_nm
+
+    def _open(self, config: dict[str, Any]) -> Capabilities:
+        self.voltage_v = self._caps.safe_voltage_v  # a device at rest holds its safe output
+        return self._caps
+
+    def _start(self) -> None:
+        pass
+
+    def _stop(self, safe_voltage_v: float) -> None:
+        self.voltage_v = safe_voltage_v
+
+    def _close(self) -> None:
+        pass
+
+    def _read(self, t: float, dt: float) -> TickResult:
+        self.position_nm = self._reading_nm
+        self.measured_at_s = t
+        return OK
+
+    def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
+        self.voltage_v = voltage_v
+        return OK
+
+
+class RecordingDriver(NullDriver):
+    """A ``NullDriver`` that records what reaches the output: what the hardware would have seen.
+
+    Records, in order:
+
+    * ``written`` [V]: every voltage ``write`` accepted (a refused write — not started, not
+      finite, out of range — records nothing: it never reached the output), and
+      ``write_times_s`` [s], the ``t`` each one was written at;
+    * ``output_v`` [V]: every voltage driven to the output, the accepted writes and the safe
+      voltage that ``stop()`` (and so ``close()`` when started, and ``recover()``) drives.
+    """
+
+    name = "recording"
+
+    def __init__(self, voltage_range_v: tuple[float, float] = (-10.0, 10.0), max_tick_rate_hz: float = 1e6,
+                 safe_voltage_v: float = 0.0, position_nm: float = 0.0) -> None:
+        super().__init__(voltage_range_v, max_tick_rate_hz, safe_voltage_v, position_nm)
+        self.written: list[float] = []
+        self.write_times_s: list[float] = []
+        self.output_v: list[float] = []
+
+    def _stop(self, safe_voltage_v: float) -> None:
+        self.output_v.append(safe_voltage_v)
+        super()._stop(safe_voltage_v)
+
+    def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
+        self.written.append(voltage_v)
+        self.write_times_s.append(t)
+        self.output_v.append(voltage_v)
+        return super()._write(t, dt, voltage_v)
+
+
+class NullController(Controller):
+    """A controller that asks for nothing: u = 0 V/s every tick, so the voltage stays at x0.
+
+    The loop's own cost with no control law (the bench's baseline); also a loop that must hold
+    still whatever it reads.
+    """
+
+    name = "null"
+
+    def reset(self, x0_v: float, y0_nm: float, dt_s: float) -> None:
+        pass
+
+    def update(self, t_s: float, dt_s: float, y_nm: float, ym_nm: float, ym_next_nm: float,
+               x_applied_v: float) -> float:
+        return 0.0
+
+    def describe(self) -> dict:
+        return {"controller": self.name}
+
+
+def started(driver: Driver, config: dict[str, Any] | None = None) -> Driver:
+    """``driver`` opened with ``config`` (default {}) and started: ready for ``write``."""
+    driver.open(config or {})
+    driver.start()
+    return driver
