@@ -46,6 +46,12 @@ def _require_finite(name: str, value: float) -> float:
     return value
 
 
+def _make_finite(obj, fields: tuple[str, ...]) -> None:
+    """Every field of a frozen dataclass as a finite float, or ParameterError naming the first that is not."""
+    for name in fields:
+        object.__setattr__(obj, name, _require_finite(name, getattr(obj, name)))
+
+
 @dataclass(frozen=True, slots=True)
 class BoucWenParams:
     """Paper-form Bouc–Wen parameters of seed eq. (1); validated on construction.
@@ -64,8 +70,7 @@ class BoucWenParams:
     n: float
 
     def __post_init__(self) -> None:
-        for name in PAPER_FIELDS:
-            object.__setattr__(self, name, _require_finite(name, getattr(self, name)))
+        _make_finite(self, PAPER_FIELDS)
         if self.n < 1:
             raise ParameterError("n", "n >= 1", self.n)
         if self.D <= 0:
@@ -141,8 +146,7 @@ class NormalizedParams:
     kappa_w: float
 
     def __post_init__(self) -> None:
-        for name in NORMALIZED_FIELDS:
-            object.__setattr__(self, name, _require_finite(name, getattr(self, name)))
+        _make_finite(self, NORMALIZED_FIELDS)
         if self.rho <= 0:
             raise ParameterError("rho", "rho > 0", self.rho)
         if self.n < 1:

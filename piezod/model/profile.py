@@ -18,16 +18,15 @@ violates D > 0``). A file with a newer ``spec`` than this version knows is refus
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, create_model, field_validator
 
 from piezod.errors import ParameterError, ProfileError
-from piezod.model.params import BoucWenParams
+from piezod.model.params import PAPER_FIELDS, BoucWenParams
 from piezod.yamlfile import line_of, parse_yaml
 
 SPEC_VERSION = 1
@@ -43,21 +42,9 @@ class _Units(_Strict):
     position: Literal["nm"]
 
 
-class _BoucWen(_Strict):
-    alpha: float
-    k: float
-    D: float
-    A: float
-    beta: float
-    gamma: float
-    n: float
-
-    @field_validator("*")
-    @classmethod
-    def _finite(cls, v: float) -> float:
-        if not math.isfinite(v):
-            raise ValueError("must be a finite number")
-        return v
+# The seven numbers of seed eq. (1), as ``BoucWenParams`` names them; their domain (finite, n ≥ 1,
+# D > 0, …) is checked there, once, and reported here with the file, line and field.
+_BoucWen = create_model("_BoucWen", __base__=_Strict, **{name: (float, ...) for name in PAPER_FIELDS})
 
 
 class _Dynamics(_Strict):
@@ -71,8 +58,8 @@ class _ProfileFile(_Strict):
     description: str = ""
     source: str = Field(min_length=1)
     units: _Units
-    voltage_range_v: tuple[float, float]
-    z_init: float = 0.0
+    voltage_range_v: tuple[FiniteFloat, FiniteFloat]
+    z_init: FiniteFloat = 0.0
     bouc_wen: _BoucWen
     dynamics: _Dynamics = Field(default_factory=_Dynamics)
     provenance: dict[str, Any] | None = None  # identification: data file hash, settings, date, fit
@@ -90,17 +77,8 @@ class _ProfileFile(_Strict):
     @classmethod
     def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
         lo, hi = v
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            raise ValueError("both ends must be finite")
         if not lo < hi:
             raise ValueError(f"needs min < max, got [{lo}, {hi}]")
-        return v
-
-    @field_validator("z_init")
-    @classmethod
-    def _z_finite(cls, v: float) -> float:
-        if not math.isfinite(v):
-            raise ValueError("must be a finite number")
         return v
 
 

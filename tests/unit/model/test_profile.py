@@ -1,11 +1,12 @@
 """Device profiles: the shipped YAML files load, and bad files are named by file, line and field."""
 
+import math
 from pathlib import Path
 
 import pytest
 
-from piezod.errors import ProfileError
-from piezod.model import classify
+from piezod.errors import ParameterError, ProfileError
+from piezod.model import BoucWenParams, classify
 from piezod.model.profile import PROFILES_DIR, load_profile, parse_profile
 
 LAB_TEXT = (PROFILES_DIR / "lab-plate.yaml").read_text()
@@ -75,6 +76,9 @@ def test_bad_yaml_names_the_line(tmp_path):
         (("gamma: 0.08", "gama: 0.08"), "bouc_wen.gama", "gama:"),
         (("  n: 1.0", "  n: .nan"), "bouc_wen.n", "n: .nan"),
         (("  n: 1.0", "  n: many"), "bouc_wen.n", "n: many"),
+        (("  k: 18.0", "  k: .inf"), "bouc_wen.k", "k: .inf"),
+        (("z_init: 0.0", "z_init: .inf"), "z_init", "z_init"),
+        (("[-10.0, 10.0]", "[-10.0, .nan]"), "voltage_range_v.1", "voltage_range_v"),
         (("spec: 1", "spec: 2"), "spec", "spec: 2"),
         (("[-10.0, 10.0]", "[10.0, -10.0]"), "voltage_range_v", "voltage_range_v"),
         (("position: nm", "position: um"), "units.position", "units:"),
@@ -87,6 +91,15 @@ def test_field_errors_are_named(tmp_path, edit, field, needle):
         load_profile(write(tmp_path, text))
     assert err.value.field == field
     assert err.value.line == line_of(text, needle)
+
+
+def test_a_non_finite_parameter_is_refused_by_the_parameters_own_check(tmp_path):
+    # one check for the seven numbers: BoucWenParams's, the same words as a direct construction
+    text = LAB_TEXT.replace("  alpha: 0.7", "  alpha: .nan")
+    with pytest.raises(ProfileError, match=r"bouc_wen.alpha: alpha = nan violates a finite number"):
+        load_profile(write(tmp_path, text))
+    with pytest.raises(ParameterError, match=r"alpha = nan violates a finite number"):
+        BoucWenParams(math.nan, 18.0, 1.0, 1.0, 0.12, 0.08, 1.0)
 
 
 def test_newer_spec_is_refused_not_guessed(tmp_path):
