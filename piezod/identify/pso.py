@@ -24,7 +24,10 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -33,6 +36,8 @@ from piezod.model.params import BoucWenParams, NormalizedParams
 from piezod.model.simulate import simulate_batch
 
 log = logging.getLogger("piezod.identify")
+LOG_CFG = "LOG_CFG"  # the environment variable pyswarms' Reporter reads its logging configuration from
+PYSWARMS_LOGGING = Path(__file__).with_name("pyswarms-logging.yaml")
 OPTIONS = {"w": 0.7298, "c1": 1.49618, "c2": 1.49618}
 WEAK_REL_SE = 0.005
 
@@ -147,14 +152,31 @@ class Problem:
         return Fit(params=q, sse=float(sse[0]), n_samples=self.y.size)
 
 
-def _pso(cost, dims: int, particles: int, iters: int, seed: int, verbose: bool):
-    import pyswarms as ps
+@contextmanager
+def _pyswarms_logging():
+    """While pyswarms is imported and builds an optimizer, each Reporter it makes (pyswarms 1.3)
+    reads the logging configuration that $LOG_CFG names (its documented override) instead of its
+    default one, which attaches a StreamHandler and a RotatingFileHandler on ./report.log to the
+    root logger: piezod's (PYSWARMS_LOGGING) only sets pyswarms' level. $LOG_CFG is restored."""
+    before = os.environ.get(LOG_CFG)
+    os.environ[LOG_CFG] = str(PYSWARMS_LOGGING)
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[LOG_CFG]
+        else:
+            os.environ[LOG_CFG] = before
 
+
+def _pso(cost, dims: int, particles: int, iters: int, seed: int, verbose: bool):
     np.random.seed(seed)  # noqa: NPY002 - pyswarms draws from the global generator and has no seed argument
     lb, ub = np.zeros(dims), np.ones(dims)
-    opt = ps.single.GlobalBestPSO(n_particles=particles, dimensions=dims, options=OPTIONS, bounds=(lb, ub),
-                                  bh_strategy="reflective", velocity_clamp=(-0.25, 0.25))
-    logging.getLogger("pyswarms").setLevel(logging.WARNING if not verbose else logging.INFO)
+    with _pyswarms_logging():  # pyswarms builds Reporters on import too
+        import pyswarms as ps
+
+        opt = ps.single.GlobalBestPSO(n_particles=particles, dimensions=dims, options=OPTIONS, bounds=(lb, ub),
+                                      bh_strategy="reflective", velocity_clamp=(-0.25, 0.25))
     best_cost, best_pos = opt.optimize(cost, iters=iters, verbose=verbose)
     return best_cost, best_pos, list(opt.cost_history)
 

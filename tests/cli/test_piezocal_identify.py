@@ -14,19 +14,44 @@ PIEZOCAL = Path(sys.executable).parent / "piezocal"
 SIGMA = 1.0 / 3.0  # the MSN-400 emulator's default noise: "1 nm accuracy" as 3 sigma
 
 
-def piezocal(*args, timeout=300):
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout)
+def piezocal(*args, timeout=300, cwd=None):
+    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     d = tmp_path_factory.mktemp("cal")
     data, prof = d / "data.csv", d / "identified.yaml"
-    c = piezocal("collect", "--out", str(data), "--json")
+    c = piezocal("collect", "--out", str(data), "--json", cwd=d)
     assert c.returncode == 0, c.stderr
-    r = piezocal("identify", "--data", str(data), "--out", str(prof), "--json", "--seed", "3")
+    r = piezocal("identify", "--data", str(data), "--out", str(prof), "--json", "--seed", "3", cwd=d)
     assert r.returncode == 0, r.stderr
     return d, data, prof, json.loads(c.stdout), json.loads(r.stdout)
+
+
+def test_collect_and_identify_write_only_what_they_are_asked_to(chain):
+    # pyswarms' default logging config would add ./report.log (and a handler on the root logger)
+    d, data, prof, _, _ = chain
+    assert sorted(p.name for p in d.iterdir()) == sorted([data.name, prof.name])
+
+
+def test_identify_leaves_the_processs_logging_alone(tmp_path, monkeypatch):
+    import logging
+
+    import numpy as np
+
+    from piezod.identify.data import excitation
+    from piezod.identify.pso import identify
+    from piezod.model.simulate import simulate
+
+    monkeypatch.chdir(tmp_path)
+    x = excitation(-10.0, 10.0, 2, 200)
+    y = simulate(load_profile("sim-twin").params, x).y_nm + np.random.default_rng(0).normal(0.0, SIGMA, x.size)
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    identify(x, y, particles=6, iters=2, seed=0)
+    assert list(tmp_path.iterdir()) == []
+    assert root.handlers == handlers and root.level == level
 
 
 def test_identification_recovers_the_twins_parameters(chain):
@@ -102,10 +127,14 @@ def test_the_paper_space_runs_and_writes_a_valid_profile(chain, tmp_path):
     _, data, _, _, normalized = chain
     out = tmp_path / "paper.yaml"
     r = piezocal("identify", "--data", str(data), "--out", str(out), "--json", "--space", "paper", "--seed", "3")
-    assert r.returncode in (0, 1), r.stderr  # 1: the 7-D swarm may stop short of the noise floor
+    # the 7-D swarm wanders along the valley of exact equivalents: on the same budget it stops far
+    # short of the noise floor (1.65 nm against 0.34 nm with this seed; make bench: 0.69-1.22 nm
+    # across seeds), so piezocal says the fit is poor — and still writes the profile it found
+    assert r.returncode == 1, r.stderr
     doc = json.loads(r.stdout)
-    assert doc["space"] == "paper" and doc["rmse_nm"] >= 0.99 * normalized["rmse_nm"]
-    assert load_profile(out).params.n >= 1
+    assert "the fit is poor" in r.stderr and doc["rmse_nm"] > 2 * doc["noise_floor_nm"]
+    assert doc["space"] == "paper" and doc["rmse_nm"] > 2 * normalized["rmse_nm"]
+    assert load_profile(out).params.as_dict() == pytest.approx(doc["paper"])
 
 
 def test_identify_can_record_its_fit_for_rerun(chain, tmp_path):
