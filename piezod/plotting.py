@@ -1,4 +1,8 @@
-"""Plots people would rather see than numbers (PNG, no display needed: the Agg backend)."""
+"""Plots people would rather see than numbers (PNG, no display needed: the Agg backend).
+
+Each ``plot_*`` draws its ``*_figure`` and writes it with ``save``; the figures hold the data as
+given (converted only to the units on the axes), so a test can read a figure's lines back.
+"""
 
 from __future__ import annotations
 
@@ -9,14 +13,31 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from piezod.identify.modes import SweepAnalysis  # noqa: E402
 
 
+def save(fig: Figure, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG and release it."""
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def plot_sweep(path: str | Path, frequency_hz, magnitude_nm, analysis: SweepAnalysis, *,
                drive_amplitude_v: float, title: str) -> Path:
-    """Displacement magnitude [nm] against excitation frequency [kHz], base mode marked."""
-    path = Path(path)
+    """``sweep_figure`` written to ``path``."""
+    return save(sweep_figure(frequency_hz, magnitude_nm, analysis, drive_amplitude_v=drive_amplitude_v, title=title),
+                path)
+
+
+def sweep_figure(frequency_hz, magnitude_nm, analysis: SweepAnalysis, *, drive_amplitude_v: float,
+                 title: str) -> Figure:
+    """Displacement magnitude [nm] against excitation frequency [kHz], shape (F,) each; the modes
+    as vertical lines, the base mode (``analysis.modes[0]``) in red. Line 0: the measured magnitude."""
+    frequency_hz = np.asarray(frequency_hz)
     fig, ax = plt.subplots(figsize=(9, 4.8), dpi=120)
     ax.plot(frequency_hz / 1e3, magnitude_nm, color="tab:blue", lw=1.4, label="measured magnitude")
     for i, mode in enumerate(analysis.modes):
@@ -35,16 +56,21 @@ def plot_sweep(path: str | Path, frequency_hz, magnitude_nm, analysis: SweepAnal
     ax.set_ylim(bottom=0)
     ax.legend(loc="upper left")
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def plot_tracking(path: str | Path, t_s, setpoint_nm, position_nm, error_nm, voltage_v, *, title: str,
                   subtitle: str = "") -> Path:
-    """y and y_m, e and the voltage against time [ms], as the seed's Figures 10–11."""
-    path = Path(path)
-    t_ms = 1e3 * t_s
+    """``tracking_figure`` written to ``path``."""
+    return save(tracking_figure(t_s, setpoint_nm, position_nm, error_nm, voltage_v, title=title, subtitle=subtitle),
+                path)
+
+
+def tracking_figure(t_s, setpoint_nm, position_nm, error_nm, voltage_v, *, title: str, subtitle: str = "") -> Figure:
+    """y and y_m, e and the voltage against time [ms], as the seed's Figures 10–11; arrays (N,).
+
+    Axes 0: y_m (line 0) and y (line 1) [nm]; axes 1: e [nm] (line 0); axes 2: the voltage [V]."""
+    t_ms = 1e3 * np.asarray(t_s)
     fig, ax = plt.subplots(3, 1, figsize=(9, 7.5), dpi=120, sharex=True,
                            gridspec_kw={"height_ratios": [2, 1, 1]})
     ax[0].plot(t_ms, setpoint_nm, color="0.2", lw=1.2, ls="--", label="y_m (reference)")
@@ -61,14 +87,17 @@ def plot_tracking(path: str | Path, t_s, setpoint_nm, position_nm, error_nm, vol
         a.grid(True, alpha=0.3)
     fig.suptitle(title + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def plot_identification(path, t_s, voltage_v, measured_nm, fitted_nm, *, title: str) -> Path:
-    """The measured and fitted hysteresis loops (position [nm] vs voltage [V]) and the residual."""
-    path = Path(path)
+    """``identification_figure`` written to ``path``."""
+    return save(identification_figure(t_s, voltage_v, measured_nm, fitted_nm, title=title), path)
+
+
+def identification_figure(t_s, voltage_v, measured_nm, fitted_nm, *, title: str) -> Figure:
+    """The measured (line 0) and fitted (line 1) hysteresis loops, position [nm] against voltage
+    [V], and the residual [nm] against time [s]; arrays (N,)."""
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.8), dpi=120, gridspec_kw={"width_ratios": [3, 2]})
     ax[0].plot(voltage_v, measured_nm, ".", ms=1.5, color="tab:blue", alpha=0.5, label="measured")
     ax[0].plot(voltage_v, fitted_nm, "-", lw=0.8, color="tab:red", label="identified model")
@@ -83,6 +112,4 @@ def plot_identification(path, t_s, voltage_v, measured_nm, fitted_nm, *, title: 
         a.grid(True, alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return fig
