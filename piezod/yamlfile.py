@@ -1,21 +1,68 @@
 """YAML files validated by pydantic models, with errors that name the file, the line and the field.
 
-Shared by device profiles and the daemon's configuration: ``parse_yaml(text, path, Model,
-make_error)`` loads the text, validates it, and on failure raises ``make_error(path, message,
-field=..., line=...)`` for the most useful of pydantic's errors (an unknown key first: it is
-most often a typo of the key that is then reported missing).
+Shared by device profiles, the daemon's configuration and driver configurations:
+``parse_yaml(text, path, Model, make_error)`` loads the text, validates it, and on failure raises
+``make_error(path, message, field=..., line=...)`` for the most useful of pydantic's errors (an
+unknown key first: it is most often a typo of the key that is then reported missing).
+``read_text`` reads a file with the same kind of error; ``load_mapping`` reads a YAML file that
+must hold a mapping, for configurations the reader does not validate itself (a driver's).
 """
 
 from __future__ import annotations
 
 import difflib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from piezod.errors import PiezodError
+
 M = TypeVar("M", bound=BaseModel)
+
+
+class YamlFileError(PiezodError, ValueError):
+    """A YAML file that cannot be used; names the file, and the line and field where known."""
+
+    def __init__(self, path: str, message: str, *, field: str | None = None, line: int | None = None) -> None:
+        self.path, self.field, self.line = path, field, line
+        where = path if line is None else f"{path}:{line}"
+        super().__init__(f"{where}: {message if field is None else f'{field}: {message}'}")
+
+
+def read_text(path: str | Path, make_error: Callable[..., Exception] = YamlFileError) -> str:
+    """The file's text (UTF-8), or ``make_error(path, what)`` when it is missing, a directory,
+    unreadable or not UTF-8."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise make_error(str(path), "file not found") from None
+    except IsADirectoryError:
+        raise make_error(str(path), "is a directory, not a file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise make_error(str(path), f"cannot be read: {exc}") from None
+
+
+def load_mapping(path: str | Path, make_error: Callable[..., Exception] = YamlFileError) -> dict[str, Any]:
+    """A YAML file holding a mapping (an empty file is {}); errors name the file and the line."""
+    text = read_text(path, make_error)
+    data = _load(text, str(path), make_error)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise make_error(str(path), f"a YAML mapping is needed, got {type(data).__name__}")
+    return data
+
+
+def _load(text: str, path: str, make_error: Callable[..., Exception]) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise make_error(path, f"not valid YAML: {problem}", line=None if mark is None else mark.line + 1) from None
 
 
 def line_index(text: str) -> dict[tuple[str, ...], int]:
@@ -80,12 +127,7 @@ def first_error(exc: ValidationError) -> tuple[dict, tuple[str, ...]]:
 def parse_yaml(text: str, path: str, model: type[M], make_error: Callable[..., Exception],
                empty_ok: bool = False) -> tuple[M, dict[tuple[str, ...], int]]:
     """Validate YAML text against model; returns (instance, line index)."""
-    try:
-        data: Any = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise make_error(path, f"not valid YAML: {problem}", line=None if mark is None else mark.line + 1) from None
+    data = _load(text, path, make_error)
     if data is None and empty_ok:
         data = {}
     if not isinstance(data, dict):

@@ -1,6 +1,9 @@
-"""piezocal: the calibration tool. Subcommands: sweep (find the excitation frequency), check
-(BIBO class of profiles), simulate (a lockstep tracking run on the simulated rig); collect and
-identify arrive with their issue."""
+"""piezocal: the calibration tool (docs/piezocal.md, docs/identify.md).
+
+Subcommands: check (the BIBO class of profiles), sweep (find the excitation frequency), collect
+(record identification data on a rig), identify (a profile from that data), simulate (a lockstep
+tracking run on the simulated rig). Each parses its arguments, calls the core, and prints; exit
+0 ok, 1 the verdict failed, 2 bad input."""
 
 from __future__ import annotations
 
@@ -14,10 +17,11 @@ from pathlib import Path
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
-from piezod.driver import DriverConfigError, DriverNotFoundError, UnsupportedError, create_driver
+from piezod.driver import Driver, DriverConfigError, DriverNotFoundError, UnsupportedError, create_driver
 from piezod.errors import ProfileError
 from piezod.model.check import ProfileCheck, check_profile
 from piezod.model.profile import load_profile
+from piezod.yamlfile import YamlFileError, load_mapping
 
 
 def _fmt(v: float | None, unit: str = "") -> str:
@@ -87,31 +91,26 @@ def _fail(command: str, message: str) -> int:
     return EXIT_BAD_INPUT
 
 
-def _load_yaml_mapping(path: str) -> dict:
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = yaml.safe_load(fh) or {}
-    except FileNotFoundError:
-        raise ProfileError(path, "file not found") from None
-    except yaml.YAMLError as exc:
-        raise ProfileError(path, f"not valid YAML: {exc}") from None
-    if not isinstance(data, dict):
-        raise ProfileError(path, "a driver config is a YAML mapping")
-    return data
+def _add_driver_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--driver", default="sim", help="installed driver name (default: sim)")
+    parser.add_argument("--driver-config", metavar="FILE.yaml", help="the driver's configuration (a YAML mapping)")
 
 
-def _open_driver(args: argparse.Namespace, capability: str, what: str):
+def _open_driver(args: argparse.Namespace, capability: str, what: str) -> tuple[Driver, dict]:
     """The driver named by --driver, opened with --driver-config; refuses one without ``capability``.
-    Returns (driver, capabilities, config); the caller closes the driver (``with driver:``)."""
-    config = _load_yaml_mapping(args.driver_config) if args.driver_config else {}
+    Returns (driver, config); the caller closes the driver (``with driver:``). Errors in the file
+    name it: ``<file>: <what>``."""
+    path = args.driver_config
+    config = load_mapping(path) if path else {}
     driver = create_driver(args.driver)
-    caps = driver.open(config)
+    try:
+        caps = driver.open(config)
+    except DriverConfigError as exc:
+        raise DriverConfigError(f"{path}: {exc}" if path else str(exc)) from None
     if not getattr(caps, capability):
         driver.close()
         raise UnsupportedError(f"driver {args.driver!r} cannot {what}")
-    return driver, caps, config
+    return driver, config
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -124,11 +123,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      "0 < from < to and at least 3 points")
     freqs = np.linspace(args.f_from, args.f_to, args.points)
     try:
-        driver, _, _ = _open_driver(args, "sweep", "sweep")
+        driver, _ = _open_driver(args, "sweep", "sweep")
         with driver:
             driver.start()
             result = driver.sweep(freqs, args.amplitude)
-    except (DriverNotFoundError, DriverConfigError, UnsupportedError, ProfileError) as exc:
+    except (DriverNotFoundError, DriverConfigError, UnsupportedError, YamlFileError) as exc:
         return _fail("sweep", str(exc))
     analysis = find_modes(result.frequency_hz, result.magnitude_nm)
     if args.out:
@@ -168,11 +167,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from piezod.control import ControllerConfigError, make_controller
+    from piezod.control.fl import noise_floor_nm
     from piezod.control.metrics import tracking_metrics
     from piezod.control.trajectory import TrajectoryError, named_or_file
     from piezod.model.profile import profile_mapping, with_mismatch
     from piezod.runtime.lockstep import run_lockstep
-    from piezod_sim import SimDriver
 
     if not (math.isfinite(args.rate) and 0 < args.rate <= 100_000):
         return _fail("simulate", f"--rate {args.rate:g}: needs 0 < rate <= 100000 Hz (the sensor's rate)")
@@ -195,18 +194,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             raise ControllerConfigError("--lambda applies to --controller fl only")
         controller = make_controller(args.controller, profile, dt, **options)
         twin = with_mismatch(load_profile(args.twin) if args.twin else profile, args.mismatch)
-        driver = SimDriver()
-        sensor = {"seed": args.seed}
-        if args.noise is not None:
-            sensor["noise_rms_nm"] = args.noise
-        driver.open({"profile": profile_mapping(twin), "sensor": sensor, "fidelity": args.fidelity})
+        driver = create_driver("sim")
+        noise = args.noise
+        driver.open({"profile": profile_mapping(twin), "sensor": {"seed": args.seed, "noise_rms_nm": noise},
+                     "fidelity": args.fidelity})
         driver.start()
         run = run_lockstep(driver, controller, traj, profile, args.rate)
         driver.close()
-    except (ProfileError, TrajectoryError, ControllerConfigError, DriverConfigError) as exc:
+    except (ProfileError, TrajectoryError, ControllerConfigError, DriverConfigError, DriverNotFoundError) as exc:
         return _fail("simulate", str(exc))
     m = tracking_metrics(run)
-    noise = driver.config.sensor.noise_rms_nm
     if args.rrd:
         from piezod.runlog.recorder import RunRecorder
 
@@ -223,10 +220,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         rec.event(float(cols["t_s"][-1]), "run finished: " + json.dumps(figures))
         rec.close()
     desc = controller.describe()
-    floor = None
-    if args.controller == "fl":
-        lt = desc["lambda_dt"]
-        floor = noise * math.sqrt(lt / (2 - lt))
+    floor = noise_floor_nm(noise, desc["lambda_dt"]) if args.controller == "fl" else None
     doc = {**m, "noise_floor_nm": floor, "noise_rms_nm": noise, "trajectory": traj.spec(), "controller": desc,
            "rate_hz": args.rate, "mismatch_pct": args.mismatch, "seed": args.seed, "profile": profile.name,
            "fidelity": args.fidelity}
@@ -275,40 +269,21 @@ def _parse_range(text: str) -> tuple[float, float]:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from piezod.identify.data import excitation, write_csv
-    from piezod.identify.modes import find_modes
+    from piezod.identify.collect import CollectError, collect
 
     try:
-        driver, caps, config = _open_driver(args, "acquire", "acquire a block")
+        range_v = _parse_range(args.range) if args.range else None
+        driver, config = _open_driver(args, "acquire", "acquire a block")
         with driver:
-            lo, hi = _parse_range(args.range) if args.range else caps.voltage_range_v
-            if lo < caps.voltage_range_v[0] or hi > caps.voltage_range_v[1]:
-                raise ValueError(f"--range {lo:g}:{hi:g} V is outside the driver's {caps.voltage_range_v} V")
-            if args.cycles < 1 or args.points < 50:
-                raise ValueError("--cycles must be >= 1 and --points >= 50")
-            driver.start()
-            settings = {"piezocal": "collect", "driver": args.driver, "driver_config": config,
-                        "range_v": [lo, hi], "cycles": args.cycles, "rate_hz": args.rate,
-                        "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "delay_s": caps.sensor_delay_s}
-            if caps.sweep and not args.no_sweep:
-                f0 = getattr(driver, "excitation_hz", 215e3)
-                sw = driver.sweep(np.linspace(0.7 * f0, 1.3 * f0, 121), 0.5 * max(abs(lo), abs(hi)))
-                modes = find_modes(sw.frequency_hz, sw.magnitude_nm)
-                if modes.modes and modes.base.q_estimate:
-                    b = modes.base
-                    settings.update(base_mode_hz=b.frequency_hz, q=b.q_estimate,
-                                    lag_s=b.q_estimate / (math.pi * b.frequency_hz))
-                driver.write(getattr(driver, "time_s", 0.0), 1.0 / args.rate, 0.5 * (lo + hi))
-            wave = excitation(lo, hi, args.cycles, args.points)
-            block = driver.acquire(wave, args.rate)
-    except (DriverNotFoundError, DriverConfigError, UnsupportedError, ProfileError, ValueError) as exc:
+            data = collect(driver, range_v=range_v, cycles=args.cycles, points=args.points, rate_hz=args.rate,
+                           sweep=not args.no_sweep,
+                           provenance={"piezocal": "collect", "driver": args.driver, "driver_config": config})
+    except (DriverNotFoundError, DriverConfigError, UnsupportedError, YamlFileError, CollectError, ValueError) as exc:
         return _fail("collect", str(exc))
-    settings["samples"] = int(block.t_s.size)
-    write_csv(args.out, block.t_s - block.t_s[0], block.voltage_v, block.position_nm, settings)
-    doc = {"out": args.out, "samples": int(block.t_s.size), "duration_s": float(block.t_s[-1] - block.t_s[0]),
-           "range_v": [lo, hi], **{k: settings[k] for k in ("lag_s", "base_mode_hz", "q", "delay_s") if k in settings}}
+    data.write_csv(args.out)
+    lo, hi = data.settings["range_v"]
+    doc = {"out": args.out, "samples": int(data.t_s.size), "duration_s": data.duration_s, "range_v": [lo, hi],
+           **{k: data.settings[k] for k in ("lag_s", "base_mode_hz", "q", "delay_s") if k in data.settings}}
     print(json.dumps(doc, indent=2) if args.json else
           f"wrote {args.out}: {doc['samples']} samples over {doc['duration_s']:.3g} s, {lo:g} .. {hi:g} V")
     return EXIT_OK
@@ -316,13 +291,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def cmd_identify(args: argparse.Namespace) -> int:
     import numpy as np
-    import yaml
 
+    from piezod.identify.calibrate import identified_profile, identify_dataset
     from piezod.identify.data import DataError, read_csv
-    from piezod.identify.pso import identify, identify_paper, noise_floor_nm
-    from piezod.model.loops import hysteresis_ratio
-    from piezod.model.profile import parse_mapping
-    from piezod.model.stability import classify
+    from piezod.model.profile import write_profile
 
     try:
         data = read_csv(args.data)
@@ -332,49 +304,19 @@ def cmd_identify(args: argparse.Namespace) -> int:
         return _fail("identify", "--particles must be >= 2 and --iters >= 1")
     if args.n_fixed is not None and not (math.isfinite(args.n_fixed) and args.n_fixed >= 1):
         return _fail("identify", f"--n-fixed {args.n_fixed}: n >= 1")
-    x, y = data.voltage_v, data.displacement_nm
-    noise = noise_floor_nm(y)
-    t0 = time.perf_counter()
-    if args.space == "paper":
-        p, rmse, hist = identify_paper(x, y, args.particles, args.iters, args.seed, verbose=not args.json)
-        report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
-        params = p
-        q = p.normalized()
-    else:
-        res = identify(x, y, args.n_fixed, args.particles, args.iters, args.seed, verbose=not args.json)
-        q = res.polished.params
-        params = q.paper()
-        rmse = res.polished.rmse_nm
-        report = {"space": "normalized", "pso_rmse_nm": res.pso.rmse_nm, "pso": res.pso.params.as_dict(),
-                  "polished_rmse_nm": rmse, "relative_std_errors": res.std_errors, "weakly_identified": res.weak,
-                  "evaluations": res.evaluations, "history_rmse_nm": res.history}
-    wall = time.perf_counter() - t0
-    lo, hi = data.settings.get("range_v", [float(x.min()), float(x.max())])
-    stab = classify(params)
-    ratio = hysteresis_ratio(params, lo, hi)
+    ident = identify_dataset(data, space=args.space, n_fixed=args.n_fixed, particles=args.particles,
+                             iters=args.iters, seed=args.seed, verbose=not args.json)
     name = args.name or Path(args.out).stem
-    fit = {"rmse_nm": rmse, "nrmse": rmse / float(np.ptp(y)), "noise_floor_nm": noise, "samples": int(x.size)}
-    mapping = {
-        "spec": 1, "name": name,
-        "description": f"identified by piezocal identify from {Path(args.data).name}",
-        "source": f"piezocal identify --data {args.data} (sha256 {data.sha256[:16]}...), {time.strftime('%Y-%m-%d')}",
-        "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": [float(lo), float(hi)], "z_init": 0.0,
-        "bouc_wen": params.as_dict(),
-        "dynamics": {"lag_s": float(data.settings.get("lag_s", 0.0)),
-                     "delay_s": float(data.settings.get("delay_s", 0.0))},
-        "provenance": {"data_file": str(args.data), "data_sha256": data.sha256, "collect": data.settings,
-                       "identify": {"space": args.space, "particles": args.particles, "iters": args.iters,
-                                    "seed": args.seed, "n_fixed": args.n_fixed},
-                       "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fit": fit, "normalized": q.as_dict()},
-    }
     try:
-        parse_mapping(mapping, args.out)  # what the daemon and piezocal check will load
+        profile = identified_profile(data, ident, name, args.out)
     except ProfileError as exc:
         return _fail("identify", f"the identified profile does not validate: {exc}")
-    header = "# written by piezocal identify; see provenance\n"
-    Path(args.out).write_text(header + yaml.safe_dump(mapping, sort_keys=False))
-    doc = {"out": args.out, **fit, "wall_s": wall, "class": stab.bw_class, "bibo_stable": stab.bibo_stable,
-           "hysteresis_ratio": ratio, "normalized": q.as_dict(), "paper": params.as_dict(), **report}
+    write_profile(args.out, profile, header="# written by piezocal identify; see provenance\n")
+    x, y = data.voltage_v, data.displacement_nm
+    params, q, rmse, noise = ident.params, ident.normalized, ident.rmse_nm, ident.noise_floor_nm
+    doc = {"out": args.out, **ident.fit, "wall_s": ident.wall_s, "class": ident.stability.bw_class,
+           "bibo_stable": ident.stability.bibo_stable, "hysteresis_ratio": ident.hysteresis_ratio,
+           "normalized": q.as_dict(), "paper": params.as_dict(), **ident.report}
     if args.plot or args.rrd:
         from piezod.model.simulate import simulate
 
@@ -391,7 +333,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         rec = RunRecorder(args.rrd, f"identify-{name}", "x", {
             "profile": name, "controller": {"controller": "none (identification data)"},
             "trajectory": {"kind": "collected data", "file": str(args.data), "sha256": data.sha256},
-            "driver": data.settings.get("driver", "unknown"), "fit": fit, "normalized": q.as_dict(),
+            "driver": data.settings.get("driver", "unknown"), "fit": ident.fit, "normalized": q.as_dict(),
             "source": "piezocal identify: position/measured is the data, position/setpoint the identified model"},
             float(data.t_s[0]))
         rec.write({"t_s": data.t_s, "position_nm": y, "setpoint_nm": fitted.y_nm, "error_nm": y - fitted.y_nm,
@@ -403,23 +345,29 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(json.dumps(_json_safe({k: v for k, v in doc.items() if k != "history_rmse_nm"} |
                                     {"history_rmse_nm": doc.get("history_rmse_nm")}), indent=2))
     else:
-        print(f"\nidentified {args.out} in {wall:.2f} s ({args.space} space, "
-              f"{args.particles} particles x {args.iters})")
-        print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {fit['nrmse']:.3g}; noise floor in the data {noise:.4g} nm")
-        if args.space != "paper":
-            print(f"  swarm        RMSE {report['pso_rmse_nm']:.4g} nm; polished {rmse:.4g} nm")
-            print("  normalized   " + ", ".join(f"{k} = {v:.6g} (+-{100 * res.std_errors.get(k, 0):.2g} %)"
-                                               for k, v in q.as_dict().items() if k in res.std_errors or k == "n"))
-            if res.weak:
-                print(f"  weakly identified by this excitation: {', '.join(res.weak)}")
-        print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in params.as_dict().items()))
-        print(f"  class        {stab.bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else
-              f"  class        {stab.bw_class}")
-    if rmse > 2.0 * max(noise, 1e-12):
+        _print_identification(args, ident)
+    if not ident.fit_ok:
         print(f"piezocal identify: the model leaves {rmse:.3g} nm rms, twice the data's noise ({noise:.3g} nm): "
               "the fit is poor", file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _print_identification(args: argparse.Namespace, ident) -> None:
+    q, rmse, ratio = ident.normalized, ident.rmse_nm, ident.hysteresis_ratio
+    print(f"\nidentified {args.out} in {ident.wall_s:.2f} s ({args.space} space, "
+          f"{args.particles} particles x {args.iters})")
+    print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {ident.nrmse:.3g}; noise floor in the data "
+          f"{ident.noise_floor_nm:.4g} nm")
+    if args.space != "paper":
+        print(f"  swarm        RMSE {ident.report['pso_rmse_nm']:.4g} nm; polished {rmse:.4g} nm")
+        print("  normalized   " + ", ".join(f"{k} = {v:.6g} (+-{100 * ident.std_errors.get(k, 0):.2g} %)"
+                                           for k, v in q.as_dict().items() if k in ident.std_errors or k == "n"))
+        if ident.weak:
+            print(f"  weakly identified by this excitation: {', '.join(ident.weak)}")
+    print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in ident.params.as_dict().items()))
+    bw_class = ident.stability.bw_class
+    print(f"  class        {bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else f"  class        {bw_class}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -443,8 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
         "the base mode (largest displacement) is the frequency to excite. Exit 0 when a mode is found, "
         "1 when none is, 2 on bad input.",
     )
-    sweep.add_argument("--driver", default="sim", help="installed driver name (default: sim)")
-    sweep.add_argument("--driver-config", metavar="FILE.yaml", help="the driver's configuration")
+    _add_driver_args(sweep)
     sweep.add_argument("--from", dest="f_from", type=float, default=1_000.0, metavar="HZ",
                        help="first frequency [Hz] (default 1000)")
     sweep.add_argument("--to", dest="f_to", type=float, default=500_000.0, metavar="HZ",
@@ -474,8 +421,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--mismatch", type=float, default=0.0, metavar="PCT",
                      help="per cent between the profile and the twin's truth (default 0)")
     sim.add_argument("--seed", type=int, default=0, help="the sensor noise seed")
-    sim.add_argument("--noise", type=float, metavar="NM", help="sensor noise rms [nm] (default 1/3: 1 nm "
-                     "accuracy as 3 sigma)")
+    sim.add_argument("--noise", type=float, default=1.0 / 3.0, metavar="NM",
+                     help="sensor noise rms [nm] (default 1/3: the MSN-400's 1 nm accuracy as 3 sigma)")
     sim.add_argument("--profile", default="lab-plate", help="the controller's profile (default lab-plate)")
     sim.add_argument("--duration", type=float, metavar="S", help="run length [s] (default: the trajectory's)")
     sim.add_argument("--fidelity", choices=["envelope", "carrier"], default="envelope")
@@ -486,8 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print one JSON document")
     sim.set_defaults(func=cmd_simulate)
     col = sub.add_parser("collect", help="record identification data: the full-range excitation with minor loops")
-    col.add_argument("--driver", default="sim")
-    col.add_argument("--driver-config", metavar="FILE.yaml")
+    _add_driver_args(col)
     col.add_argument("--out", required=True, metavar="FILE.csv")
     col.add_argument("--range", metavar="MIN:MAX", help="voltage range [V] (default: the driver's)")
     col.add_argument("--cycles", type=int, default=2, help="full-range cycles before the minor loops (default 2)")

@@ -53,6 +53,18 @@ class ControllerConfigError(PiezodError, ValueError):
     """A controller setting out of its domain; names it."""
 
 
+def noise_floor_nm(sensor_noise_nm: float, lambda_dt: float) -> float:
+    """The closed-loop error noise [nm] of the discrete law under white sensor noise of σ [nm] rms.
+
+    e_{k+1} = (1 − λT) e_k − λT·n_k (the law acts on the noisy reading) has the stationary variance
+    σ²·λT²/(1 − (1 − λT)²), i.e. σ·sqrt(λT/(2 − λT)): 0.58 σ at the default λT = 0.5 (0.19 nm for
+    the MSN-400's 1/3 nm), σ at λT = 1 (docs/science.md#the-control-law-and-its-misprint).
+    """
+    if not 0 < lambda_dt < 2:
+        raise ControllerConfigError(f"lambda*dt = {lambda_dt:g}: the noise floor needs 0 < lambda*dt < 2")
+    return sensor_noise_nm * math.sqrt(lambda_dt / (2.0 - lambda_dt))
+
+
 @nb.njit(cache=True)
 def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
     """One tick of the discrete FL law; returns Δx [V]. See the module docstring."""

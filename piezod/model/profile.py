@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, create_model, fi
 
 from piezod.errors import ParameterError, ProfileError
 from piezod.model.params import PAPER_FIELDS, BoucWenParams
-from piezod.yamlfile import line_of, parse_yaml
+from piezod.yamlfile import line_of, parse_yaml, read_text
 
 SPEC_VERSION = 1
 PROFILES_DIR = Path(__file__).resolve().parents[2] / "profiles"
@@ -121,6 +121,14 @@ def profile_mapping(profile: Profile) -> dict:
     }
 
 
+def write_profile(path: str | Path, profile: Profile, header: str = "") -> Path:
+    """Write ``profile`` as its YAML file (``load_profile`` reads it back), after ``header``
+    (comment lines, each starting with ``#``)."""
+    path = Path(path)
+    path.write_text(header + yaml.safe_dump(profile_mapping(profile), sort_keys=False), encoding="utf-8")
+    return path
+
+
 def parse_mapping(data: dict, path: str = "<mapping>") -> Profile:
     """Validate a profile given as a mapping (e.g. inline in a driver config)."""
     return parse_profile(yaml.safe_dump(data, sort_keys=False), path)
@@ -172,10 +180,4 @@ def resolve_profile_path(name_or_path: str | Path) -> Path:
 def load_profile(name_or_path: str | Path) -> Profile:
     """Load a profile by path, or by name from the shipped profiles/ folder."""
     path = resolve_profile_path(name_or_path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ProfileError(str(path), "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProfileError(str(path), f"cannot be read: {exc}") from None
-    return parse_profile(text, str(path))
+    return parse_profile(read_text(path, ProfileError), str(path))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from piezod.control import ControllerConfigError, FeedbackLinearization
+from piezod.control.fl import noise_floor_nm
 from piezod.control.trajectory import PAPER, Staircase
 from piezod.model import simulate
 from piezod.runtime.lockstep import run_lockstep
@@ -64,10 +65,19 @@ def test_error_after_the_transient_is_at_the_noise_floor(make_rig, make_exact_pr
     run = run_lockstep(d, fl(prof, lam_dt), traj, prof, RATE)
     true_err = np.asarray(d.true_log) - traj.position_nm(run["measured_at_s"])
     after = run["t_s"] >= 0.02  # the first period holds the initial transient
-    floor = sigma * math.sqrt(lam_dt / (2 - lam_dt))  # REFERENCE.md §3
+    floor = noise_floor_nm(sigma, lam_dt)  # sigma sqrt(lambda T / (2 - lambda T))
     rms = np.sqrt(np.mean(true_err[after] ** 2))
     assert rms <= 1.5 * floor
     assert rms >= 0.5 * floor  # the noise does reach the plate: the floor is real, not luck
+
+
+def test_the_noise_floor_formula():
+    # e_{k+1} = (1 - lT) e_k - lT n_k: variance lT^2 s^2 / (1 - (1 - lT)^2) = s^2 lT / (2 - lT)
+    assert noise_floor_nm(1.0 / 3.0, 0.5) == pytest.approx(1.0 / 3.0 / math.sqrt(3.0))  # 0.19 nm (README)
+    assert noise_floor_nm(0.5, 1.0) == pytest.approx(0.5)  # deadbeat: the sensor noise itself
+    for lam_dt in (0.0, 2.0):
+        with pytest.raises(ControllerConfigError, match="0 < lambda\\*dt < 2"):
+            noise_floor_nm(0.5, lam_dt)
 
 
 def test_lambda_dt_limit_is_enforced(make_exact_profile):
