@@ -36,6 +36,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 test: lint
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
