@@ -6,10 +6,14 @@ position_nm) with linear or previous-value interpolation. The seed gives no peri
 defaults are a 20 ms period for both paper trajectories (50 Hz), 5 ms per trapezoid segment.
 
 Specs load from YAML or JSON (``{kind: square, low_nm: 0, high_nm: 10, period_s: 0.02,
-duration_s: 0.08}``), tables from CSV with the header ``t_s,position_nm``. ``validate`` checks a
-trajectory against the device and loop before it reaches the loop: finite, inside the reachable
-range and position limits, no faster than the slew limit allows, bounded duration and size;
-errors name the field and the constraint.
+duration_s: 0.08}``), tables from CSV with the header ``t_s,position_nm``; spec values are
+strictly typed (``"50"`` and ``true`` are not numbers). ``validate`` checks a trajectory against
+the device and loop before it reaches the loop — bounded duration and size; fundamental below the
+loop's Nyquist frequency and within the plate's band 1/(2π·lag_s), every piece at least one tick
+long (``check_content``); then, on the very samples the loop takes (``reference_nm``: each tick's
+reference instant, the sensor latency's offset included), finite, inside the reachable range and
+position limits, no faster than the slew limit allows — and returns those samples. Errors name
+the field and the limit.
 
 At a discontinuity (the square's edges) ẏ_m is a Dirac impulse; ``rate_nm_per_s`` returns 0
 there. The loop uses the discrete-time rate (y_m(t + dt) − y_m(t))/dt, which is exact for steps.
@@ -21,6 +25,8 @@ import abc
 import csv
 import json
 import math
+import numbers
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -46,15 +52,22 @@ class TrajectoryError(PiezodError, ValueError):
 
 
 def _finite(name: str, v: Any) -> float:
-    if isinstance(v, bool):
-        raise TrajectoryError(name, f"a number is needed, got {v!r}")
+    """A real number as float: int or float (numpy's too), never a bool or a string ("50" is not 50)."""
+    if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real):
+        raise TrajectoryError(name, f"a number is needed, got {_brief(v)} ({type(v).__name__})")
     try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise TrajectoryError(name, f"a number is needed, got {v!r}") from None
-    if not math.isfinite(v):
-        raise TrajectoryError(name, f"must be finite, got {v!r}")
-    return v
+        x = float(v)
+    except OverflowError:
+        digits = int(abs(int(v)).bit_length() * math.log10(2)) + 1
+        raise TrajectoryError(name, f"must be finite, got an integer of about {digits} digits") from None
+    if not math.isfinite(x):
+        raise TrajectoryError(name, f"must be finite, got {x!r}")
+    return x
+
+
+def _brief(v: Any, n: int = 40) -> str:
+    text = repr(v)
+    return text if len(text) <= n else text[:n - 3] + "..."
 
 
 def _positive(name: str, v: Any) -> float:
@@ -82,6 +95,17 @@ class Trajectory(abc.ABC):
     def jumps_s(self) -> np.ndarray:
         """Times [s] in [0, duration] where y_m jumps (ẏ_m is an impulse there); none by default."""
         return np.empty(0)
+
+    def fundamental(self) -> tuple[str, float, str] | None:
+        """A periodic kind's (spec field, fundamental frequency [Hz], how the spec gives it); None
+        for the others. ``check_content`` holds it against the loop's Nyquist frequency and the
+        plate's band."""
+        return None
+
+    def segments(self) -> list[tuple[str, float, str]]:
+        """(spec field, duration [s], what) of each piece of the shape the loop must resolve: at
+        least one tick each (``check_content``)."""
+        return []
 
     @abc.abstractmethod
     def rate_nm_per_s(self, t) -> np.ndarray: ...
@@ -134,6 +158,13 @@ class Square(Trajectory):
         return {"kind": self.kind, "low_nm": self.low_nm, "high_nm": self.high_nm, "period_s": self.period_s_,
                 "duty": self.duty, "duration_s": self.duration_s}
 
+    def fundamental(self):
+        return "period_s", 1.0 / self.period_s_, f"period_s = {self.period_s_:.6g} s ({1.0 / self.period_s_:.6g} Hz)"
+
+    def segments(self):
+        return [("duty", self.duty * self.period_s_, "the high part duty·period_s"),
+                ("duty", (1.0 - self.duty) * self.period_s_, "the low part (1 − duty)·period_s")]
+
 
 @dataclass(frozen=True)
 class Trapezoid(Trajectory):
@@ -177,6 +208,14 @@ class Trapezoid(Trajectory):
     def _rate_field(self) -> str:
         return "rise_s"
 
+    def fundamental(self):
+        p = self.period_s
+        return "rise_s", 1.0 / p, (f"the period rise_s + hold_high_s + fall_s + hold_low_s = {p:.6g} s "
+                                   f"({1.0 / p:.6g} Hz)")
+
+    def segments(self):
+        return [(name, getattr(self, name), name) for name in ("rise_s", "hold_high_s", "fall_s", "hold_low_s")]
+
 
 @dataclass(frozen=True)
 class Sine(Trajectory):
@@ -207,6 +246,9 @@ class Sine(Trajectory):
     def _rate_field(self) -> str:
         return "frequency_hz"
 
+    def fundamental(self):
+        return "frequency_hz", self.frequency_hz, f"frequency_hz = {self.frequency_hz:.6g} Hz"
+
 
 @dataclass(frozen=True)
 class Triangle(Trajectory):
@@ -234,6 +276,9 @@ class Triangle(Trajectory):
     def spec(self) -> dict:
         return {"kind": self.kind, "low_nm": self.low_nm, "high_nm": self.high_nm, "period_s": self.period_s_,
                 "duration_s": self.duration_s}
+
+    def fundamental(self):  # its half periods last a tick or more when this is below Nyquist
+        return "period_s", 1.0 / self.period_s_, f"period_s = {self.period_s_:.6g} s ({1.0 / self.period_s_:.6g} Hz)"
 
 
 @dataclass(frozen=True)
@@ -264,6 +309,9 @@ class Staircase(Trajectory):
 
     def _rate_field(self) -> str:
         return "levels_nm"
+
+    def segments(self):
+        return [("step_s", self.step_s, "a step step_s")] if len(self.levels_nm) > 1 else []
 
 
 @dataclass(frozen=True)
@@ -324,13 +372,15 @@ def from_spec(spec: Any, source: str | None = None) -> Trajectory:
     """Build a trajectory from a spec mapping; unknown kinds and fields are errors naming them."""
     if not isinstance(spec, dict):
         raise TrajectoryError("spec", f"a mapping with a 'kind' is needed, got {type(spec).__name__}", source)
-    kind = spec.get("kind")
-    if kind not in _FIELDS:
-        raise TrajectoryError("kind", f"unknown kind {kind!r}; known: {', '.join(_FIELDS)}", source)
+    if "kind" not in spec:
+        raise TrajectoryError("kind", f"required; one of {', '.join(_FIELDS)}", source)
+    kind = spec["kind"]
+    if not isinstance(kind, str) or kind not in _FIELDS:
+        raise TrajectoryError("kind", f"unknown kind {_brief(kind)}; known: {', '.join(_FIELDS)}", source)
     allowed = _FIELDS[kind]
     for key in spec:
         if key != "kind" and key not in allowed:
-            raise TrajectoryError(key, f"not a field of a {kind} trajectory; fields: {', '.join(allowed)}",
+            raise TrajectoryError(str(key), f"not a field of a {kind} trajectory; fields: {', '.join(allowed)}",
                                   source)
     try:
         values: dict[str, Any] = {}
@@ -343,12 +393,14 @@ def from_spec(spec: Any, source: str | None = None) -> Trajectory:
             elif typ == "+":
                 values[key] = _positive(key, v)
             elif typ == "s":
-                if v not in ("linear", "previous"):
-                    raise TrajectoryError(key, f"'linear' or 'previous', got {v!r}")
+                if not isinstance(v, str) or v not in ("linear", "previous"):
+                    raise TrajectoryError(key, f"'linear' or 'previous', got {_brief(v)}")
                 values[key] = v
             elif typ == "list":
-                if not isinstance(v, list) or not v:
+                if not isinstance(v, list | tuple) or not v:
                     raise TrajectoryError(key, "a non-empty list of positions [nm]")
+                if len(v) > MAX_TABLE_POINTS:
+                    raise TrajectoryError(key, f"{len(v)} levels exceed the limit of {MAX_TABLE_POINTS}")
                 values[key] = tuple(_finite(f"{key}[{i}]", x) for i, x in enumerate(v))
             elif typ == "table":
                 values[key] = v
@@ -382,7 +434,7 @@ def _build(kind: str, v: dict[str, Any]) -> Trajectory:
 
 
 def _table_arrays(points) -> tuple[np.ndarray, np.ndarray]:
-    if not isinstance(points, list) or not points:
+    if not isinstance(points, list | tuple) or not points:
         raise TrajectoryError("points", "a non-empty list of [t_s, position_nm] pairs")
     if len(points) > MAX_TABLE_POINTS:
         raise TrajectoryError("points", f"{len(points)} points exceed the limit of {MAX_TABLE_POINTS}")
@@ -390,7 +442,7 @@ def _table_arrays(points) -> tuple[np.ndarray, np.ndarray]:
     y = np.empty(len(points))
     for i, p in enumerate(points):
         if not isinstance(p, list | tuple) or len(p) != 2:
-            raise TrajectoryError(f"points[{i}]", f"a [t_s, position_nm] pair, got {p!r}")
+            raise TrajectoryError(f"points[{i}]", f"a [t_s, position_nm] pair, got {_brief(p)}")
         t[i] = _finite(f"points[{i}].t_s", p[0])
         y[i] = _finite(f"points[{i}].position_nm", p[1])
     return t, y
@@ -417,6 +469,16 @@ def make_table(t_s, position_nm, interpolation: str = "linear", duration_s: floa
                  duration_s=float(t[-1]) if duration_s is None else float(duration_s))
 
 
+class _SpecLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that reads ``1e-3`` as a number, as YAML 1.2 and JSON do (YAML 1.1 wants a
+    dot, and the string "1e-3" would now be refused: from_spec does not coerce strings)."""
+
+
+_SpecLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
+
+
 def load_trajectory(path: str | Path) -> Trajectory:
     """A spec file (.yaml/.yml/.json) or a CSV table (header t_s,position_nm)."""
     path = Path(path)
@@ -429,11 +491,13 @@ def load_trajectory(path: str | Path) -> Trajectory:
         raise TrajectoryError("file", f"cannot be read: {exc}", src) from None
     if path.suffix.lower() == ".csv":
         return _load_csv(text, src)
+    what = "JSON" if path.suffix.lower() == ".json" else "YAML"
     try:
-        spec = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+        spec = json.loads(text) if what == "JSON" else yaml.load(text, Loader=_SpecLoader)  # a SafeLoader
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise TrajectoryError("file", f"not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}",
-                              src) from None
+        raise TrajectoryError("file", f"not valid {what}: {exc}", src) from None
+    except (RecursionError, ValueError) as exc:  # nested thousands deep; an integer beyond 4300 digits
+        raise TrajectoryError("file", f"not valid {what}: {type(exc).__name__}", src) from None
     return from_spec(spec, source=src)
 
 
@@ -474,7 +538,14 @@ def named_or_file(name_or_path: str) -> Trajectory:
 
 @dataclass(frozen=True)
 class TrajectoryLimits:
-    """What a trajectory must respect. Positions [nm], slew [V/s], gain [nm/V], dt [s]."""
+    """What a trajectory must respect, and where the loop samples it.
+
+    position_min_nm, position_max_nm [nm]: the reach ∩ the position limits; slew_v_per_s [V/s];
+    gain_min_nm_per_v [nm/V]: the smallest slope αk (class I), for the slew check; dt_s [s]: the
+    loop period; offset_s [s]: where in each tick the loop takes its reference, in (−dt_s, 0]
+    (``piezod.runtime.lockstep.reference_offset_s``: −(sensor latency mod dt)); lag_s [s]: the
+    plate's envelope time constant τ (the profile's ``dynamics.lag_s``; 0: no band limit).
+    """
 
     position_min_nm: float
     position_max_nm: float
@@ -482,38 +553,128 @@ class TrajectoryLimits:
     gain_min_nm_per_v: float
     dt_s: float
     max_duration_s: float = MAX_DURATION_S
+    offset_s: float = 0.0
+    lag_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f"dt_s must be finite and > 0, got {self.dt_s!r}")
+        if not (math.isfinite(self.offset_s) and -self.dt_s < self.offset_s <= 0):
+            raise ValueError(f"offset_s must lie in (−dt_s, 0] = ({-self.dt_s:g}, 0] s, got {self.offset_s!r}")
+        if not (math.isfinite(self.lag_s) and self.lag_s >= 0):
+            raise ValueError(f"lag_s must be finite and ≥ 0, got {self.lag_s!r}")
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.dt_s
+
+    @property
+    def nyquist_hz(self) -> float:
+        """Half the loop rate: the highest frequency the loop's samples can represent."""
+        return 0.5 / self.dt_s
+
+    @property
+    def band_hz(self) -> float:
+        """The plate's band 1/(2π·lag_s) [Hz] (inf without a lag): a first-order lag's corner."""
+        return math.inf if self.lag_s == 0 else 1.0 / (2 * math.pi * self.lag_s)
 
 
-def sample(traj: Trajectory, dt_s: float) -> np.ndarray:
-    """y_m at t_k = k·dt for k = 0 … N (N = duration/dt), plus one extra for the last rate."""
-    n = int(math.floor(traj.duration_s / dt_s + 1e-9))
-    return traj.position_nm(np.arange(n + 2) * dt_s)
+def loop_ticks(duration_s: float, dt_s: float) -> int:
+    """The ticks of a run of duration_s [s] at period dt_s [s]: t = 0 … duration inclusive."""
+    return int(math.floor(duration_s / dt_s + 1e-9)) + 1
+
+
+def loop_times_s(duration_s: float, limits: TrajectoryLimits) -> np.ndarray:
+    """The instants [s] at which the loop takes the reference: tick k (k = 0 … ticks, one more than
+    the run for the last tick's rate) at max(k·dt + offset_s, 0)."""
+    n = loop_ticks(duration_s, limits.dt_s)
+    return np.clip(np.arange(n + 1) * limits.dt_s + limits.offset_s, 0.0, None)
+
+
+def reference_nm(traj: Trajectory, limits: TrajectoryLimits) -> np.ndarray:
+    """The reference the loop follows [nm], shape (ticks + 1,): y_m at ``loop_times_s``. Not
+    validated: ``validate`` checks and returns this very array."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.asarray(traj.position_nm(loop_times_s(traj.duration_s, limits)), dtype=np.float64)
+
+
+def sample(traj: Trajectory, dt_s: float, offset_s: float = 0.0) -> np.ndarray:
+    """y_m where a loop of period dt_s [s] with reference offset offset_s [s] takes it (ticks + 1
+    samples; ``reference_nm``)."""
+    limits = TrajectoryLimits(position_min_nm=-math.inf, position_max_nm=math.inf, slew_v_per_s=math.inf,
+                              gain_min_nm_per_v=1.0, dt_s=dt_s, offset_s=offset_s)
+    return reference_nm(traj, limits)
+
+
+def check_content(traj: Trajectory, limits: TrajectoryLimits) -> None:
+    """Refuse content the loop cannot represent or the plate cannot follow, before sampling.
+
+    1. Nyquist: a periodic kind's fundamental 1/period (a sine's frequency_hz) must lie below the
+       loop's Nyquist frequency rate/2; at or above it the samples alias (a 10 kHz sine sampled at
+       10 kHz is a constant).
+    2. Resolution: each piece of a shape — a square's high and low parts, a trapezoid's four
+       segments, a staircase's step — must last at least one tick dt, or the loop may skip it.
+    3. Band: a periodic kind's fundamental must not exceed the plate's band 1/(2π·lag_s). The
+       displacement follows the drive through a first-order lag τ = lag_s (a resonantly driven
+       plate's envelope: 1/(2πτ) = f0/(2Q), half its resonance's width); above its corner the
+       plate attenuates and delays, and following anyway needs a drive √(1 + (2πfτ)²) times the
+       displacement (> √2 above the corner) from a model inversion whose errors grow with 2πfτ.
+       piezod refuses that rather than run a reference the axis cannot follow.
+    Tables are checked only where the loop samples them (``validate``): what lies between two
+    ticks is not seen.
+    """
+    pieces = traj.segments()
+    fundamental = traj.fundamental()
+    if fundamental is not None:
+        name, hz, how = fundamental
+        if not hz < limits.nyquist_hz:
+            raise TrajectoryError(name, f"{how} is at or above {limits.nyquist_hz:.6g} Hz, the Nyquist frequency of "
+                                        f"the {limits.rate_hz:.6g} Hz loop (half its rate): the loop cannot "
+                                        "represent it")
+    for piece_field, seconds, what in pieces:
+        if seconds < limits.dt_s * (1 - 1e-9):
+            raise TrajectoryError(piece_field, f"{what} lasts {seconds:.6g} s, shorter than one tick of the "
+                                        f"{limits.rate_hz:.6g} Hz loop ({limits.dt_s:.6g} s): the loop cannot "
+                                        "resolve it")
+    if fundamental is not None and hz > limits.band_hz:
+        raise TrajectoryError(name, f"{how} is above {limits.band_hz:.6g} Hz, the plate's band 1/(2π·lag_s) with "
+                                    f"lag_s = {limits.lag_s:.6g} s (the profile's dynamics): the displacement "
+                                    "cannot follow it")
 
 
 def validate(traj: Trajectory, limits: TrajectoryLimits) -> np.ndarray:
-    """Check traj against the limits; return its samples at the loop rate (``sample``)."""
+    """Check traj against the limits; return the reference the loop will follow (``reference_nm``:
+    y_m at each tick's reference instant max(k·dt + offset_s, 0), k = 0 … ticks).
+
+    Checks, in order, each error naming the spec field and the limit: duration ≤ max_duration_s
+    and ≤ MAX_SAMPLES ticks; ``check_content`` (Nyquist, resolution, band); then on the very
+    samples the loop takes: finite, inside [position_min_nm, position_max_nm], and no step from
+    one tick to the next needing more than slew_v_per_s at gain_min_nm_per_v.
+    """
     if not traj.duration_s <= limits.max_duration_s:
         raise TrajectoryError("duration_s", f"{traj.duration_s} s exceeds the limit of {limits.max_duration_s} s")
     n = traj.duration_s / limits.dt_s
     if n > MAX_SAMPLES:
         raise TrajectoryError("duration_s", f"{n:.3g} loop ticks exceed the limit of {MAX_SAMPLES}")
-    ym = sample(traj, limits.dt_s)
+    check_content(traj, limits)
+    t = loop_times_s(traj.duration_s, limits)
+    ym = reference_nm(traj, limits)
     bad = np.flatnonzero(~np.isfinite(ym))
     if bad.size:
-        raise TrajectoryError(traj._range_field(True), f"not finite at t = {bad[0] * limits.dt_s:g} s")
+        raise TrajectoryError(traj._range_field(True), f"not finite at t = {t[bad[0]]:g} s")
     lo, hi = limits.position_min_nm, limits.position_max_nm
     i_hi, i_lo = int(np.argmax(ym)), int(np.argmin(ym))
     if ym[i_hi] > hi:
-        raise TrajectoryError(traj._range_field(True), f"reaches {ym[i_hi]:.6g} nm at t = {i_hi * limits.dt_s:g} s, "
+        raise TrajectoryError(traj._range_field(True), f"reaches {ym[i_hi]:.6g} nm at t = {t[i_hi]:g} s, "
                               f"above the limit {hi:.6g} nm (reachable range and position limits)")
     if ym[i_lo] < lo:
-        raise TrajectoryError(traj._range_field(False), f"reaches {ym[i_lo]:.6g} nm at t = {i_lo * limits.dt_s:g} s,"
+        raise TrajectoryError(traj._range_field(False), f"reaches {ym[i_lo]:.6g} nm at t = {t[i_lo]:g} s,"
                               f" below the limit {lo:.6g} nm (reachable range and position limits)")
     steps = np.abs(np.diff(ym))
     i = int(np.argmax(steps))
     need = steps[i] / limits.dt_s / limits.gain_min_nm_per_v
     if need > limits.slew_v_per_s:
         raise TrajectoryError(traj._rate_field(), f"too fast: {steps[i]:.6g} nm in one {limits.dt_s:g} s tick at "
-                              f"t = {i * limits.dt_s:g} s needs {need:.6g} V/s, above the slew limit "
+                              f"t = {t[i]:g} s needs {need:.6g} V/s, above the slew limit "
                               f"{limits.slew_v_per_s:.6g} V/s")
     return ym

@@ -6,9 +6,8 @@ under the real-time clock.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-
-import numpy as np
 
 from piezod.control.base import Controller
 from piezod.control.record import RunRecord
@@ -43,13 +42,13 @@ def reference_offset_s(profile: Profile, dt_s: float) -> float:
 def run_lockstep(driver: Driver, controller: Controller, trajectory: Trajectory, profile: Profile,
                  rate_hz: float, slew_v_per_s: float = DEFAULT_SLEW_V_PER_S,
                  position_limits_nm: tuple[float, float] | None = None) -> RunRecord:
-    """Validate the trajectory, then run it on a started driver tick by tick."""
+    """Validate the trajectory, then run it on a started driver tick by tick: the reference is the
+    very array validation checked (sampled where the loop takes it, the profile's dynamics known)."""
     dt = 1.0 / rate_hz
-    limits = trajectory_limits(profile, dt, slew_v_per_s, position_limits_nm)
-    validate(trajectory, limits)
-    n_ticks = int(np.floor(trajectory.duration_s / dt + 1e-9)) + 1
-    t_ref = np.arange(n_ticks + 1) * dt + reference_offset_s(profile, dt)
-    ym = trajectory.position_nm(np.clip(t_ref, 0.0, None))
+    limits = dataclasses.replace(trajectory_limits(profile, dt, slew_v_per_s, position_limits_nm),
+                                 offset_s=reference_offset_s(profile, dt), lag_s=profile.dynamics.lag_s)
+    ym = validate(trajectory, limits)
+    n_ticks = ym.size - 1
     lo_v, hi_v = driver.capabilities.voltage_range_v
     p_lo, p_hi = profile.voltage_range_v
     safety = SafetyLimits(voltage_min_v=max(lo_v, p_lo), voltage_max_v=min(hi_v, p_hi), slew_v_per_s=slew_v_per_s,

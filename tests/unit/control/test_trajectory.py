@@ -35,13 +35,31 @@ def test_paper_trajectories():
     assert tz.period_s == pytest.approx(0.02)
 
 
-@pytest.mark.parametrize("traj", [Trapezoid(), Sine(), Triangle(), make_table([0, 0.01, 0.02], [0, 50, -20])])
-def test_rate_is_the_derivative_of_the_position(traj):
+EPS = np.finfo(np.float64).eps
+
+
+@pytest.mark.parametrize(("traj", "corners_s", "third_derivative_max"), [
+    (Trapezoid(), np.arange(0.0, 0.041, 0.005), 0.0),
+    (Sine(), np.empty(0), 100.0 * (2 * np.pi * 50.0) ** 3),
+    (Triangle(), np.arange(0.0, 0.041, 0.01), 0.0),
+    (make_table([0, 0.01, 0.02], [0, 50, -20]), np.array([0.0, 0.01, 0.02]), 0.0),
+])
+def test_rate_is_the_derivative_of_the_position(traj, corners_s, third_derivative_max):
+    """ẏ_m against the central difference (y(t+h) − y(t−h))/2h at every sample — none of these
+    500 lies within h of a corner, where the difference would mix two slopes. The tolerance is the
+    difference's own error: truncation max|y⁽³⁾|·h²/6 (0 for the piecewise-linear kinds); the
+    rounding of the two positions, ≤ 2 ulp of Y = max|y| each, so ≤ 2·2·eps·Y/(2h); the rounding
+    of t ± h, ≤ eps·t each, moving y by up to S = max|ẏ|, so ≤ 2·eps·t·S/(2h). With Y ≤ 100 nm,
+    S ≤ 4·10⁴ nm/s, t < 0.04 s and h = 10⁻⁷ s that is ≤ 2·10⁻⁵ nm/s, against rates of 10⁴ nm/s."""
     t = np.linspace(0.0003, 0.0397, 500)
     h = 1e-7
+    assert not (np.abs(t[:, None] - corners_s[None, :]) <= h).any()
     numeric = (traj.position_nm(t + h) - traj.position_nm(t - h)) / (2 * h)
-    smooth = np.abs(numeric - traj.rate_nm_per_s(t)) < 1e-3 * (1 + np.abs(numeric))
-    assert smooth.mean() > 0.97  # all but the samples straddling a corner
+    dense = np.linspace(0.0, 0.04, 4001)
+    y_max = np.abs(traj.position_nm(dense)).max()
+    s_max = np.abs(traj.rate_nm_per_s(dense)).max()
+    tol = third_derivative_max * h**2 / 6 + 2 * EPS * y_max / h + EPS * t * s_max / h
+    np.testing.assert_array_less(np.abs(numeric - traj.rate_nm_per_s(t)), tol)
 
 
 def test_staircase_and_previous_table():
