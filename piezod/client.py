@@ -11,6 +11,8 @@ this is its reference user, as is piezoctl).
 from __future__ import annotations
 
 import json
+import math
+import numbers
 import queue
 import threading
 import time
@@ -96,21 +98,53 @@ class Client:
 
     # -- requests ------------------------------------------------------------------------------
     def request(self, leaf: str, doc: dict | None = None) -> dict:
-        payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
-        for reply in self.session.get(self.key(leaf), payload=payload, timeout=self.timeout_s):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-            err = json.loads(reply.err.payload.to_bytes())
-            if isinstance(err, dict) and "code" in err:
-                raise ClientError(err["code"], err.get("message", ""), err.get("field"))
-            raise ClientError("error", str(err))
-        raise ClientError("no_daemon", f"no piezod answered on {self.key(leaf)} within {self.timeout_s} s")
+        """Query piezod/<axis>/<leaf>; the reply's JSON object, or ClientError.
 
+        Codes beyond the daemon's own (docs/protocol.md): ``no_daemon`` — no reply at all (nothing
+        serves the key, or the client waited timeout_s for nothing); ``timeout`` — Zenoh ended the
+        query after timeout_s without the daemon's answer (a run or command may still have been
+        carried out: check the status); ``bad_reply`` — an answer that is not a JSON object;
+        ``error`` — an error reply that is not piezod's (its text is the message)."""
+        key = self.key(leaf)
+        payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
+        t0 = time.monotonic()
+        for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
+            if reply.ok is not None:
+                return self._reply_ok(key, reply.ok.payload.to_bytes())
+            raise self._reply_err(key, leaf, reply.err.payload.to_bytes())
+        waited = time.monotonic() - t0
+        if waited >= 0.9 * self.timeout_s:
+            raise ClientError("no_daemon", f"no answer from {key} within {self.timeout_s:g} s (client timeout): "
+                                           "no piezod answered")
+        raise ClientError("no_daemon", f"no piezod answered on {key}: nothing serves it (is the daemon up, the "
+                                       "axis right, the endpoint reachable?)")
+
+    def _reply_ok(self, key: str, data: bytes) -> dict:
+        doc = _json_or_none(data)
+        if not isinstance(doc, dict):
+            raise ClientError("bad_reply", f"{key} answered with something that is not a JSON object: "
+                                           f"{_text(data)}")
+        return doc
+
+    def _reply_err(self, key: str, leaf: str, data: bytes) -> ClientError:
+        err = _json_or_none(data)
+        if isinstance(err, dict) and isinstance(err.get("code"), str):
+            field = err.get("field")
+            return ClientError(err["code"], str(err.get("message", "")), field if isinstance(field, str) else None)
+        if data.strip() == b"Timeout":  # Zenoh's own error reply when the query times out
+            maybe = "; the request may still have been carried out: check the status" if leaf in (
+                keys.RUN, keys.CMD) else ""
+            return ClientError("timeout", f"no answer from {key} within {self.timeout_s:g} s (Zenoh ended the query)"
+                                          f"{maybe}")
+        return ClientError("error", f"{key} replied with an error: {_text(data)}")
     def status(self) -> dict:
         return self.request(keys.STATUS)
 
     def runs(self) -> list[dict]:
-        return self.request(keys.RUNS)["runs"]
+        runs = self.request(keys.RUNS).get("runs")
+        if not isinstance(runs, list):
+            raise ClientError("bad_reply", f"{self.key(keys.RUNS)} answered without a list of runs")
+        return runs
 
     def run(self, trajectory, start_at: float | None = None) -> dict:
         """Submit a run; returns the accept reply (run_id, duration_s, ticks) or raises ClientError."""
@@ -139,17 +173,40 @@ class Client:
         return self.command("stream")
 
     def setpoint(self, position_nm: float) -> None:
-        self.session.put(self.key(keys.SETPOINT), json.dumps({"schema": SCHEMA, "position_nm": position_nm}))
+        """Put a setpoint [nm] (streaming state); a non-finite one is refused here (ClientError)."""
+        real = isinstance(position_nm, numbers.Real) and not isinstance(position_nm, bool | np.bool_)
+        try:
+            y = float(position_nm) if real else math.nan
+        except OverflowError:
+            y = math.nan
+        if not math.isfinite(y):
+            raise ClientError("bad_field", f"position_nm: a finite number [nm] is needed, got {position_nm!r}",
+                              "position_nm")
+        self.session.put(self.key(keys.SETPOINT), json.dumps({"schema": SCHEMA, "position_nm": y}))
 
     # -- subscriptions -------------------------------------------------------------------------
     def on_events(self, fn: Callable[[dict], None]):
-        sub = self.session.declare_subscriber(self.key(keys.EVENTS), lambda s: fn(json.loads(s.payload.to_bytes())))
+        """Call fn with each event (a JSON object); a put that is not one is skipped."""
+        def deliver(sample) -> None:
+            ev = _json_or_none(sample.payload.to_bytes())
+            if isinstance(ev, dict):
+                fn(ev)
+
+        sub = self.session.declare_subscriber(self.key(keys.EVENTS), deliver)
         self._subs.append(sub)
         return sub
 
     def on_telemetry(self, fn: Callable[[telemetry.TelemetryBatch], None]):
-        sub = self.session.declare_subscriber(self.key(keys.TELEMETRY),
-                                              lambda s: fn(telemetry.decode(s.payload.to_bytes())))
+        """Call fn with each telemetry batch; a put that is not one is skipped (a gap in the
+        sequence numbers then shows it: ``concat`` raises TelemetryGap)."""
+        def deliver(sample) -> None:
+            try:
+                batch = telemetry.decode(sample.payload.to_bytes())
+            except ValueError:  # TelemetryError: not a batch of this schema
+                return
+            fn(batch)
+
+        sub = self.session.declare_subscriber(self.key(keys.TELEMETRY), deliver)
         self._subs.append(sub)
         return sub
 
@@ -210,7 +267,7 @@ class Client:
                     continue
                 if ev.get("run_id") == run_id:
                     seen.append(ev)
-                    if ev["kind"] in ("run_finished", "run_ended"):
+                    if ev.get("kind") in ("run_finished", "run_ended"):
                         end = ev
                         break
             # the batch holding the run's last tick follows its end event by at most one batch period
@@ -222,6 +279,19 @@ class Client:
         with cond:
             cols, seq = _run_samples(batches, seen, end)
         return RunResult(run=accepted, end_event=end, telemetry=cols, seq=seq, events=seen)
+
+
+def _json_or_none(data: bytes):
+    """The JSON value of a reply, or None when it is not JSON (e.g. Zenoh's own "Timeout")."""
+    try:
+        return json.loads(data)
+    except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        return None
+
+
+def _text(data: bytes, n: int = 200) -> str:
+    text = data.decode("utf-8", "replace")
+    return repr(text if len(text) <= n else text[:n] + "...")
 
 
 def concat(batches: list[telemetry.TelemetryBatch]) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -4,7 +4,9 @@
     status | run FILE|square|trapezoid [--follow] [--start-at UNIX] | stop | hold | estop | reset
     | stream [--from FILE] | runs | alive
 
-Exit codes: 0 ok, 1 the daemon refused or a run did not finish, 2 bad input or no daemon.
+Exit codes: 0 ok, 1 the daemon refused, did not answer in time (``timeout``) or a run did not
+finish, 2 bad input or no daemon. A reply that is not piezod's JSON — Zenoh's own "Timeout" — is
+reported as what it is ("no answer from piezod/x/run within 5 s"), never as a JSON error.
 """
 
 from __future__ import annotations
@@ -18,6 +20,10 @@ import time
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+
+# refusals of what the user gave (exit 2); the rest — busy, in_fault, timeout, ... — exit 1
+BAD_INPUT_CODES = ("no_daemon", "trajectory", "bad_json", "bad_field", "schema", "bad_request", "too_large",
+                   "unknown_command")
 
 
 def _print(doc, as_json: bool) -> None:
@@ -33,8 +39,6 @@ def _print(doc, as_json: bool) -> None:
 
 
 def cmd_run(c, args) -> int:
-    from piezod.client import ClientError
-
     if not args.follow:
         _print(c.run(args.trajectory, args.start_at), args.json)
         return EXIT_OK
@@ -50,10 +54,7 @@ def cmd_run(c, args) -> int:
                   f"voltage {batch['voltage_v'][-1]:7.3f} V", flush=True)
             last[0] = now
 
-    try:
-        res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
-    except ClientError as exc:
-        raise exc
+    res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
     e = res.telemetry["error_nm"]
     ok = e[e == e]
     summary = {"run_id": res.run["run_id"], "end": res.end_event["kind"], "cause": res.end_event.get("cause"),
@@ -66,22 +67,32 @@ def cmd_run(c, args) -> int:
 
 
 def cmd_stream(c, args) -> int:
-    """Stream setpoints [nm], one per line, from a file or stdin, paced by optional 't_s,position_nm'."""
+    """Stream setpoints [nm], one per line, from a file or stdin, paced by optional 't_s,position_nm'.
+    A line that is not a number ends the stream: the axis is told to hold, and the exit code is 2."""
     src = open(args.source) if args.source and args.source != "-" else sys.stdin
     _print(c.stream(), args.json)
     t0 = time.monotonic()
-    for line in src:
+    for number, line in enumerate(src, 1):
         line = line.strip()
         if not line or line.startswith("#") or line.startswith("t_s"):
             continue
         parts = line.split(",")
-        if len(parts) == 2:
-            t, y = float(parts[0]), float(parts[1])
+        try:
+            values = [float(p) for p in parts]
+            if len(values) not in (1, 2) or not all(math.isfinite(v) for v in values):
+                raise ValueError
+        except ValueError:
+            c.hold()
+            print(f"piezoctl stream: line {number}: {line[:80]!r} is not 'position_nm' or 't_s,position_nm' "
+                  "(finite numbers); the axis holds", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if len(values) == 2:
+            t, y = values
             delay = t0 + t - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
         else:
-            y = float(parts[0])
+            y = values[0]
         c.setpoint(y)
     _print(c.hold(), args.json)
     return EXIT_OK
@@ -162,8 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                 _print({"axes": c.alive()}, args.json)
     except ClientError as exc:
         print(f"piezoctl: {exc}" + (f" (field {exc.field})" if exc.field else ""), file=sys.stderr)
-        return EXIT_BAD_INPUT if exc.code in ("no_daemon", "trajectory", "bad_json", "bad_field", "schema",
-                                              "bad_request", "unknown_command") else EXIT_FAILED
+        return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED
     except (OSError, ValueError) as exc:
         print(f"piezoctl: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
