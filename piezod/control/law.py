@@ -1,6 +1,6 @@
 r"""The feedback-linearization law of seed eq. (5)–(8), written out for reference and tests.
 
-From seed eq. (1), with e = y − y_m (REFERENCE.md §3):
+From seed eq. (1), with e = y − y_m (docs/science.md#the-control-law-and-its-misprint):
 
 .. math::
 

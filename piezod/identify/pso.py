@@ -1,6 +1,7 @@
 r"""Identification of a Bouc–Wen profile from (voltage, displacement) data: PSO, then a local polish.
 
-**The normalized space (default).** Only (ρ, σ, n, κx, κw) are identifiable (REFERENCE.md §1).
+**The normalized space (default).** Only (ρ, σ, n, κx, κw) are identifiable
+(docs/science.md#the-normalized-identifiable-form).
 Given (ρ, σ, n) the output y = κx x + κw w is *linear* in (κx, κw), so those two are solved
 exactly by least squares for every candidate (variable projection): the swarm searches only
 (ρ, σ, n) — or (ρ, σ) with ``--n-fixed`` — mapped to the unit cube (log ρ), which also answers

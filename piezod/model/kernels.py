@@ -1,6 +1,6 @@
 r"""Compiled (numba) kernels for the Bouc–Wen model of seed eq. (1), stepped over voltage.
 
-Rate independence (REFERENCE.md §1): dividing eq. (1) by ẋ = u with s = sgn(u),
+Rate independence (docs/science.md#rate-independence): dividing eq. (1) by ẋ = u with s = sgn(u),
 
 .. math::
 

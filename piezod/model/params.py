@@ -10,7 +10,8 @@ Paper form, seed eq. (1), with x the applied voltage [V] and u = ẋ its rate [V
 with n ≥ 1, D > 0, k > 0, 0 < α < 1, β + γ ≠ 0 (seed §2.3). y is the displacement [nm], so k is
 in nm/V; z carries the units of A·x/D.
 
-Normalized form (Ikhouane & Rodellar, *Systems with Hysteresis*, 2007; REFERENCE.md §1), defined
+Normalized form (Ikhouane & Rodellar, *Systems with Hysteresis*, 2007;
+docs/science.md#the-normalized-identifiable-form), defined
 when z0 = (A/(β+γ))^{1/n} exists, with w = z/z0:
 
 .. math::
@@ -134,7 +135,8 @@ class BoucWenParams:
 
 @dataclass(frozen=True, slots=True)
 class NormalizedParams:
-    """Identifiable Bouc–Wen parameters (REFERENCE.md §1): ρ [1/V], σ [-], n [-], κx [nm/V], κw [nm].
+    """Identifiable Bouc–Wen parameters: ρ [1/V], σ [-], n [-], κx [nm/V], κw [nm]
+    (docs/science.md#the-normalized-identifiable-form).
 
     σ ≥ ½ is class I (dissipative hysteresis); ½ > σ ≥ 0 is class II.
     """
@@ -163,7 +165,8 @@ class NormalizedParams:
         """A paper-form member of the equivalence family; A = D = 1 is the unique representative.
 
         z0 = A/(Dρ), β + γ = A/z0ⁿ, β = σ(β+γ), γ = (1−σ)(β+γ), k = κx + κw/(D z0), α = κx/k.
-        With A = D = 1: z0 = 1/ρ, β = σρⁿ, γ = (1−σ)ρⁿ, k = κx + κwρ (REFERENCE.md §1).
+        With A = D = 1: z0 = 1/ρ, β = σρⁿ, γ = (1−σ)ρⁿ, k = κx + κwρ
+        (docs/science.md#the-equivalence-family).
         """
         A = _require_finite("A", A)
         D = _require_finite("D", D)

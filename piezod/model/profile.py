@@ -135,7 +135,8 @@ def parse_mapping(data: dict, path: str = "<mapping>") -> Profile:
 
 
 def with_mismatch(profile: Profile, pct: float) -> Profile:
-    """The profile with its identifiable parameters moved by pct per cent (REFERENCE.md §1):
+    """The profile with its identifiable parameters moved by pct per cent
+    (docs/science.md#the-normalized-identifiable-form):
     κx·(1+p), κw·(1−p), ρ·(1+p), p = pct/100 (σ and n kept: the class does not change).
     A twin built from it differs from a controller using ``profile`` by about pct per cent in
     gain and loop shape."""

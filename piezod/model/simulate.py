@@ -1,6 +1,6 @@
 r"""Simulation of the Bouc–Wen model (seed eq. 1) from a voltage path.
 
-The model is rate independent (REFERENCE.md §1): z depends on the path of the voltage x, not on
+The model is rate independent (docs/science.md#rate-independence): z depends on the path of the voltage x, not on
 its speed, so every function here takes the sampled voltage path x [V] and no time axis. On each
 monotone piece between samples the kernels integrate dz/dx exactly (n = 1) or with a controlled
 local error (n > 1); see :mod:`piezod.model.kernels`.

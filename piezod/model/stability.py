@@ -1,5 +1,5 @@
 r"""BIBO stability classes of the Bouc–Wen model (seed Table 2; Ikhouane, Mañosa & Rodellar,
-Syst. Control Lett. 56, 2007; REFERENCE.md §2).
+Syst. Control Lett. 56, 2007; docs/science.md#bibo-stability-classes).
 
 With z0 = (A/(β+γ))^{1/n} and z1 = (A/(γ−β))^{1/n} where the ratios are positive:
 

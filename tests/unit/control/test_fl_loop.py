@@ -1,5 +1,5 @@
 """The FL controller on the loop core against the simulated rig: the discrete-time law
-e_{k+1} = (1 − λT) e_k (REFERENCE.md §3), no overshoot for λT ≤ 1, and the noise floor
+e_{k+1} = (1 − λT) e_k (docs/science.md#the-control-law-and-its-misprint), no overshoot for λT ≤ 1, and the noise floor
 σ·sqrt(λT/(2 − λT)) with the exact model."""
 
 import dataclasses

@@ -1,5 +1,5 @@
-"""Seed eq. (6)–(7) and REFERENCE.md §3: with the correct g the error obeys ė = −λe; with the
-printed (misprinted) g it does not."""
+"""Seed eq. (6)–(7) and docs/science.md#the-control-law-and-its-misprint: with the correct g the
+error obeys ė = −λe; with the printed (misprinted) g it does not."""
 
 import math
 
@@ -54,7 +54,7 @@ def test_printed_g_does_not_decay_as_eq7_says():
 
 
 def test_g_is_positive_and_bounded_in_class_one():
-    # REFERENCE.md §3: αk ≤ g ≤ αk + 2(1−α)kAβ/(β+γ) for |z| ≤ z0
+    # docs/science.md#the-control-law-and-its-misprint: αk ≤ g ≤ αk + 2(1−α)kAβ/(β+γ) for |z| ≤ z0
     p = LAB
     upper = p.alpha * p.k + 2 * (1 - p.alpha) * p.k * p.A * p.beta / (p.beta + p.gamma)
     for z in np.linspace(-p.z0, p.z0, 41):

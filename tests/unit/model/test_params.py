@@ -1,4 +1,4 @@
-"""Paper-form and normalized parameters (seed eq. 1; REFERENCE.md §1)."""
+"""Paper-form and normalized parameters (seed eq. 1; docs/science.md#the-normalized-identifiable-form)."""
 
 import math
 
@@ -9,9 +9,9 @@ from piezod.errors import ParameterError
 from piezod.model import BoucWenParams, NormalizedParams, simulate
 
 LAB = dict(alpha=0.7, k=18.0, D=1.0, A=1.0, beta=0.12, gamma=0.08, n=1.0)
-# REFERENCE.md §1, first of the three equivalent sets (printed exactly)
+# docs/science.md#the-equivalence-family, first of the three equivalent sets (given exactly)
 SET1 = BoucWenParams(alpha=0.3, k=2.0, D=1.5, A=1.2, beta=0.7, gamma=0.2, n=1.7)
-# REFERENCE.md §1, the other two as printed (rounded to 3-4 digits) with their (A, D)
+# ... and the other two as printed (rounded to 3-4 digits) with their (A, D)
 PRINTED = [
     dict(alpha=0.641, k=0.936, D=0.4, A=5.0, beta=0.02725, gamma=0.00779, n=1.7),
     dict(alpha=0.0345, k=17.4, D=3.0, A=0.1, beta=12.95, gamma=3.70, n=1.7),
@@ -54,7 +54,7 @@ def test_normalized_to_paper_is_the_a_d_one_representative():
     q = NormalizedParams(rho=0.2, sigma=0.6, n=1.0, kappa_x=12.6, kappa_w=27.0)
     p = q.paper()
     assert (p.A, p.D) == (1.0, 1.0)
-    # REFERENCE.md §1: z0 = 1/rho, beta = sigma rho^n, gamma = (1 - sigma) rho^n, k = kx + kw rho
+    # docs/science.md#the-equivalence-family: z0 = 1/rho, beta = sigma rho^n, gamma = (1 - sigma) rho^n, k = kx + kw rho
     assert p.z0 == pytest.approx(5.0)
     assert p.beta == pytest.approx(0.12) and p.gamma == pytest.approx(0.08)
     assert p.k == pytest.approx(18.0) and p.alpha == pytest.approx(0.7)
@@ -89,6 +89,6 @@ def test_normalized_domain_is_checked(field, value):
 
 
 def test_table1_z0_matches_reference():
-    # REFERENCE.md §4: Table 1 gives z0 = 15.7
+    # seed Table 1, docs/science.md#table-1-as-printed: z0 = 1/(beta + gamma) = 15.7
     t1 = BoucWenParams(alpha=0.3575, k=1.9567e5, D=1.7339e-6, A=1.0, beta=0.0364, gamma=0.0272, n=1.0)
     assert t1.z0 == pytest.approx(1 / 0.0636)

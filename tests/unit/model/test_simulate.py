@@ -115,7 +115,7 @@ def test_example1_escape_is_detected_not_spilled():
 
 
 def test_example2_is_bounded_by_z0():
-    # seed Example 2 / REFERENCE.md §2: |z| <= z0 = (2/0.6)^(1/1.1) ≈ 2.99
+    # seed Example 2, docs/science.md#bibo-stability-classes: |z| <= z0 = (2/0.6)^(1/1.1) ≈ 2.99
     _, x = seed_input_path(1_000.0, 20.0)
     sim = simulate(EXAMPLE2, x)
     assert not sim.escaped

@@ -1,4 +1,4 @@
-"""BIBO classes I–V of seed Table 2 (REFERENCE.md §2), bounds as properties, and loop ratios."""
+"""BIBO classes I–V of seed Table 2 (docs/science.md#bibo-stability-classes), bounds as properties, and loop ratios."""
 
 import math
 
@@ -48,7 +48,7 @@ def test_example2_is_class_one_bounded_by_z0():
 
 
 def test_bouc_wen_benchmark_is_outside_every_class():
-    # REFERENCE.md §6: Noël & Schoukens in the seed's form, A = 5e4, beta = 800, gamma = -1100
+    # docs/science.md#the-bouc-wen-benchmark: Noël & Schoukens in the seed's form, A = 5e4, beta = 800, gamma = -1100
     r = classify(bw(5e4, 800.0, -1100.0))
     assert not r.bibo_stable and "beta + gamma = -300" in r.reason
 
@@ -147,7 +147,7 @@ def test_lab_plate_hysteresis_ratio_and_reach():
 
 
 def test_table1_is_almost_linear():
-    # REFERENCE.md §4: a hysteresis width of ~1e-5 of the range
+    # docs/science.md#table-1-as-printed: a hysteresis width of ~1e-5 of the range
     assert 1e-6 < hysteresis_ratio(TABLE1, 0.0, 10.0) < 1e-4
 
 
