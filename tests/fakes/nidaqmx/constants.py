@@ -15,3 +15,9 @@ class TerminalConfiguration(Enum):
     NRSE = 10078
     DIFF = 10106
     PSEUDO_DIFF = 12529
+
+
+class WatchdogAOExpirState(Enum):
+    VOLTAGE = 10322
+    CURRENT = 10134
+    NO_CHANGE = 10160
