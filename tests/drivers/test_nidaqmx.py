@@ -10,6 +10,11 @@ import pytest
 
 from piezod.driver import DriverConfigError, Reason, Status, UnsupportedError, describe_drivers
 
+DT = 5e-4  # one tick at the tests' 2 kHz [s]
+# the command reaches the pin as 0.5 · x + 1 V: the safe 1 V command is 1.5 V at the pin
+SCALED = {"ao_scale": 0.5, "ao_offset_v": 1.0, "ao_limits_v": [-5.0, 7.0], "safe_voltage_v": 1.0}
+SAFE_PIN_V = 1.5
+
 FAKES = str(Path(__file__).resolve().parents[1] / "fakes")
 
 
@@ -27,12 +32,37 @@ def fake_ni(monkeypatch):
         sys.modules.pop(name, None)
 
 
+@pytest.fixture
+def now(fake_ni):
+    """The fake hardware's clock, moved by hand: [seconds]."""
+    cell = [100.0]
+    fake_ni.clock = lambda: cell[0]
+    return cell
+
+
 def driver(**config):
     from piezod_nidaqmx import NidaqmxDriver
 
     d = NidaqmxDriver()
     d.open({"rate_hz": 2000.0, **config})
     return d
+
+
+def ticks(d, now, n, t0=0.0, dt=DT, voltage_v=0.0):
+    """n loop ticks (read, then write) from tick time t0, the hardware's clock moving with them;
+    returns the next tick's time [s]."""
+    base = now[0] - t0
+    for k in range(n):
+        t = t0 + k * dt
+        now[0] = base + t
+        assert d.read(t, DT).ok, d.last_error
+        assert d.write(t, DT, voltage_v).ok, d.last_error
+    now[0] = base + t0 + n * dt
+    return t0 + n * dt
+
+
+def calls(ni, task, action):
+    return [c for c in ni.CALLS if c[0] == task and c[1] == action]
 
 
 def test_channels_limits_and_timing_are_set_in_the_tasks(fake_ni):
@@ -139,3 +169,261 @@ def test_hil_check_passes_on_the_fake_device(tmp_path):
                          timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
                                            "FAKE_NIDAQMX_DEVICES": "Dev7"})
     assert bad.returncode == 1 and "[FAIL] device found" in bad.stdout and "Dev7" in bad.stdout
+
+
+# -- the hardware watchdog -------------------------------------------------------------------------
+WD = "piezod-wd-Dev1"
+
+
+def test_the_watchdog_is_armed_with_the_safe_voltage_at_the_pin(fake_ni, now):
+    d = driver(**SCALED, watchdog={"enabled": True, "timeout_s": 0.05})
+    assert (WD, "WatchdogTask", "Dev1", 0.05) in fake_ni.CALLS
+    (cfg,) = calls(fake_ni, WD, "cfg_watchdog_ao_expir_states")
+    assert cfg[2] == (("Dev1/ao0", SAFE_PIN_V, fake_ni.constants.WatchdogAOExpirState.VOLTAGE),)
+    assert d.capabilities.hardware_watchdog and d.capabilities.watchdog_timeout_s == 0.05
+    assert "armed on Dev1" in d.watchdog_note
+    d.start()
+    now[0] += 5.0  # the loop process sets up between start() and its first tick: nothing runs yet
+    assert not calls(fake_ni, WD, "start")
+    d.wait_tick()
+    # the timer starts first (a cDAQ chassis requires it), then the tasks, and it is still fresh
+    assert [c[0] for c in fake_ni.CALLS if c[1] == "start"] == [WD, "piezod-ao-Dev1", "piezod-ai-Dev1"]
+    assert d.read(0.0, DT).ok and d.write(0.0, DT, 2.0).ok
+    d.stop()  # the output is safe: the timer is disarmed, however long the driver stays open
+    assert calls(fake_ni, WD, "stop")
+    now[0] += 5.0
+    assert fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V and d.read(0.0, DT).ok
+    assert not [c for c in fake_ni.CALLS if c[1] == "watchdog_expired"]
+    d.close()
+    assert calls(fake_ni, WD, "close")
+
+
+def test_the_loop_pets_the_watchdog_every_quarter_timeout_not_every_tick(fake_ni, now):
+    d = driver(timing="on_demand", watchdog={"timeout_s": 0.1})
+    d.start()
+    ticks(d, now, 2000, voltage_v=1.0)  # 1 s at 2 kHz
+    assert len(calls(fake_ni, WD, "reset_timer")) == 40  # every 25 ms of tick time: 50 ticks, not 2000 pets
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 1.0
+    # a loop slower than rate_hz (400 Hz): every 25 ms still, by tick time (50 ticks would be 125 ms)
+    fake_ni.CALLS.clear()
+    t = ticks(d, now, 400, t0=1.0, dt=2.5e-3, voltage_v=1.0)
+    assert len(calls(fake_ni, WD, "reset_timer")) == 40
+    # a caller whose tick time stands still: every 50 ticks all the same
+    fake_ni.CALLS.clear()
+    for _ in range(500):
+        now[0] += DT
+        assert d.read(t, DT).ok and d.write(t, DT, 1.0).ok, d.last_error
+    assert len(calls(fake_ni, WD, "reset_timer")) == 10
+    assert not [c for c in fake_ni.CALLS if c[1] == "watchdog_expired"]
+
+
+def test_a_host_stall_lets_the_daq_go_safe_and_the_next_tick_faults(fake_ni, now):
+    d = driver(**SCALED, timing="on_demand", watchdog={"enabled": True, "timeout_s": 0.1})
+    d.start()
+    t = ticks(d, now, 100, voltage_v=5.0)
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 3.5
+    now[0] += 0.3  # the host stalls for 300 ms: no read, no write, no pet
+    assert fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V  # the DAQ drove its AO safe by itself
+    assert fake_ni.PLATE.x == SAFE_PIN_V
+    t += 0.3  # the real-time clock skips the ticks it missed
+    r = d.read(t, DT)
+    assert r.status is Status.FAULT and r.reason is Reason.DEVICE_FAULT
+    assert d.last_error.startswith("hardware watchdog expired")
+    assert "-200644" in d.last_error and "cannot be reset" in d.last_error  # NI's text
+    assert d.voltage_v == 1.0  # the output the DAQ holds: the safe one
+    # latched until recover(): writes do not touch the device, reads keep saying FAULT, even when
+    # the expiration is cleared behind the driver's back (NI MAX, another program)
+    assert d.write(t, DT, 5.0).status is Status.FAULT and fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V
+    timer = fake_ni.system.watchdog.TIMERS["Dev1"]
+    timer.expired, timer.last_pet_s = False, fake_ni.now_s()  # as clear_expiration() leaves it
+    assert d.write(t, DT, 5.0).status is Status.FAULT and fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V
+    assert d.read(t + DT, DT).status is Status.FAULT
+    timer.expired = True
+    d.close()  # stop clears the expiration: the device is left unlocked, at the safe output
+    assert calls(fake_ni, WD, "clear_expiration") and fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V
+    other = fake_ni.Task("another-program")
+    other.ao_channels.add_ao_voltage_chan("Dev1/ao0")
+    other.write(0.5)
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 0.5
+
+
+def test_stopping_after_an_unseen_expiry_leaves_the_device_unlocked(fake_ni, now):
+    d = driver(**SCALED, timing="on_demand")
+    d.start()
+    ticks(d, now, 10, voltage_v=5.0)
+    now[0] += 1.0  # a stall, and then the daemon shuts down without another tick
+    d.close()
+    assert calls(fake_ni, WD, "clear_expiration") and d.voltage_v == 1.0
+    other = fake_ni.Task("another-program")  # the device takes writes again
+    other.ao_channels.add_ao_voltage_chan("Dev1/ao0")
+    other.write(0.5)
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 0.5
+
+
+def test_recover_clears_the_expiry_and_the_loop_goes_on_on_the_daq_clock(fake_ni, now):
+    d = driver(**SCALED, watchdog={"timeout_s": 0.1})  # hardware-timed single point
+    d.start()
+    for _ in range(10):
+        t = d.wait_tick()
+        now[0] = 100.0 + t
+        assert d.read(t, DT).ok and d.write(t, DT, 5.0).ok
+    now[0] += 0.3  # a stall; on the DAQ clock the next tick is the next sample
+    t = d.wait_tick()
+    assert d.read(t, DT).ok  # the AI still samples; no pet was due yet
+    w = d.write(t, DT, 5.0)
+    assert w.status is Status.FAULT and w.reason is Reason.DEVICE_FAULT
+    assert "hardware watchdog expired" in d.last_error and "-200678" in d.last_error
+    assert "Write failed, because the watchdog timer expired" in d.last_error
+    assert d.read(d.wait_tick(), DT).status is Status.FAULT
+    d.recover()
+    assert calls(fake_ni, WD, "clear_expiration") and d.last_error == ""
+    t = d.wait_tick()
+    assert t == 12 * DT  # tick time goes on from where it was
+    now[0] += DT
+    assert d.read(t, DT).ok and d.write(t, DT, 2.0).ok
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 2.0
+    pets = len(calls(fake_ni, WD, "reset_timer"))
+    for _ in range(100):
+        t = d.wait_tick()
+        now[0] += DT
+        assert d.read(t, DT).ok and d.write(t, DT, 2.0).ok, d.last_error
+    assert len(calls(fake_ni, WD, "reset_timer")) > pets
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 2.0
+
+
+def test_safe_output_after_a_dead_process_clears_the_expiry_and_drives_the_safe_output(fake_ni, now):
+    from piezod_nidaqmx import NidaqmxDriver
+
+    cfg = {**SCALED, "timing": "on_demand", "watchdog": {"timeout_s": 0.1}}
+    d = driver(**cfg)
+    d.start()
+    ticks(d, now, 50, voltage_v=5.0)
+    del d  # the process dies: nothing stops, closes or pets its tasks
+    now[0] += 2.0
+    assert fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V  # its watchdog drove the AO safe, and locked it
+    # the operator has since set a safe command of 0 V (1 V at the pin): safe_output must write it
+    assert NidaqmxDriver.safe_output({**cfg, "rate_hz": 2000.0, "safe_voltage_v": 0.0}) == 0.0
+    assert calls(fake_ni, WD, "clear_expiration")
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 1.0
+    d = driver(**cfg)  # and the device runs again
+    d.start()
+    ticks(d, now, 10, voltage_v=2.0)
+    assert fake_ni.ao_pin_v("Dev1/ao0") == 2.0
+
+
+def test_a_new_run_clears_an_expiry_left_by_a_dead_one(fake_ni, now):
+    cfg = {**SCALED, "timing": "on_demand"}
+    d = driver(**cfg)
+    d.start()
+    ticks(d, now, 50, voltage_v=5.0)
+    del d
+    now[0] += 2.0
+    d = driver(**cfg)  # open finds the AO locked at its expiration state
+    assert d.capabilities.hardware_watchdog
+    d.start()
+    ticks(d, now, 10, voltage_v=-2.0)
+    assert calls(fake_ni, WD, "clear_expiration") and fake_ni.ao_pin_v("Dev1/ao0") == 0.0
+
+
+@pytest.mark.parametrize(("env", "code"), [("FAKE_NIDAQMX_NO_WATCHDOG", "-200662"),
+                                           ("FAKE_NIDAQMX_NO_AO_WATCHDOG", "-200452")])
+def test_enabled_true_on_a_device_without_an_ao_watchdog_is_a_config_error(fake_ni, monkeypatch, env, code):
+    monkeypatch.setenv("FAKE_NIDAQMX_DEVICES", "Dev1,Dev2")
+    monkeypatch.setenv(env, "Dev2")
+    with pytest.raises(DriverConfigError, match=rf"(?s)watchdog\.enabled: true, but .*Dev2.*{code}"):
+        driver(device="Dev2", watchdog={"enabled": True})
+    closed = {c[0] for c in fake_ni.CALLS if c[1] == "close"}
+    assert {"piezod-ai-Dev2", "piezod-ao-Dev2"} <= closed  # nothing left reserved
+    driver(device="Dev1", watchdog={"enabled": True}).close()  # Dev1 has one
+
+
+@pytest.mark.parametrize(("env", "code"), [("FAKE_NIDAQMX_NO_WATCHDOG", "-200662"),
+                                           ("FAKE_NIDAQMX_NO_AO_WATCHDOG", "-200452")])
+def test_auto_on_a_device_without_an_ao_watchdog_runs_without_it_and_says_so(fake_ni, now, monkeypatch, caplog,
+                                                                             env, code):
+    monkeypatch.setenv(env, "Dev1")
+    with caplog.at_level("WARNING", logger="piezod.nidaqmx"):
+        d = driver(timing="on_demand")
+    assert not d.capabilities.hardware_watchdog and d.capabilities.watchdog_timeout_s is None
+    assert d.watchdog_note.startswith("hardware watchdog not armed") and code in d.watchdog_note
+    assert any(code in r.getMessage() for r in caplog.records)
+    assert {c[0] for c in fake_ni.CALLS if c[1] == "close"} == ({WD} if code == "-200452" else set())
+    d.start()
+    t = ticks(d, now, 10, voltage_v=2.0)
+    now[0] += 5.0
+    assert d.read(t, DT).ok and d.write(t, DT, 2.0).ok  # no watchdog, no expiry
+    assert not calls(fake_ni, WD, "start") and not calls(fake_ni, WD, "reset_timer")
+
+
+def test_enabled_false_arms_nothing(fake_ni, now):
+    d = driver(timing="on_demand", watchdog={"enabled": False})
+    assert not d.capabilities.hardware_watchdog and "off" in d.watchdog_note
+    d.start()
+    ticks(d, now, 10)
+    assert not [c for c in fake_ni.CALLS if c[1] == "WatchdogTask"]
+
+
+def test_watchdog_config_errors_name_the_field(fake_ni):
+    with pytest.raises(DriverConfigError, match=r"watchdog\.enabled"):
+        driver(watchdog={"enabled": "maybe"})
+    with pytest.raises(DriverConfigError, match=r"watchdog\.timeout_s = 0\.0005 s is under two ticks"):
+        driver(watchdog={"timeout_s": 5e-4})  # one tick at 2 kHz: the loop could not pet it
+    with pytest.raises(DriverConfigError, match=r"(?s)watchdog:.*-200668"):
+        driver(watchdog={"timeout_s": 60.0})  # beyond the timer's counter: NI refuses it
+
+
+def test_a_cdaq_chassis_owns_the_watchdog_of_its_ao_module(fake_ni, now, monkeypatch):
+    monkeypatch.setenv("FAKE_NIDAQMX_DEVICES", "cDAQ1,cDAQ1Mod1,cDAQ1Mod2")
+    d = driver(device="cDAQ1", ao_channel="cDAQ1Mod1/ao0", ai_channel="cDAQ1Mod2/ai0", timing="on_demand")
+    wd = "piezod-wd-cDAQ1"
+    assert (wd, "WatchdogTask", "cDAQ1", 0.1) in fake_ni.CALLS
+    assert calls(fake_ni, wd, "cfg_watchdog_ao_expir_states")[0][2][0][:2] == ("cDAQ1Mod1/ao0", 0.0)
+    d.start()
+    t = ticks(d, now, 10, voltage_v=4.0)
+    assert fake_ni.ao_pin_v("cDAQ1Mod1/ao0") == 4.0
+    now[0] += 1.0
+    assert fake_ni.ao_pin_v("cDAQ1Mod1/ao0") == 0.0
+    assert d.write(t, DT, 4.0).status is Status.FAULT and "hardware watchdog expired" in d.last_error
+
+
+def test_acquire_pets_the_watchdog_through_the_block(fake_ni, now):
+    d = driver(watchdog={"timeout_s": 0.1})
+    d.start()
+    wave = 5.0 * np.sin(np.linspace(0, 2 * np.pi, 500))
+    t0 = now[0]
+    block = d.acquire(wave, 1000.0)  # 0.5 s on the DAQ's clock, five timeouts
+    assert fake_ni.now_s() - t0 >= 0.5
+    assert calls(fake_ni, WD, "start")  # the block ran guarded
+    assert len(calls(fake_ni, WD, "reset_timer")) == 20  # every 25 samples at 1 kHz
+    assert not [c for c in fake_ni.CALLS if c[1] == "watchdog_expired"]
+    from piezod.model import simulate
+    from piezod.model.profile import load_profile
+
+    model = simulate(load_profile("lab-plate").params, wave).y_nm
+    assert np.sqrt(np.mean((block.position_nm - model) ** 2)) < 1.0
+
+
+def test_a_late_write_faults_that_tick_and_the_next_read(fake_ni):
+    d = driver(watchdog={"enabled": False})
+    fake_ni.LATE_WRITE_AT.add(2)
+    d.start()
+    results = []
+    for _ in range(4):
+        t = d.wait_tick()
+        results.append((d.read(t, DT).status, d.write(t, DT, 0.0).status))
+    ok, fault = Status.OK, Status.FAULT
+    assert results == [(ok, ok), (ok, ok), (ok, fault), (fault, ok)]  # reported once more, not latched
+    assert "-209801" in d.last_error
+
+
+def test_the_fakes_stall_knob_expires_the_watchdog_at_that_sample(fake_ni):
+    d = driver()  # the fake's own clock; FAKE_NIDAQMX_STALL_AT=5 does the same in a daemon's process
+    fake_ni.STALL_AT.add(5)
+    d.start()
+    statuses = []
+    for _ in range(8):
+        t = d.wait_tick()
+        statuses.append((d.read(t, DT).status, d.write(t, DT, 1.0).status))
+    ok, fault = Status.OK, Status.FAULT
+    assert statuses[:5] == [(ok, ok)] * 5 and statuses[5][1] is fault and statuses[6:] == [(fault, fault)] * 2
+    assert "hardware watchdog expired" in d.last_error and fake_ni.ao_pin_v("Dev1/ao0") == 0.0
