@@ -19,6 +19,9 @@ driver_config:
   rate_hz: 10000.0             # the AI sample clock that paces the loop
   timing: hw_single_point      # on_demand for devices without hardware-timed single point
   sensor_delay_s: 2.0e-5       # the decoder's latency, for the controller's compensation
+  watchdog:                    # the DAQ drives the safe output itself when the loop stops petting it
+    enabled: auto              # X Series: NI's timer guards DIO/PFI lines only, so auto runs without one
+    timeout_s: 0.1             # (and says so); on a cDAQ-9185/9189 with an AO module auto arms it
 profile: /etc/piezod/x-identified.yaml   # from piezocal collect + identify on this rig
 rate_hz: 10000                 # equal to driver_config.rate_hz: the DAQ clock paces the loop
 realtime:
