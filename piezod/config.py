@@ -47,6 +47,7 @@ class SafetyConfig(_Strict):
     stale_ticks: int | None = Field(default=200, ge=0)  # 0 or null: off
     max_jump_nm: float | None = Field(default=100.0, gt=0)
     stream_timeout_s: float = Field(default=0.1, gt=0)
+    max_gap_s: float = Field(default=0.1, gt=0, le=10.0)  # a loop with no tick for longer: fault (idle: a warning)
 
     @field_validator("position_limits_nm")
     @classmethod
@@ -65,8 +66,26 @@ class RealtimeConfig(_Strict):
     stepped_speed: float | None = Field(default=None, gt=0)  # stepped clock: ticks per wall second cap
 
 
+class SupervisionConfig(_Strict):
+    loop_dead_s: float = Field(default=1.0, gt=0, le=60.0)  # a loop with no tick this long is killed, output safe
+    on_loop_death: Literal["stay", "exit"] = "stay"  # stay up in fault (reset starts a new loop), or exit 1
+
+
 class ZenohConfig(_Strict):
     config_file: str | None = None  # a Zenoh JSON5 config: routers, other hosts, TLS, ACL, auth
+
+    @field_validator("config_file")
+    @classmethod
+    def _readable(cls, v):
+        if v is not None:
+            p = Path(v)
+            if not p.is_file():
+                raise ValueError(f"{v}: no such file (a Zenoh JSON5 config)")
+            try:
+                p.open("rb").close()
+            except OSError as exc:
+                raise ValueError(f"{v}: cannot be read ({exc.strerror})") from None
+        return v
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
 
@@ -75,6 +94,9 @@ class RerunConfig(_Strict):
     enabled: bool = True  # one .rrd per run under runs_dir/<axis>/
     live_url: str | None = None  # also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy
     flush_s: float = Field(default=0.5, gt=0, le=1.0)  # the file is flushed at least this often
+    min_free_mb: float = Field(default=256.0, ge=0)  # recording stops (with an event) below this much free disk
+    max_total_gb: float | None = Field(default=20.0, gt=0)  # retention: oldest recordings deleted above this
+    max_age_days: float | None = Field(default=90.0, gt=0)  # retention: recordings older than this deleted
 
 
 class DaemonConfig(_Strict):
@@ -89,8 +111,9 @@ class DaemonConfig(_Strict):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     runs_dir: str = "./runs"
     rerun: RerunConfig = Field(default_factory=RerunConfig)
-    ring_seconds: float = Field(default=10.0, gt=0, le=600)
+    ring_seconds: float = Field(default=10.0, ge=2.0, le=600)  # ≥ 4 run-logger passes: no sample lost to a pass
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
+    supervision: SupervisionConfig = Field(default_factory=SupervisionConfig)
 
 
 def load_config(path: str | Path | None) -> DaemonConfig:

@@ -1,91 +1,145 @@
-"""The daemon's own process: it starts the loop process, serves the Zenoh API, fans out events,
-and speaks systemd's notify protocol. It never runs the loop: that process shares no GIL with
-the network and logging work done here (DESIGN.md "Data flow").
+"""The daemon's own process: it holds the axis lock, starts and supervises the loop process,
+serves the Zenoh API, fans out events, records runs and speaks systemd's notify protocol. It
+never runs the loop: that process shares no GIL with the network and logging work done here
+(docs/architecture.md).
+
+Supervision (docs/safety.md): the serve thread wakes at once when the loop process ends (its
+sentinel) and watches the loop's heartbeat. A dead loop, or one stalled longer than
+``supervision.loop_dead_s`` (then killed), is a LOOP_DIED fault: the output is brought to its safe
+value through the driver's recovery path (``Driver.safe_output``: a fresh instance opens the
+device and drives the safe output), the fault is published (status, event, STATUS= line; WATCHDOG
+pings stop), the run in progress is closed as faulted, and the daemon stays up in the fault state
+(``supervision.on_loop_death: stay``, where ``reset`` starts a new loop) or exits 1 for systemd
+to restart it (``exit``).
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import math
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
-from dataclasses import dataclass
-from multiprocessing import shared_memory
+from multiprocessing.connection import wait as wait_any
+from pathlib import Path
 
 import numpy as np
 
 from piezod import __version__
 from piezod.bus.codec import RequestError
 from piezod.config import DaemonConfig
-from piezod.control import make_controller
 from piezod.control.trajectory import TrajectoryError, from_spec, validate
+from piezod.driver import driver_class
+from piezod.errors import PiezodError
 from piezod.model.profile import load_profile
 from piezod.runlog.index import RunIndex
-from piezod.runlog.logger import RunLogger
-from piezod.runtime.engine import CAUSE_AT_SAFE, CAUSE_COMMAND_BASE, CAUSE_FAULT, CAUSE_RUN_DONE, loop_main
-from piezod.runtime.lockstep import reference_offset_s, trajectory_limits
+from piezod.runtime.engine import CAUSE_LOOP_DIED, build_controller, cause_text, loop_main
+from piezod.runtime.link import CommandRecord, Link
+from piezod.runtime.lockstep import trajectory_limits
 from piezod.runtime.notify import Notifier
-from piezod.runtime.ring import COLUMNS, SampleRing
-from piezod.runtime.shm import (
-    EVENT_CAPACITY,
-    H_ACK_RESULT,
-    H_ACK_SEQ,
-    H_CMD_SEQ,
-    H_EVENT_SEQ,
-    H_EXITED,
-    H_FAULT,
-    H_HEARTBEAT,
-    H_LATE_MAX_US,
-    H_MISSED,
-    H_PID,
-    H_POSITION,
-    H_READY,
-    H_RUN,
-    H_RUN_I,
-    H_RUN_N,
-    H_SAMPLE_SEQ,
-    H_SETPOINT,
-    H_SP_NM,
-    H_SP_SEQ,
-    H_STATE,
-    H_T0_UNIX,
-    H_VOLTAGE,
-    SharedBlocks,
-)
+from piezod.runtime.ring import COLUMNS
+from piezod.runtime.runs import RunInfo, RunRegistry
 from piezod.runtime.states import FAULT_TEXT, Command, Event, Fault, Refusal, State
 
 log = logging.getLogger("piezod")
 
 STARTUP_TIMEOUT_S = 60.0
-SHUTDOWN_TIMEOUT_S = 1.5
+SHUTDOWN_TIMEOUT_S = 1.2
 SERVE_PERIOD_S = 0.005
+COMMAND_TIMEOUT_S = 1.0  # the loop takes a command within this, or it is cancelled
+TAKEN_TIMEOUT_S = 2.0  # once taken, the loop answers within this, or the command is reported stalled
+ESTOP_TIMEOUT_S = 0.25  # an estop the loop does not acknowledge within this: the loop is killed, output safe
 REFUSAL_CODE = {Refusal.BUSY: "busy", Refusal.IN_FAULT: "in_fault", Refusal.NOT_APPLICABLE: "not_applicable",
-                Refusal.BAD_REQUEST: "bad_request"}
+                Refusal.BAD_REQUEST: "bad_request", Refusal.FAILED: "failed"}
+COMMANDS = {"stop": Command.STOP, "hold": Command.HOLD, "estop": Command.ESTOP, "reset": Command.RESET,
+            "stream": Command.STREAM}
 _LATE_COL = COLUMNS.index("lateness_us")
 
 
-def cause_text(cause: int) -> str:
-    if cause >= CAUSE_COMMAND_BASE:
-        return f"command {Command(cause - CAUSE_COMMAND_BASE).name.lower()}"
-    return {CAUSE_RUN_DONE: "trajectory finished", CAUSE_AT_SAFE: "output at the safe voltage",
-            CAUSE_FAULT: "safety check", 4: "armed start time reached"}.get(cause, "")
+class AxisLockError(PiezodError, RuntimeError):
+    """Another daemon holds this axis (the message names its pid)."""
 
 
-@dataclass
-class RunInfo:
-    run_id: str
-    num: int
-    spec: dict
-    duration_s: float
-    ticks: int
-    shm: shared_memory.SharedMemory
-    state: str = "accepted"
-    ended: str | None = None
-    metrics: dict | None = None
-    logged_ticks: int | None = None
+class AxisLock:
+    """One daemon per axis and runs directory: an exclusive flock on ``<runs_dir>/<axis>/piezod.lock``
+    holding the owner's pid, taken before the driver is opened; the kernel drops it when the
+    process ends, however it ends."""
+
+    def __init__(self, runs_dir: str, axis: str) -> None:
+        self.path = Path(runs_dir) / axis / "piezod.lock"
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise AxisLockError(f"runs_dir: cannot create {self.path}: {exc.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise AxisLockError(f"axis {self.path.parent.name!r} is already driven by piezod pid {owner} "
+                                f"(lock {self.path}); stop it first or use another axis name") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+class WarningLimiter:
+    """At most one warning per kind per ``period_s``; the next one says how many were suppressed."""
+
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def admit(self, kind: str) -> int | None:
+        """None: suppress this one; else how many were suppressed since the last admitted."""
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -math.inf) < self.period_s:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return None
+            self._last[kind] = now
+            return self._suppressed.pop(kind, 0)
+
+
+class LoopSamples:
+    """The sample source the telemetry publisher and the run logger read (narrow: no Daemon)."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self._d = daemon
+        self.dt = daemon.dt
+
+    @property
+    def capacity(self) -> int:
+        return self._d.link.daemon.capacity
+
+    def seq(self) -> int:
+        return self._d.link.daemon.sample_seq()
+
+    def rows(self, start: int, end: int) -> np.ndarray:
+        return self._d.link.daemon.rows(start, end)
+
+    @property
+    def t0_unix(self) -> float:
+        return self._d.link.daemon.t0_unix
+
+    def finished(self) -> bool:
+        """True when no more samples will come from this loop (it has exited or died)."""
+        return self._d.loop_dead or self._d.link.daemon.get("exited") == 1.0
 
 
 class Daemon:
@@ -94,68 +148,128 @@ class Daemon:
         self.dt = 1.0 / cfg.rate_hz
         self.profile = load_profile(cfg.profile)
         self.limits = trajectory_limits(self.profile, self.dt, cfg.safety.slew_v_per_s, cfg.safety.position_limits_nm)
-        self.offset_s = reference_offset_s(self.profile, self.dt)
+        self.driver_cls = None
         self.notifier = Notifier()
         self.stop_event = threading.Event()
         self.cmd_lock = threading.Lock()
-        self.cmd_seq = 0
+        self.run_lock = threading.Lock()
         self.run_num = 0
-        self.runs: dict[int, RunInfo] = {}
-        self.event_seen = 0
+        self.runs = RunRegistry()
         self.event_listeners = []
-        self.blocks: SharedBlocks | None = None
+        self.link: Link | None = None
         self.proc = None
         self.conn = None
         self.bus = None
+        self.logger = None
+        self.repair = None
+        self.lock = AxisLock(cfg.runs_dir, cfg.axis)
         self.started_wall = time.time()
         self.exit_code = 0
         self.last_voltage_v = math.nan
-        self.index = RunIndex(cfg.runs_dir, cfg.axis)
-        opts = {}
-        if cfg.controller.kind == "fl":
-            opts = {"lambda_per_s": cfg.controller.lambda_per_s,
-                    "allow_lambda_dt_above_1": cfg.controller.allow_lambda_dt_above_1}
-        self.controller_desc = make_controller(cfg.controller.kind, self.profile, self.dt, **opts).describe()
-        self.logger = None
+        self.loop_error: str | None = None
+        self.loop_dead = False  # the loop process ended (or was killed): the output went through recovery
+        self.dead_status: dict | None = None
+        self.wedged_seq = 0  # a command the loop took and did not finish: no other command until it does
+        self.warnings = WarningLimiter()
+        self.index = None
+        self.controller_desc = build_controller(cfg, self.profile, self.dt).describe()
+        self.samples = None
 
     # -- start-up ------------------------------------------------------------------------------
     def start(self) -> None:
-        capacity = int(self.cfg.ring_seconds * self.cfg.rate_hz)
-        self.blocks = SharedBlocks.create(capacity)
-        self.ring = SampleRing(capacity, buffer=self.blocks.samples_buf)
-        ctx = mp.get_context("spawn")
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=loop_main, args=(self.cfg.model_dump(), self.blocks.names, child),
-                                name=f"piezod-loop-{self.cfg.axis}", daemon=True)
-        self.proc.start()
-        child.close()
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        h = self.blocks.h
-        while h[H_READY] == 0.0:
-            self.drain_loop_messages()
-            if not self.proc.is_alive() or time.monotonic() > deadline or self.stop_event.is_set():
-                break
-            self.stop_event.wait(0.01)
-        self.drain_loop_messages()
-        if h[H_READY] != 1.0:
-            raise RuntimeError(getattr(self, "loop_error", None) or "the loop process did not start")
+        """Lock the axis, open Zenoh (the port is checked before the driver opens), start the loop,
+        then serve. Raises PiezodError for what the operator must fix (exit 2), RuntimeError when
+        the loop failed to start (exit 1)."""
+        self.lock.acquire()
+        try:
+            self.index = RunIndex(self.cfg.runs_dir, self.cfg.axis)
+        except OSError as exc:
+            raise AxisLockError(f"runs_dir: {self.cfg.runs_dir}: {exc.strerror}") from None
+        self.driver_cls = driver_class(self.cfg.driver)  # loaded now: the recovery path must not import
         from piezod.bus.server import BusServer
 
-        self.bus = BusServer(self)
+        self.samples = LoopSamples(self)
+        self.bus = BusServer(self.cfg, self, self.samples)  # opens the session: a taken port fails here
+        sys.setswitchinterval(0.0005)  # a busy thread of this process holds the GIL for 0.5 ms, not 5
+        self.start_loop()
         self.bus.start()
+        self.event_listeners.append(self.bus.publish_event)
         if self.cfg.rerun.enabled:
-            for run_id in self.index.recover():
-                log.warning("run %s was cut short by a crash; its recording was given a footer", run_id)
-            self.logger = RunLogger(self)
+            from piezod.runlog.logger import RunLogger
+
+            self.logger = RunLogger(self.cfg, self.index, self.samples, self.runs, self.run_properties,
+                                    self.publish_event)
+            self.event_listeners.append(self.logger.on_event)
             self.logger.start()
+            self.repair = self.index.start_recovery(on_done=self._recovered) \
+                if hasattr(self.index, "start_recovery") else None
         self.notifier.send("READY=1", f"STATUS={self.status_line()}", f"MAINPID={os.getpid()}")
         log.info("piezod %s axis %s ready: driver %s, profile %s, %s at %g Hz, loop pid %d",
                  __version__, self.cfg.axis, self.cfg.driver, self.profile.name, self.cfg.controller.kind,
-                 self.cfg.rate_hz, int(h[H_PID]))
+                 self.cfg.rate_hz, int(self.link.daemon.get("pid")))
+
+    def abort(self) -> None:
+        """Undo a start that failed part way (nothing is left running, the lock is released)."""
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=2)
+            if not self.loop_dead:
+                try:
+                    self.driver_cls.safe_output(self.cfg.driver_config)
+                except Exception:  # noqa: BLE001
+                    log.exception("recovery after a failed start")
+        if self.bus is not None:
+            self.bus.close()
+        if self.conn is not None:
+            self.conn.close()
+        if self.link is not None:
+            self.link.close()
+        self.lock.release()
+        self.notifier.close()
+
+    def _recovered(self, run_ids) -> None:
+        for run_id in run_ids:
+            log.warning("run %s was cut short by a crash; its recording was given a footer", run_id)
+
+    def start_loop(self) -> None:
+        """Create the link, spawn the loop process (which opens the driver) and wait for it to loop."""
+        ctx = mp.get_context("spawn")
+        capacity = int(self.cfg.ring_seconds * self.cfg.rate_hz)
+        if self.link is not None:
+            self.link.close()
+        self.link = Link(capacity, ctx=ctx)
+        self.conn, child = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=loop_main, args=(self.cfg.model_dump(), self.link.names, self.link.token, child),
+                                name=f"piezod-loop-{self.cfg.axis}", daemon=True)
+        self.proc.start()
+        child.close()
+        self.loop_error = None
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        d = self.link.daemon
+        while d.get("ready") == 0.0:
+            self.drain_loop_messages()
+            if not self.proc.is_alive() or time.monotonic() > deadline or self.stop_event.is_set():
+                break
+            wait_any([self.proc.sentinel, self.conn], 0.01)
+        self.drain_loop_messages()
+        if d.get("ready") != 1.0:
+            if self.proc.is_alive():
+                self.proc.kill()
+            self.proc.join(timeout=5)
+            raise RuntimeError(self.loop_error or "the loop process did not start")
+        self.loop_dead = False
+        self.dead_status = None
+        self.wedged_seq = 0
+
+    def run_properties(self) -> dict:
+        return {"profile": self.profile.name, "controller": self.controller_desc, "driver": self.cfg.driver,
+                "driver_config": self.cfg.driver_config, "rate_hz": self.cfg.rate_hz}
 
     def drain_loop_messages(self) -> None:
-        while self.conn is not None and self.conn.poll():
+        while self.conn is not None:
             try:
+                if not self.conn.poll():
+                    return
                 msg = self.conn.recv()
             except (EOFError, OSError):
                 return
@@ -168,214 +282,360 @@ class Daemon:
 
     # -- the serve loop ------------------------------------------------------------------------
     def serve(self) -> int:
-        h = self.blocks.h
         wd_period = self.notifier.watchdog_s / 2 if self.notifier.watchdog_s else self.cfg.watchdog_s
-        next_wd = time.monotonic()
-        next_status = time.monotonic()
-        last_beat = -1.0
+        next_wd = next_status = time.monotonic()
+        last_beat, beat_at, last_poll, stall_reported = -1, time.monotonic(), time.monotonic(), False
+        sup = self.cfg.supervision
         while not self.stop_event.is_set():
+            waitables = [self.conn] if self.loop_dead else [self.proc.sentinel, self.conn]
+            try:
+                wait_any(waitables, SERVE_PERIOD_S)
+            except OSError:
+                pass
             self.drain_events()
             self.drain_loop_messages()
-            if not self.proc.is_alive() or h[H_EXITED] == 1.0:
-                log.error("the loop process ended unexpectedly (%s)", getattr(self, "loop_error", "no message"))
-                self.exit_code = 1
-                break
             now = time.monotonic()
-            if wd_period and now >= next_wd:
-                beat = h[H_HEARTBEAT]
-                if beat != last_beat:  # only a loop that still ticks is reported alive
-                    self.notifier.send("WATCHDOG=1")
-                    last_beat = beat
-                next_wd = now + wd_period
+            if not self.loop_dead:
+                if not self.proc.is_alive() or self.link.daemon.get("exited") == 1.0:
+                    self.on_loop_death(f"the loop process ended ({self._exit_text()})")
+                    if self.stop_event.is_set():
+                        break
+                    continue
+                beat = int(self.link.daemon.get("heartbeat"))
+                if beat != last_beat:
+                    last_beat, beat_at, stall_reported = beat, now, False
+                elif now - last_poll > 0.1:
+                    beat_at = now  # this process itself was not running: the loop gets fresh time
+                elif now - beat_at > sup.loop_dead_s:
+                    self.kill_loop(f"the loop process stalled: no tick for {now - beat_at:.3g} s "
+                                   f"(supervision.loop_dead_s = {sup.loop_dead_s:g} s); it was killed")
+                    continue
+                elif now - beat_at > self.cfg.safety.max_gap_s and not stall_reported:
+                    stall_reported = True
+                    self.publish_event({"kind": "stall", "text": f"the loop has not ticked for "
+                                        f"{1e3 * (now - beat_at):.0f} ms", "gap_s": now - beat_at})
+                if wd_period and now >= next_wd:
+                    if beat_at == now:  # only a loop that still ticks is reported alive
+                        self.notifier.send("WATCHDOG=1")
+                    next_wd = now + wd_period
+            last_poll = now
             if now >= next_status:
                 self.notifier.send(f"STATUS={self.status_line()}")
                 next_status = now + 1.0
-            self.stop_event.wait(SERVE_PERIOD_S)
         return self.shutdown()
+
+    def _exit_text(self) -> str:
+        code = self.proc.exitcode
+        if code is None:
+            return "exited flag set"
+        if code < 0:
+            return f"killed by {signal.Signals(-code).name}"
+        return f"exit code {code}" + (f": {self.loop_error}" if self.loop_error else "")
+
+    def kill_loop(self, why: str) -> None:
+        """Kill a loop that does not answer, then handle it as a dead loop."""
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=2)
+        self.on_loop_death(why)
+
+    def on_loop_death(self, why: str) -> None:
+        """The loop is gone: output to safe through the recovery path, fault published, run closed."""
+        if self.loop_dead:
+            return
+        self.loop_dead = True
+        t_dead = time.monotonic()
+        self.drain_loop_messages()
+        self.drain_events()
+        st = self.link.daemon.status()
+        safe_v, recovery = math.nan, ""
+        try:
+            safe_v = self.driver_cls.safe_output(self.cfg.driver_config)
+            recovery = f"output brought to {safe_v:g} V by the recovery path"
+        except Exception as exc:  # noqa: BLE001 - nothing more can be done from here: say so loudly
+            recovery = f"RECOVERY FAILED, the output may hold its last value: {type(exc).__name__}: {exc}"
+            log.critical("%s", recovery)
+        self.last_voltage_v = safe_v
+        recovery_s = time.monotonic() - t_dead
+        self.dead_status = {"why": why, "recovery": recovery, "voltage_v": safe_v, "recovery_s": recovery_s}
+        log.error("%s; %s", why, recovery)
+        fault = {"code": Fault.LOOP_DIED.name.lower(), "text": FAULT_TEXT[Fault.LOOP_DIED]}
+        unix = time.time()
+        for info in self.runs.open_runs():
+            self.runs.ended(info.num, why, fault["code"])
+            self.publish_event({"kind": "run_ended", "t_s": st.t_s, "unix_s": unix, "run_id": info.run_id,
+                                "cause": cause_text(CAUSE_LOOP_DIED), "fault": fault})
+        self.publish_event({"kind": "state", "t_s": st.t_s, "unix_s": unix, "run_id": None,
+                            "from": State(st.state).name.lower(), "to": "fault",
+                            "cause": cause_text(CAUSE_LOOP_DIED), "fault": fault, "text": why})
+        if math.isfinite(safe_v):
+            self.publish_event({"kind": "output_safe", "t_s": st.t_s, "unix_s": time.time(), "run_id": None,
+                                "cause": recovery, "voltage_v": safe_v, "recovery_s": recovery_s})
+        self.notifier.send(f"STATUS=fault: {why}; {recovery}")
+        if self.cfg.supervision.on_loop_death == "exit":
+            self.exit_code = 1
+            self.stop_event.set()
 
     def shutdown(self) -> int:
         self.notifier.send("STOPPING=1", "STATUS=stopping: bringing the output to its safe value")
-        h = self.blocks.h
-        if self.proc.is_alive() and h[H_EXITED] != 1.0:
+        d = self.link.daemon
+        if not self.loop_dead and self.proc.is_alive() and d.get("exited") != 1.0:
             try:
-                self.command(Command.SHUTDOWN)
-            except TimeoutError:
-                log.error("the loop did not acknowledge shutdown")
-            deadline = time.monotonic() + SHUTDOWN_TIMEOUT_S
-            while h[H_EXITED] != 1.0 and self.proc.is_alive() and time.monotonic() < deadline:
-                time.sleep(0.002)
+                self.command(CommandRecord(Command.SHUTDOWN), timeout_s=0.5)
+            except RequestError as exc:
+                log.error("the loop did not acknowledge shutdown: %s", exc.message)
+            self.proc.join(timeout=SHUTDOWN_TIMEOUT_S)
+            if self.proc.is_alive():
+                log.error("the loop process did not exit; killing it and driving the output safe")
+                self.kill_loop("the loop did not exit at shutdown")
+                self.exit_code = 1
         self.drain_events()
-        self.last_voltage_v = h[H_VOLTAGE]
+        self.drain_loop_messages()
+        if not self.loop_dead:
+            self.last_voltage_v = d.status().voltage_v
+        if self.repair is not None:
+            self.repair.stop()
         if self.logger is not None:
             self.logger.stop()  # writes what is left, closes open runs as ended by the shutdown
-        self.proc.join(timeout=0.5)
-        if self.proc.is_alive():
-            log.error("the loop process did not exit; terminating it")
-            self.proc.terminate()
-            self.proc.join(timeout=0.5)
-            self.exit_code = 1
         self.publish_event({"kind": "shutdown", "voltage_v": self.last_voltage_v})
         log.info("stopped: output at %.6g V", self.last_voltage_v)
         if self.bus is not None:
-            self.bus.close()
-        for info in self.runs.values():
-            _release(info.shm)
-        self.runs.clear()
+            self.bus.close()  # ends every serving thread and joins it: nothing left in native code
+        self.proc.join(timeout=0.5)
         self.conn.close()
-        del self.ring
-        self.blocks.close()
+        self.link.close()
+        self.lock.release()
         self.notifier.close()
         return self.exit_code
 
     # -- commands to the loop ------------------------------------------------------------------
-    def command(self, cmd: Command, *args, timeout_s: float = 1.0) -> Refusal:
-        """Send a command to the loop and wait for its verdict (this process only)."""
-        h = self.blocks.h
+    def command(self, rec: CommandRecord, timeout_s: float = COMMAND_TIMEOUT_S) -> Refusal:
+        """Post a command and return the loop's verdict. The answer is the truth: a command the loop
+        did not take within timeout_s is cancelled (RequestError ``timeout``) and never executes."""
+        name = rec.kind.name.lower()
         with self.cmd_lock:
-            self.conn.send((int(cmd), *args))
-            self.cmd_seq += 1
-            h[H_CMD_SEQ] = self.cmd_seq
-            deadline = time.monotonic() + timeout_s
-            while h[H_ACK_SEQ] < self.cmd_seq:
-                if time.monotonic() > deadline or not self.proc.is_alive():
-                    alive = "alive" if self.proc.is_alive() else f"exited with {self.proc.exitcode}"
-                    raise TimeoutError(f"the loop did not answer {cmd.name.lower()} (loop process {alive})")
-                time.sleep(0.0002)
-            return Refusal(int(h[H_ACK_RESULT]))
+            d = self.link.daemon
+            if self.loop_dead:
+                raise RequestError("in_fault", f"{name} refused: the loop process is not running "
+                                   f"({self.dead_status['why']}); reset starts a new one")
+            if self.wedged_seq and d.answered(self.wedged_seq) is None:
+                raise RequestError("stalled", f"{name} refused: the loop has not finished the previous command")
+            self.wedged_seq = 0
+            seq = d.post(rec)
+            res = d.wait_answer(seq, timeout_s, self.proc.is_alive)
+            if res is not None:
+                return res
+            if d.cancel():
+                raise RequestError("timeout", f"the loop did not take {name} within {timeout_s:g} s; it was "
+                                   "cancelled and will not execute")
+            res = d.wait_answer(seq, TAKEN_TIMEOUT_S, self.proc.is_alive)
+            if res is not None:
+                return res
+            self.wedged_seq = seq
+            raise RequestError("stalled", f"the loop took {name} but has not finished it within "
+                               f"{timeout_s + TAKEN_TIMEOUT_S:g} s; it is stalled or dead (see status)")
+
+    def busy_reason(self) -> RequestError | None:
+        """Why a run would be refused right now (cheap: before any validation), or None."""
+        if self.loop_dead:
+            return RequestError("in_fault", "run refused: the loop process is not running; reset starts a new one")
+        st = self.link.daemon.status()
+        state = State(st.state)
+        if state is State.FAULT:
+            return RequestError("in_fault", "run refused: the daemon is in fault (reset first)")
+        if state in (State.RUNNING, State.STREAMING) or st.armed:
+            what = "a run is armed" if st.armed else f"the daemon is {state.name.lower()}"
+            return RequestError("busy", f"run refused: {what}")
+        return None
 
     def submit_run(self, spec, start_at: float | None = None) -> dict:
-        """Validate a trajectory spec and hand it to the loop; returns the accepted run."""
-        try:
-            traj = from_spec(spec)
-            validate(traj, self.limits)
-        except TrajectoryError as exc:
-            raise RequestError("trajectory", str(exc), f"trajectory.{exc.field}") from None
-        if start_at is not None and not (isinstance(start_at, int | float) and math.isfinite(start_at)):
-            raise RequestError("bad_field", "start_at must be a unix time [s]", "start_at")
-        n_ticks = int(np.floor(traj.duration_s / self.dt + 1e-9)) + 1
-        t = np.arange(n_ticks + 1) * self.dt + self.offset_s
-        ref = traj.position_nm(np.clip(t, 0.0, None))
-        shm = shared_memory.SharedMemory(create=True, size=ref.nbytes)
-        np.ndarray(ref.shape, dtype=np.float64, buffer=shm.buf)[:] = ref
-        self.run_num += 1
-        num = self.run_num
-        run_id = f"{self.cfg.axis}-{time.strftime('%Y%m%dT%H%M%S')}-{num:04d}"
-        info = RunInfo(run_id=run_id, num=num, spec=traj.spec(), duration_s=traj.duration_s, ticks=n_ticks, shm=shm)
-        self.runs[num] = info
-        result = self.command(Command.RUN, num, shm.name, ref.size, start_at)
-        if result is not Refusal.OK:
-            del self.runs[num]
-            _release(shm)
-            raise RequestError(REFUSAL_CODE[result], f"run refused: the daemon is {self.state_name()}")
+        """Check the daemon is free (cheap, first), then validate the trajectory, sample it where
+        the loop will, hand it to the loop; returns the accepted run."""
+        with self.run_lock:
+            if (busy := self.busy_reason()) is not None:
+                raise busy
+            try:
+                traj = from_spec(spec)
+                ref = validate(traj, self.limits)  # the very samples the loop follows
+            except TrajectoryError as exc:
+                raise RequestError("trajectory", str(exc), f"trajectory.{exc.field}") from None
+            n_ticks = ref.size - 1
+            self.run_num += 1
+            num = self.run_num
+            run_id = f"{self.cfg.axis}-{time.strftime('%Y%m%dT%H%M%S')}-{num:04d}"
+            info = RunInfo(run_id=run_id, num=num, spec=traj.spec(), duration_s=traj.duration_s, ticks=n_ticks)
+            self.runs.add(info)
+            half = self.link.daemon.write_reference(ref)
+            try:
+                result = self.command(CommandRecord(Command.RUN, num, half, ref.size,
+                                                    math.nan if start_at is None else float(start_at)))
+            except RequestError:
+                self.runs.remove(num)
+                raise
+            if result is not Refusal.OK:
+                self.runs.remove(num)
+                raise RequestError(REFUSAL_CODE[result], f"run refused: the daemon is {self.state_name()}")
         if self.cfg.rerun.enabled:
-            self.index.started(run_id, self.cfg.axis, info.spec, traj.duration_s,
-                               {"profile": self.profile.name, "controller": self.controller_desc})
-        self._forget_old_runs()
+            try:
+                self.index.started(run_id, self.cfg.axis, info.spec, traj.duration_s,
+                                   {"profile": self.profile.name, "controller": self.controller_desc})
+            except OSError as exc:
+                self.warn("index", f"run index not written for {run_id}: {exc}")
         return {"ok": True, "run_id": run_id, "start_at": start_at, "duration_s": traj.duration_s,
                 "ticks": n_ticks, "trajectory": traj.spec(),
                 "file": str(self.index.rrd_path(run_id)) if self.cfg.rerun.enabled else None}
 
-    def _forget_old_runs(self) -> None:
-        for num in sorted(self.runs)[:-8]:
-            info = self.runs[num]
-            if info.ended is not None:
-                _release(info.shm)
-                del self.runs[num]
-
     def simple_command(self, name: str) -> dict:
-        names = {"stop": Command.STOP, "hold": Command.HOLD, "estop": Command.ESTOP, "reset": Command.RESET,
-                 "stream": Command.STREAM}
-        if name not in names:
-            raise RequestError("unknown_command", f"unknown command {name!r}; known: {', '.join(names)}", "command")
-        result = self.command(names[name])
+        if name not in COMMANDS:
+            raise RequestError("unknown_command", f"unknown command {name!r}; known: {', '.join(COMMANDS)}", "command")
+        if name == "estop":
+            return self.estop()
+        if name == "reset" and self.loop_dead:
+            return self.restart_loop()
+        result = self.command(CommandRecord(COMMANDS[name]))
         if result is not Refusal.OK:
             raise RequestError(REFUSAL_CODE[result], f"{name} refused: the daemon is {self.state_name()}")
         return {"ok": True, "command": name, "state": self.state_name()}
+
+    def estop(self) -> dict:
+        """Emergency stop, behind nothing: its own counter on the link, no command lock. A loop that
+        does not acknowledge within ESTOP_TIMEOUT_S is killed and the output driven safe by the
+        recovery path — the answer says which happened."""
+        if self.loop_dead:
+            return {"ok": True, "command": "estop", "state": "fault", "via": "recovery (the loop is not running)",
+                    "voltage_v": self.last_voltage_v}
+        d = self.link.daemon
+        n = d.estop()
+        deadline = time.monotonic() + ESTOP_TIMEOUT_S
+        while not d.estop_acked(n):
+            if time.monotonic() > deadline or not self.proc.is_alive():
+                self.kill_loop(f"the loop did not acknowledge estop within {ESTOP_TIMEOUT_S:g} s; it was killed")
+                return {"ok": True, "command": "estop", "state": "fault", "via": "recovery (the loop did not answer)",
+                        "voltage_v": self.last_voltage_v}
+            time.sleep(0.0001)
+        return {"ok": True, "command": "estop", "state": self.state_name(), "via": "loop"}
+
+    def restart_loop(self) -> dict:
+        """reset after the loop process died: a new loop process, idle at the safe output."""
+        with self.cmd_lock:
+            self.proc.join(timeout=1)
+            try:
+                self.start_loop()
+            except RuntimeError as exc:
+                raise RequestError("failed", f"reset: the new loop process did not start: {exc}") from None
+        self.publish_event({"kind": "state", "from": "fault", "to": "idle", "cause": "command reset",
+                            "text": "a new loop process started", "run_id": None})
+        return {"ok": True, "command": "reset", "state": self.state_name()}
 
     def put_setpoint(self, position_nm: float) -> None:
         lo, hi = self.limits.position_min_nm, self.limits.position_max_nm
         if not (math.isfinite(position_nm) and lo <= position_nm <= hi):
             raise RequestError("bad_field", f"position_nm = {position_nm!r} outside [{lo:.6g}, {hi:.6g}] nm",
                                "position_nm")
-        h = self.blocks.h
-        h[H_SP_NM] = position_nm
-        h[H_SP_SEQ] = h[H_SP_SEQ] + 1
+        if not self.loop_dead:
+            self.link.daemon.put_setpoint(position_nm)
+
+    def warn(self, kind: str, text: str) -> None:
+        """A warning event, rate-limited per kind (one a second, then a count of the suppressed)."""
+        suppressed = self.warnings.admit(kind)
+        if suppressed is None:
+            return
+        if suppressed:
+            text += f" ({suppressed} more like it suppressed in the last {self.warnings.period_s:g} s)"
+        log.warning("%s", text)
+        self.publish_event({"kind": "warning", "text": text, "suppressed": suppressed})
 
     # -- events and status ---------------------------------------------------------------------
     def drain_events(self) -> None:
-        ev = self.blocks.events
-        seq = int(self.blocks.h[H_EVENT_SEQ])
-        while self.event_seen < seq:
-            if seq - self.event_seen > EVENT_CAPACITY:
-                self.event_seen = seq - EVENT_CAPACITY
-            row = ev[self.event_seen % EVENT_CAPACITY].copy()
-            self.event_seen += 1
+        if self.link is None:
+            return
+        for row in self.link.daemon.new_events():
             self.publish_event(self.describe_event(row))
 
     def describe_event(self, row) -> dict:
-        _, t, kind, frm, to, cause, run, fault, unix = row
+        seq, t, kind, frm, to, cause, run, fault, unix, arg = row
         kind = Event(int(kind))
-        info = self.runs.get(int(run))
-        doc = {"kind": kind.name.lower(), "seq": int(row[0]), "t_s": float(t),
-               "unix_s": float(unix if unix else self.blocks.h[H_T0_UNIX] + t),
-               "run_id": info.run_id if info else None}
-        if kind is Event.OUTPUT_SAFE:
-            doc["voltage_v"] = float(self.blocks.h[H_VOLTAGE])
-        if kind is Event.STATE:
-            doc.update({"from": State(int(frm)).name.lower(), "to": State(int(to)).name.lower(),
-                        "cause": cause_text(int(cause))})
-        else:
-            doc["cause"] = cause_text(int(cause))
+        num = int(run)
+        cause_s = cause_text(int(cause))
+        fault_doc = None
         if int(fault):
-            doc["fault"] = {"code": Fault(int(fault)).name.lower(), "text": FAULT_TEXT[Fault(int(fault))]}
+            f = Fault(int(fault))
+            fault_doc = {"code": f.name.lower(), "text": FAULT_TEXT[f]}
+        info = self.runs.get(num) if num else None
         if info is not None:
             if kind is Event.RUN_STARTED:
-                info.state = "running"
-            elif kind in (Event.RUN_FINISHED, Event.RUN_ENDED):
-                info.state = "finished" if kind is Event.RUN_FINISHED else "ended"
-                info.ended = doc["cause"]
+                info = self.runs.started(num)
+            elif kind is Event.RUN_FINISHED:
+                info = self.runs.finished(num, cause_s)
+            elif kind is Event.RUN_ENDED:
+                info = self.runs.ended(num, cause_s, fault_doc and fault_doc["code"])
+        doc = {"kind": kind.name.lower(), "seq": int(seq), "t_s": float(t),
+               "unix_s": float(unix if unix else self.link.daemon.t0_unix + t),
+               "run_id": info.run_id if info else None}
+        if kind is Event.OUTPUT_SAFE:
+            doc["voltage_v"] = float(arg)
+        if kind is Event.STATE:
+            doc.update({"from": State(int(frm)).name.lower(), "to": State(int(to)).name.lower()})
+        doc["cause"] = cause_s
+        if kind is Event.STALL or (kind is Event.STATE and int(fault) == Fault.LOOP_STALL):
+            doc["gap_s"] = float(arg)
+            doc["text"] = f"no tick for {1e3 * float(arg):.1f} ms"
+        if fault_doc is not None:
+            doc["fault"] = fault_doc
         return doc
 
     def publish_event(self, doc: dict) -> None:
         text = " ".join(f"{k}={v}" for k, v in doc.items() if v is not None and k != "seq")
         log.info("event %s", text)
         for fn in list(self.event_listeners):
-            fn(doc)
+            try:
+                fn(doc)
+            except Exception:  # noqa: BLE001 - a listener's failure must not stop the others
+                log.exception("event listener failed")
 
     def state_name(self) -> str:
-        return State(int(self.blocks.h[H_STATE])).name.lower()
+        if self.loop_dead:
+            return "fault"
+        return State(self.link.daemon.status().state).name.lower()
 
     def status_line(self) -> str:
-        h = self.blocks.h
-        return (f"{self.state_name()}; ticks {int(h[H_HEARTBEAT])}, missed {int(h[H_MISSED])}, "
-                f"max lateness {h[H_LATE_MAX_US]:.0f} us")
+        st = self.link.daemon.status()
+        if self.loop_dead:
+            return f"fault: {self.dead_status['why']}; {self.dead_status['recovery']}"
+        return (f"{self.state_name()}; ticks {st.heartbeat}, missed {st.missed}, "
+                f"max lateness {st.late_max_us:.0f} us")
 
     def lateness_stats(self, seconds: float = 1.0) -> dict:
-        h = self.blocks.h
-        end = int(h[H_SAMPLE_SEQ])
-        n = min(int(seconds * self.cfg.rate_hz), end, self.ring.capacity - 1)
+        d = self.link.daemon
+        end = d.sample_seq()
+        n = min(int(seconds * self.cfg.rate_hz), end, d.capacity - 1)
         if n <= 0:
             return {"p50_us": None, "p99_us": None, "max_us": None}
-        idx = np.arange(end - n, end) % self.ring.capacity
-        late = self.ring.block[idx, _LATE_COL]
+        late = d.rows(end - n, end)[:, _LATE_COL]
         return {"p50_us": float(np.percentile(late, 50)), "p99_us": float(np.percentile(late, 99)),
                 "max_us": float(late.max())}
 
     def status(self) -> dict:
-        h = self.blocks.h
-        run = self.runs.get(int(h[H_RUN]))
-        fault = Fault(int(h[H_FAULT]))
+        st = self.link.daemon.status()
+        run = self.runs.get(st.run) if st.run else None
+        fault = Fault(st.fault)
+        fault_doc = None if fault is Fault.NONE else {"code": fault.name.lower(), "text": FAULT_TEXT[fault]}
+        if self.loop_dead:
+            fault_doc = {"code": Fault.LOOP_DIED.name.lower(), "text": FAULT_TEXT[Fault.LOOP_DIED],
+                         **self.dead_status}
+            run = None
         return {
-            "axis": self.cfg.axis, "version": __version__, "state": self.state_name(),
-            "fault": None if fault is Fault.NONE else {"code": fault.name.lower(), "text": FAULT_TEXT[fault]},
+            "axis": self.cfg.axis, "version": __version__, "state": self.state_name(), "fault": fault_doc,
             "profile": self.profile.name, "driver": self.cfg.driver, "rate_hz": self.cfg.rate_hz,
             "controller": {"kind": self.cfg.controller.kind},
-            "voltage_v": h[H_VOLTAGE], "position_nm": h[H_POSITION], "setpoint_nm": h[H_SETPOINT],
-            "loop": {"ticks": int(h[H_HEARTBEAT]), "missed": int(h[H_MISSED]),
-                     "max_lateness_us": h[H_LATE_MAX_US], "last_second": self.lateness_stats(),
-                     "pid": int(h[H_PID])},
-            "run": None if run is None else {"run_id": run.run_id, "tick": int(h[H_RUN_I]),
-                                             "ticks": int(h[H_RUN_N]), "duration_s": run.duration_s},
+            "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
+            "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,
+            "loop": {"ticks": st.heartbeat, "missed": st.missed, "max_lateness_us": st.late_max_us,
+                     "last_second": self.lateness_stats(), "pid": int(self.link.daemon.get("pid")),
+                     "alive": not self.loop_dead},
+            "run": None if run is None else {"run_id": run.run_id, "tick": st.run_i, "ticks": st.run_n,
+                                             "duration_s": run.duration_s},
+            "armed": None if not st.armed or self.runs.get(st.armed) is None else self.runs.get(st.armed).run_id,
             "limits": {"position_nm": [self.limits.position_min_nm, self.limits.position_max_nm],
                        "slew_v_per_s": self.limits.slew_v_per_s},
             "pid": os.getpid(), "uptime_s": time.time() - self.started_wall,
@@ -384,31 +644,21 @@ class Daemon:
     def runs_index(self) -> list[dict]:
         """The index on disk (every run of this axis, also before this start), with the live state
         of this process's runs."""
-        live = {r.run_id: r for r in self.runs.values()}
+        live = {r.run_id: r for r in self.runs.all()}
         out = []
         for doc in self.index.runs():
             r = live.pop(doc["run_id"], None)
             if r is not None and doc["outcome"] == "incomplete":  # not ended yet, or its record not closed yet
-                doc["outcome"] = r.state if r.ended is None else f"{r.state}: {r.ended}"
+                doc["outcome"] = r.outcome
             out.append(doc)
         for r in live.values():  # rerun logging off: only what this process knows
             out.append({"run_id": r.run_id, "axis": self.cfg.axis, "trajectory": r.spec, "duration_s": r.duration_s,
-                        "outcome": r.state if r.ended is None else f"{r.state}: {r.ended}", "metrics": r.metrics,
-                        "file": None, "ticks": r.logged_ticks})
+                        "outcome": r.outcome, "metrics": r.metrics, "file": None, "ticks": r.logged_ticks})
         return out
 
     def install_signals(self) -> None:
         def handler(signum, frame):
-            log.info("signal %s: stopping", signal.Signals(signum).name)
             self.stop_event.set()
 
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
-
-
-def _release(shm: shared_memory.SharedMemory) -> None:
-    try:
-        shm.close()
-        shm.unlink()
-    except (FileNotFoundError, BufferError):
-        pass

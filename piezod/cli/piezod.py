@@ -51,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"piezod: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except ValueError as exc:  # pydantic on the overrides
-        print(f"piezod: error: {exc}", file=sys.stderr)
+        errs = getattr(exc, "errors", None)
+        if errs:
+            e = errs()[0]
+            where = ".".join(str(p) for p in e["loc"])
+            print(f"piezod: error: command line: {where}: {e['msg']}", file=sys.stderr)
+        else:
+            print(f"piezod: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     from piezod.daemon import Daemon
 
@@ -63,10 +69,13 @@ def main(argv: list[str] | None = None) -> int:
     daemon.install_signals()
     try:
         daemon.start()
+    except PiezodError as exc:  # another daemon on the axis, a taken port, an unusable runs_dir
+        print(f"piezod: error: {args.config or '<defaults>'}: {exc}", file=sys.stderr)
+        daemon.abort()
+        return EXIT_BAD_INPUT
     except Exception as exc:  # noqa: BLE001 - report and exit non-zero; systemd restarts
         logging.getLogger("piezod").error("start-up failed: %s", exc)
-        if daemon.blocks is not None:
-            daemon.shutdown()
+        daemon.abort()
         return EXIT_FAILED
     return daemon.serve()
 

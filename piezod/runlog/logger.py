@@ -2,12 +2,19 @@
 each run's ticks to its recording, in batches, with ``send_columns`` — every tick of a run once
 (the ring's ``run`` column says which run a tick belongs to). It flushes at least every
 ``rerun.flush_s`` (≤ 1 s), so a killed daemon leaves a file that opens and holds everything up to
-the last flush; the run index then shows that run ``incomplete``."""
+the last flush; the run index then shows that run ``incomplete``.
+
+It depends on narrow interfaces only: a sample source (``seq``, ``rows``, ``finished``), the run
+registry (piezod/runtime/runs.py) and a callable for events. A full disk — free space below
+``rerun.min_free_mb``, or a write that fails — stops the recording with a warning event while the
+loop and the API go on; what was written before stays readable.
+"""
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -17,7 +24,7 @@ import numpy as np
 from piezod.runlog.index import RunIndex
 from piezod.runlog.recorder import RunRecorder
 from piezod.runtime.ring import COLUMNS
-from piezod.runtime.shm import H_SAMPLE_SEQ
+from piezod.runtime.runs import RunRegistry
 
 log = logging.getLogger("piezod.runlog")
 PERIOD_S = 0.5  # 5 000 samples a batch at 10 kHz: send_columns costs ~1 µs a sample (0.1 s: ~2 µs)
@@ -26,14 +33,13 @@ SETTLE_S = 0.02  # metrics leave out the first 20 ms (the initial transient)
 
 
 class _Open:
-    def __init__(self, num: int, recorder: RunRecorder, info, t0: float) -> None:
-        self.num, self.recorder, self.info, self.t0 = num, recorder, info, t0
+    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float) -> None:
+        self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
         self.ticks = 0
         self.sq = 0.0
         self.n_err = 0
         self.max_err = 0.0
         self.peak_v = 0.0
-        self.last_row_t = time.monotonic()
 
     def add(self, cols: dict) -> None:
         self.ticks += cols["t_s"].size
@@ -43,7 +49,6 @@ class _Open:
             self.n_err += e.size
             self.max_err = max(self.max_err, float(np.max(np.abs(e))))
         self.peak_v = max(self.peak_v, float(np.max(np.abs(cols["voltage_v"]))))
-        self.last_row_t = time.monotonic()
 
     def metrics(self) -> dict:
         return {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
@@ -51,43 +56,83 @@ class _Open:
                 "metrics_from_s": SETTLE_S}
 
 
+def disk_free_bytes(path) -> float:
+    st = os.statvfs(path)
+    return float(st.f_bavail) * st.f_frsize
+
+
 class RunLogger(threading.Thread):
-    def __init__(self, daemon) -> None:
+    def __init__(self, cfg, index: RunIndex, source, runs: RunRegistry, properties, publish) -> None:
+        """cfg: the daemon's config (axis, rerun, rate); source: the sample source; runs: the run
+        registry; properties(): the recording properties common to every run; publish(doc): events."""
         super().__init__(name="run-logger", daemon=True)
-        self.d = daemon
-        self.cfg = daemon.cfg.rerun
-        self.index: RunIndex = daemon.index
+        self.cfg = cfg.rerun
+        self.axis = cfg.axis
+        self.index = index
+        self.source = source
+        self.runs = runs
+        self.properties = properties
+        self.publish = publish
         self.open: dict[int, _Open] = {}
         self.events: queue.Queue = queue.Queue()
         self.stopping = threading.Event()
         self.samples_written = 0
         self.write_s = 0.0
         self.last_run = 0
-        daemon.event_listeners.append(self.events.put)
+        self.disk_full: str | None = None  # why recording stopped, once it has
+        self.min_free_bytes = self.cfg.min_free_mb * 1e6
+
+    def on_event(self, doc: dict) -> None:
+        self.events.put(doc)
 
     def run(self) -> None:
-        self.cursor = int(self.d.blocks.h[H_SAMPLE_SEQ])
+        self.cursor = self.source.seq()
+        self.capacity = self.source.capacity
         last_flush = time.monotonic()
         while not self.stopping.wait(PERIOD_S):
-            self._pass()
-            if time.monotonic() - last_flush >= self.cfg.flush_s:
-                for o in self.open.values():
-                    o.recorder.flush()
-                last_flush = time.monotonic()
-        self._pass()  # what the loop wrote before it stopped
+            try:
+                self._pass()
+                if time.monotonic() - last_flush >= self.cfg.flush_s:
+                    for o in self.open.values():
+                        o.recorder.flush()
+                    last_flush = time.monotonic()
+            except Exception as exc:  # noqa: BLE001 - the recording stops; the loop and the API go on
+                self._stop_recording(f"recording failed: {type(exc).__name__}: {exc}")
+        try:
+            self._pass()  # what the loop wrote before it stopped
+        except Exception as exc:  # noqa: BLE001
+            self._stop_recording(f"recording failed: {type(exc).__name__}: {exc}")
         for num in list(self.open):
-            self._finalize(num, shutdown=True)
+            self._finalize(num)
+
+    def _check_disk(self) -> None:
+        if self.disk_full is None and self.min_free_bytes > 0:
+            free = disk_free_bytes(self.index.dir)
+            if free < self.min_free_bytes:
+                self._stop_recording(f"recording stopped: {free / 1e6:.0f} MB free on {self.index.dir}, below "
+                                     f"rerun.min_free_mb = {self.cfg.min_free_mb:g}")
+
+    def _stop_recording(self, why: str) -> None:
+        if self.disk_full is not None:
+            return
+        self.disk_full = why
+        log.error("%s", why)
+        self.publish({"kind": "warning", "text": why, "run_id": None})
+        for num in list(self.open):
+            self._finalize(num, why=why)
 
     def _pass(self) -> None:
-        h = self.d.blocks.h
-        ring = self.d.ring
-        cap = ring.capacity
-        end = int(h[H_SAMPLE_SEQ])
+        src = self.source
+        if src.capacity != self.capacity:  # a new loop process (reset after its death): a new ring
+            self.capacity, self.cursor = src.capacity, 0
+        cap = self.capacity
+        end = src.seq()
         if end - self.cursor > cap - 1:
             log.error("run logger fell %d samples behind the ring; samples lost", end - self.cursor - (cap - 1))
             self.cursor = end - (cap - 1)
+        self._check_disk()
         if end > self.cursor:
-            rows = ring.block[np.arange(self.cursor, end) % cap]
+            rows = src.rows(self.cursor, end)
             self.cursor = end
             t0 = time.perf_counter()
             self._write(rows)
@@ -98,7 +143,7 @@ class RunLogger(threading.Thread):
     def _write(self, rows: np.ndarray) -> None:
         runs = rows[:, _RUN]
         self.last_run = int(runs[-1])
-        if not np.any(runs):
+        if not np.any(runs) or self.disk_full is not None:
             return
         change = np.flatnonzero(np.diff(runs)) + 1
         for a, b in zip(np.concatenate([[0], change]), np.concatenate([change, [runs.size]]), strict=True):
@@ -116,15 +161,14 @@ class RunLogger(threading.Thread):
             self.samples_written += block.shape[0]
 
     def _open(self, num: int, t0: float) -> _Open | None:
-        info = self.d.runs.get(num)
+        info = self.runs.get(num)
         if info is None:
             return None
-        props = {"profile": self.d.profile.name, "controller": self.d.controller_desc, "trajectory": info.spec,
-                 "driver": self.d.cfg.driver, "driver_config": self.d.cfg.driver_config, "rate_hz": self.d.cfg.rate_hz}
-        rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.d.cfg.axis, props, t0,
+        props = {**self.properties(), "trajectory": info.spec}
+        rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.axis, props, t0,
                           live_url=self.cfg.live_url)
         rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
-        o = _Open(num, rec, info, t0)
+        o = _Open(num, rec, info.run_id, t0)
         self.open[num] = o
         return o
 
@@ -135,29 +179,39 @@ class RunLogger(threading.Thread):
             except queue.Empty:
                 return
             for o in self.open.values():
-                mine = ev.get("run_id") == o.info.run_id
-                if mine or (ev.get("kind") in ("state", "warning") and o.info.ended is None):
+                info = self.runs.get(o.num)
+                mine = ev.get("run_id") == o.run_id
+                if mine or (ev.get("kind") in ("state", "warning", "stall") and info is not None
+                            and info.ended is None):
                     text = ev["kind"] + ": " + ", ".join(f"{k}={v}" for k, v in ev.items()
                                                            if k not in ("schema", "kind", "seq", "t_s", "unix_s"))
                     o.recorder.event(ev.get("t_s", o.t0), text, "WARN" if "fault" in ev else "INFO")
 
     def _close_finished(self) -> None:
         for num in list(self.open):
-            o = self.open[num]
-            # ended: the daemon saw the run's end event and the loop has moved on to other ticks
-            if o.info.ended is not None and self.last_run != num:
+            info = self.runs.get(num)
+            # ended: the daemon saw the run's end event and the loop has moved on (or will write no more)
+            if info is not None and info.ended is not None and (self.last_run != num or self.source.finished()):
                 self._finalize(num)
 
-    def _finalize(self, num: int, shutdown: bool = False) -> None:
+    def _finalize(self, num: int, why: str | None = None) -> None:
         o = self.open.pop(num)
-        outcome = o.info.state if o.info.ended is not None else "ended"
-        cause = o.info.ended or "daemon shutdown"
-        o.recorder.event(o.t0 + o.ticks * self.d.dt, f"run {o.info.run_id} {outcome}: {cause}")
-        o.recorder.close()
+        info = self.runs.get(num)
+        if info is not None and info.ended is not None:
+            outcome, cause = info.state, info.ended
+        else:
+            outcome, cause = "ended", why or "daemon shutdown"
+        try:
+            o.recorder.event(o.t0 + o.ticks * self.source.dt, f"run {o.run_id} {outcome}: {cause}")
+            o.recorder.close()
+        except Exception as exc:  # noqa: BLE001 - a full disk: the file keeps what was flushed
+            log.error("closing the recording of %s failed: %s", o.run_id, exc)
         metrics = o.metrics()
-        self.index.ended(o.info.run_id, f"{outcome}: {cause}" if cause else outcome, metrics, o.ticks)
-        o.info.metrics = metrics
-        o.info.logged_ticks = o.ticks
+        try:
+            self.index.ended(o.run_id, f"{outcome}: {cause}" if cause else outcome, metrics, o.ticks)
+        except OSError as exc:
+            log.error("run index not written for %s: %s", o.run_id, exc)
+        self.runs.logged(num, metrics, o.ticks)
 
     def stop(self) -> None:
         self.stopping.set()

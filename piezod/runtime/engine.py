@@ -1,29 +1,16 @@
-"""The loop process: the fixed-rate loop, the state machine and the safety envelope.
+"""The engine: drives the supervisor (piezod/runtime/supervisor.py) around the loop core.
 
-It owns the driver, the controller and the clock; it talks to the daemon only through shared
-memory (``piezod.runtime.shm``) and a one-way command pipe, which it reads only after the
-shared command counter says a command is complete in it — so it never waits on the network, the
-disk, a lock or another thread's GIL.
+One ``Engine`` owns a started driver, a controller, a clock and the loop's side of the link
+(piezod/runtime/link.py); all four are given to it, so tests build one in-process with a test
+driver and a stepped clock and call ``tick_once`` (tests/unit/runtime/test_supervisor.py). In
+the daemon it runs in the loop process (``loop_main``), which builds them from the config and the
+driver registry.
 
-State machine (every transition is an event with its cause):
-
-========== ============================================ ===========================
-from       on                                           to
-========== ============================================ ===========================
-idle       run (accepted)                               running
-idle       stream                                       streaming
-running    the trajectory's end                         holding (its last setpoint)
-running,   hold                                         holding (the current setpoint)
-streaming
-running,   stop                                         stopping → idle (at the safe
-streaming,                                              voltage, at the slew limit)
-holding
-holding    run / stream                                 running / streaming
-any        a safety check fails                         fault (ramp to safe)
-any        estop                                        fault (safe at once)
-fault      reset                                        idle
-any        shutdown (SIGTERM)                           stopping → exit
-========== ============================================ ===========================
+Each tick (docs/architecture.md, "A tick"): wait for the clock → an emergency stop first →
+a gap longer than ``safety.max_gap_s`` is a STALL → the armed run's start tick → the loop core's
+tick (read, checks, control, clamp, write, record) → what the core saw (a trip, the run's end,
+a streamed setpoint, the output at safe) → a posted command → commit the sample, publish the
+status. Nothing here waits on the network, the disk, a lock or another thread.
 """
 
 from __future__ import annotations
@@ -34,58 +21,41 @@ import os
 import signal
 import time
 import traceback
+from dataclasses import dataclass
 
 import numpy as np
 
 from piezod.config import DaemonConfig
 from piezod.control import make_controller
-from piezod.driver import create_driver
+from piezod.driver import Driver, create_driver
 from piezod.model.loops import major_loop
 from piezod.model.profile import load_profile
 from piezod.runtime import rt
 from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock
-from piezod.runtime.loop import SAFE, LoopCore, SafetyLimits
-from piezod.runtime.ring import SampleRing
-from piezod.runtime.shm import (
-    EVENT_CAPACITY,
-    H_ACK_RESULT,
-    H_ACK_SEQ,
-    H_CMD_SEQ,
-    H_EVENT_SEQ,
-    H_EXITED,
-    H_FAULT,
-    H_HEARTBEAT,
-    H_LATE_MAX_US,
-    H_MISSED,
-    H_PID,
-    H_POSITION,
-    H_READY,
-    H_RUN,
-    H_RUN_I,
-    H_RUN_N,
-    H_RUN_START_TICK,
-    H_SAMPLE_SEQ,
-    H_SETPOINT,
-    H_SP_NM,
-    H_SP_SEQ,
-    H_STATE,
-    H_T,
-    H_T0_UNIX,
-    H_TICKS,
-    H_VOLTAGE,
-    MappedBlock,
-    SharedBlocks,
-)
-from piezod.runtime.states import ACCEPTS, Command, Event, Fault, Refusal, State
+from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
+from piezod.runtime.loop import LoopCore, SafetyLimits
+from piezod.runtime.states import Command, Event, Fault, Refusal, State
+from piezod.runtime.supervisor import Action, Decision, Ev, Situation, step
 
-# causes of transitions (event field 5)
+# causes of transitions (event field "cause")
 CAUSE_COMMAND_BASE = 100  # + Command
 CAUSE_RUN_DONE = 1
 CAUSE_AT_SAFE = 2
 CAUSE_FAULT = 3
 CAUSE_ARMED_START = 4
+CAUSE_STALL = 5
+CAUSE_LOOP_DIED = 6
+CAUSE_TEXT = {CAUSE_RUN_DONE: "trajectory finished", CAUSE_AT_SAFE: "output at the safe voltage",
+              CAUSE_FAULT: "safety check", CAUSE_ARMED_START: "armed start time reached",
+              CAUSE_STALL: "loop stalled", CAUSE_LOOP_DIED: "loop process died"}
 
 SHUTDOWN_RAMP_S = 0.5
+
+
+def cause_text(cause: int) -> str:
+    if cause >= CAUSE_COMMAND_BASE:
+        return f"command {Command(cause - CAUSE_COMMAND_BASE).name.lower()}"
+    return CAUSE_TEXT.get(cause, "")
 
 
 def safety_limits(cfg: DaemonConfig, profile, caps) -> SafetyLimits:
@@ -108,59 +78,66 @@ def safety_limits(cfg: DaemonConfig, profile, caps) -> SafetyLimits:
     )
 
 
+def build_controller(cfg: DaemonConfig, profile, dt_s: float):
+    opts = {}
+    if cfg.controller.kind == "fl":
+        opts = {"lambda_per_s": cfg.controller.lambda_per_s,
+                "allow_lambda_dt_above_1": cfg.controller.allow_lambda_dt_above_1}
+    return make_controller(cfg.controller.kind, profile, dt_s, **opts)
+
+
+@dataclass
+class _Armed:
+    run: int
+    ref: np.ndarray
+    start_tick: int
+
+
 class Engine:
-    def __init__(self, cfg: DaemonConfig, blocks: SharedBlocks, conn) -> None:
+    """The state machine's executor around a LoopCore. driver: opened and started."""
+
+    def __init__(self, cfg: DaemonConfig, link: LoopSide, driver: Driver, controller, profile, clock=None,
+                 notes=None) -> None:
+        """clock: the loop's clock, or None to give it to ``run`` (a real-time clock is made after
+        the set-up here, so that the set-up's time is not counted as missed ticks)."""
         self.cfg = cfg
-        self.blocks = blocks
-        self.conn = conn
+        self.link = link
+        self.driver = driver
+        self.controller = controller
+        self.clock = clock
+        self.notes = notes  # where the driver's own error text goes at a fault (a callable), or None
         self.dt = 1.0 / cfg.rate_hz
-        self.profile = load_profile(cfg.profile)
-        self.driver = create_driver(cfg.driver)
-        caps = self.driver.open(cfg.driver_config)
-        self.driver.start()
-        opts = {}
-        if cfg.controller.kind == "fl":
-            opts = {"lambda_per_s": cfg.controller.lambda_per_s,
-                    "allow_lambda_dt_above_1": cfg.controller.allow_lambda_dt_above_1}
-        self.controller = make_controller(cfg.controller.kind, self.profile, self.dt, **opts)
-        self.limits = safety_limits(cfg, self.profile, caps)
-        x0 = float(getattr(self.driver, "voltage_v", self.limits.safe_voltage_v))
+        self.limits = safety_limits(cfg, profile, driver.capabilities)
+        x0 = driver.voltage_v if math.isfinite(driver.voltage_v) else self.limits.safe_voltage_v
         # compile the controller's kernels now, not on the first tick of the first run
-        self.controller.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
-        self.controller.reset(x0, math.nan, self.dt)
-        self.ring = SampleRing(blocks.capacity, buffer=blocks.samples_buf)
-        self.core = LoopCore(self.driver, self.controller, np.zeros(2), self.dt, self.limits, self.ring, x0_v=x0)
+        controller.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
+        controller.reset(x0, math.nan, self.dt)
+        link.ring.block[:] = 0.0  # touch every page now: no page fault on the loop path later
+        self.core = LoopCore(driver, controller, np.zeros(2), self.dt, self.limits, link.ring, x0_v=x0)
         self.core.safe()
-        self.state = State.IDLE
-        self.run_num = 0
-        self.run_ref = None
-        self.run_shm = None
-        self.pending = None  # (run_num, ref, start_tick)
-        self.cmd_seen = 0
-        self.sp_seen = 0
+        self.sit = Situation()
+        self.run_num = 0  # the run in progress (0: none)
+        self.armed: _Armed | None = None
         self.sp_tick = 0
         self.stream_timeout_ticks = int(math.ceil(cfg.safety.stream_timeout_s / self.dt))
-        self.shutdown_at = None
+        self.max_gap_ticks = int(math.ceil(cfg.safety.max_gap_s / self.dt))
+        self.exit_by = None  # the tick by which the loop exits, safe or not (after shutdown)
         self.exit = False
         self.await_safe = False
         self.k = 0
+        self.t = 0.0
         self.late_max_us = 0.0
+        self.executed = 0
+        self._missed_seen = 0
+        self._parent = os.getppid()
         self.t0_unix = time.time()
-        self.t = 0.0  # the current tick's time [s]; self.k its index on the clock (gaps where missed)
-        self.clock = None
-        self.event_seq = 0
-        h = blocks.h
-        h[H_PID] = os.getpid()
-        h[H_STATE] = self.state
+        link.set("pid", os.getpid())
+        self._publish()
 
-    # -- events and transitions ----------------------------------------------------------------
-    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None,
-             unix: float = 0.0) -> None:
-        ev = self.blocks.events
-        i = self.event_seq % EVENT_CAPACITY
-        self.event_seq += 1
-        ev[i, :] = (self.event_seq, self.t if t is None else t, kind, frm, to, cause, run, fault, unix)
-        self.blocks.h[H_EVENT_SEQ] = self.event_seq
+    # -- events --------------------------------------------------------------------------------
+    def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None, unix: float = 0.0,
+             arg: float = 0.0) -> None:
+        self.link.emit(self.t if t is None else t, kind, frm, to, cause, run, fault, unix, arg)
 
     def unix_of_tick(self, k: int) -> float:
         """The wall-clock time of tick k's deadline, on the mapping measured now (the host's wall clock
@@ -170,202 +147,189 @@ class Engine:
             return self.t0_unix + k * self.dt
         return time.time() - (time.perf_counter() - (t0_perf + k * self.dt))
 
-    def go(self, to: State, cause: int, fault: Fault = Fault.NONE) -> None:
-        if to in (State.FAULT, State.STOPPING):
-            self.await_safe = True
-        frm = self.state
-        self.state = to
-        self.core.state_code = int(to)
-        h = self.blocks.h
-        h[H_STATE] = to
-        h[H_FAULT] = fault
-        self.emit(Event.STATE, frm, to, cause, self.run_num if self.run_ref is not None else 0, fault)
+    # -- the supervisor's decisions, carried out -------------------------------------------------
+    def decide(self, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0) -> Decision:
+        d = step(self.sit, ev)
+        if not d.taken:
+            return d
+        if Action.RECOVER in d.actions:
+            try:
+                self.driver.recover()
+            except Exception as exc:  # noqa: BLE001 - the device's own error: refuse the reset, say why
+                self._note(f"driver: recover failed: {type(exc).__name__}: {exc}")
+                return Decision(self.sit, (), Refusal.FAILED)
+            if math.isfinite(self.driver.voltage_v):
+                self.core.x_v = self.driver.voltage_v  # recover() drove the safe output itself
+        frm = self.sit.state
+        core = self.core
+        run = self.run_num
+        for a in d.actions:
+            if a is Action.ARM:
+                pass  # the caller set self.armed
+            elif a is Action.CANCEL:
+                if self.armed is not None:
+                    self.emit(Event.RUN_ENDED, frm, frm, cause, self.armed.run, fault)
+                self.armed = None
+            elif a is Action.START:
+                self._start_armed()
+                run = self.run_num
+            elif a is Action.END:
+                self.emit(Event.RUN_ENDED, frm, frm, cause, self.run_num, fault)
+                self._no_run()
+            elif a is Action.FINISH:
+                self.emit(Event.RUN_FINISHED, frm, d.situation.state, cause, self.run_num)
+                self._no_run()
+            elif a is Action.HOLD_SETPOINT:
+                core.hold(core.setpoint_nm, restart_grace=False)
+            elif a is Action.HOLD_HERE:
+                y = core.last_reading_nm
+                core.hold(y if y == y else core.setpoint_nm, restart_grace=True)
+                self.link.skip_setpoints()
+                self.sp_tick = self.k
+            elif a is Action.SAFE_RAMP:
+                core.safe()
+                self.await_safe = True
+            elif a is Action.SAFE_NOW:
+                core.safe(immediate=True)
+                self.await_safe = True
+            elif a is Action.CLEAR:
+                core.clear_fault()
+            elif a is Action.WARN:
+                self.emit(Event.STALL, frm, frm, cause, run, fault, arg=arg)
+            elif a is Action.EXIT:
+                self.exit = True
+        to = d.situation.state
+        if ev is Ev.SHUTDOWN and self.exit_by is None:
+            self.exit_by = self.k + int(SHUTDOWN_RAMP_S / self.dt)
+        if to is State.FAULT and fault is not Fault.NONE:
+            core.trip(fault)
+        self.sit = d.situation
+        core.state_code = int(to)
+        if to is not frm or (to is State.FAULT and fault is not Fault.NONE and ev is not Ev.TRIP):
+            self.emit(Event.STATE, frm, to, cause, run, fault if to is State.FAULT else 0, arg=arg)
+        return d
 
-    def end_run(self, kind: Event, cause: int, fault: Fault = Fault.NONE) -> None:
-        if self.run_ref is None:
-            return
-        self.emit(kind, self.state, self.state, cause, self.run_num, fault)
-        self.run_ref = None
+    def _start_armed(self) -> None:
+        a = self.armed
+        self.armed = None
+        self.run_num = a.run
+        # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
+        start_tick = min(a.start_tick, self.k)
+        self.core.track(a.ref, k0=start_tick)
+        self.core.run_code = a.run
+        self.emit(Event.RUN_STARTED, self.sit.state, State.RUNNING, CAUSE_ARMED_START, a.run,
+                  t=start_tick * self.dt, unix=self.unix_of_tick(start_tick))
+
+    def _no_run(self) -> None:
+        self.run_num = 0
         self.core.run_code = 0
-        self.blocks.h[H_RUN] = 0
+
+    def _note(self, text: str) -> None:
+        if self.notes is not None:
+            self.notes(text)
 
     # -- commands ------------------------------------------------------------------------------
-    def poll_commands(self) -> None:
-        h = self.blocks.h
-        seq = int(h[H_CMD_SEQ])
-        while self.cmd_seen < seq:
-            msg = self.conn.recv()
-            self.cmd_seen += 1
-            result = self.handle(msg)
-            h[H_ACK_RESULT] = result
-            h[H_ACK_SEQ] = self.cmd_seen
-
-    def handle(self, msg: tuple) -> Refusal:
-        cmd = Command(msg[0])
-        if self.state not in ACCEPTS[cmd] and not (cmd is Command.RUN and self.state is State.STOPPING):
-            if self.state is State.FAULT:
-                return Refusal.IN_FAULT
-            if cmd in (Command.RUN, Command.STREAM):
-                return Refusal.BUSY
-            return Refusal.NOT_APPLICABLE
-        cause = CAUSE_COMMAND_BASE + cmd
-        core = self.core
-        if cmd is Command.RUN:
-            run_num, shm_name, n, start_at = msg[1], msg[2], msg[3], msg[4]
-            # a common start time (several axes): the first tick whose nominal time is at or after it
+    def on_command(self, rec: CommandRecord) -> Refusal:
+        ev = Ev(int(rec.kind))
+        if ev is Ev.RUN:
+            if self.sit.armed or self.sit.exiting or self.sit.state not in (State.IDLE, State.HOLDING,
+                                                                           State.STOPPING):
+                return step(self.sit, ev).refusal
             start_tick = self.k + 1  # commands are read after a tick: the run starts on the next one
-            if start_at is not None:
+            if rec.start_at == rec.start_at:  # a common start time (several axes)
                 # the first tick whose deadline, on the wall clock as it reads now, is at or after start_at
-                k_at = self.k + (start_at - self.unix_of_tick(self.k)) / self.dt
+                k_at = self.k + (rec.start_at - self.unix_of_tick(self.k)) / self.dt
                 start_tick = max(start_tick, math.ceil(k_at - 1e-9))
-            block = MappedBlock(shm_name)
-            ref = block.array(n)
-            self.run_shm = block
-            self.pending = (run_num, ref, start_tick)
-        elif cmd is Command.STREAM:
-            core.hold(self._here(), restart_grace=True)
-            self.sp_seen = int(self.blocks.h[H_SP_SEQ])
-            self.sp_tick = self.k
-            self.go(State.STREAMING, cause)
-        elif cmd is Command.HOLD:
-            self.end_run(Event.RUN_ENDED, cause)
-            core.hold(core.setpoint_nm, restart_grace=False)
-            self.go(State.HOLDING, cause)
-        elif cmd is Command.STOP:
-            self.pending = None
-            if self.state is not State.IDLE:
-                self.end_run(Event.RUN_ENDED, cause)
-                core.safe()
-                self.go(State.STOPPING, cause)
-        elif cmd is Command.ESTOP:
-            self.pending = None
-            core.safe(immediate=True)
-            core.fault = Fault.ESTOP
-            self.end_run(Event.RUN_ENDED, cause, Fault.ESTOP)
-            self.go(State.FAULT, cause, Fault.ESTOP)
-        elif cmd is Command.RESET:
-            core.clear_fault()
-            core.safe()
-            self.go(State.IDLE, cause)
-        elif cmd is Command.SHUTDOWN:
-            self.pending = None
-            self.end_run(Event.RUN_ENDED, cause)
-            core.safe()
-            self.shutdown_at = self.k
-            if self.state is not State.FAULT:
-                self.go(State.STOPPING, cause)
-        return Refusal.OK
+            self.armed = _Armed(rec.run, self.link.reference(rec.ref_half, rec.ref_n), start_tick)
+        return self.decide(ev, CAUSE_COMMAND_BASE + int(rec.kind),
+                           Fault.ESTOP if ev is Ev.ESTOP else Fault.NONE).refusal
 
-    def _here(self) -> float:
-        y = self.core._y_last  # noqa: SLF001 - the last valid reading
-        return y if y == y else self.core.setpoint_nm
-
-    def start_pending(self, cause: int) -> None:
-        run_num, ref, start_tick = self.pending
-        self.pending = None
-        self.run_num = run_num
-        self.run_ref = ref
-        h = self.blocks.h
-        h[H_RUN] = run_num
-        h[H_RUN_N] = ref.size - 1
-        h[H_RUN_START_TICK] = self.k
-        # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
-        start_tick = min(start_tick, self.k)
-        self.core.track(ref, k0=start_tick)
-        self.core.run_code = run_num
-        self.emit(Event.RUN_STARTED, self.state, State.RUNNING, cause, run_num, t=start_tick * self.dt,
-                  unix=self.unix_of_tick(start_tick))
-        self.go(State.RUNNING, cause)
-
-    # -- after each tick -----------------------------------------------------------------------
-    def after_tick(self) -> None:
+    # -- one tick ------------------------------------------------------------------------------
+    def tick_once(self) -> None:
+        link = self.link
         core = self.core
-        st = self.state
+        clock = self.clock
+        t = clock.wait()
+        start = time.perf_counter()
+        self.t = t
+        self.k = k = int(t / self.dt + 0.5)
+        if link.estop_requested():
+            self.decide(Ev.ESTOP, CAUSE_COMMAND_BASE + Command.ESTOP, Fault.ESTOP)
+            link.ack_estop()
+        missed = clock.missed
+        if missed - self._missed_seen > self.max_gap_ticks:
+            gap_s = (missed - self._missed_seen + 1) * self.dt
+            self.decide(Ev.STALL, CAUSE_STALL, Fault.LOOP_STALL, arg=gap_s)
+        self._missed_seen = missed
+        if self.armed is not None and self.armed.start_tick <= k:
+            self.decide(Ev.START_TIME, CAUSE_ARMED_START)
+        late_us = clock.lateness_s * 1e6
+        if late_us > self.late_max_us:
+            self.late_max_us = late_us
+        core.tick(k, t, late_us)
+        self._after_tick()
+        if link.command_posted():
+            rec = link.take_command()
+            if rec is not None:
+                link.ack_command(self.on_command(rec))
+        self.executed += 1
+        core.commit((time.perf_counter() - start) * 1e6)
+        self._publish()
+        if self.executed & 4095 == 0 and os.getppid() != self._parent and not self.sit.exiting:
+            self.decide(Ev.SHUTDOWN, CAUSE_COMMAND_BASE + Command.SHUTDOWN)  # the daemon died: output to safe
+
+    def _after_tick(self) -> None:
+        core = self.core
+        st = self.sit.state
         if core.fault != Fault.NONE and st is not State.FAULT:
-            text = getattr(self.driver, "last_error", "")
-            if text:  # a driver's own words (NI-DAQmx's error text): sent once, at the fault
-                self.conn.send(("warning", f"driver: {text}"))
-            self.pending = None
-            self.end_run(Event.RUN_ENDED, CAUSE_FAULT, core.fault)
-            self.go(State.FAULT, CAUSE_FAULT, core.fault)
-            return
-        if st is State.RUNNING:
-            self.blocks.h[H_RUN_I] = core.ref_i
+            text = self.driver.last_error
+            if text and core.fault == Fault.DRIVER_FAULT:  # the device's own words, once, at the fault
+                self._note(f"driver: {text}")
+            self.decide(Ev.TRIP, CAUSE_FAULT, core.fault)
+        elif st is State.RUNNING:
             if core.track_done:
-                self.emit(Event.RUN_FINISHED, st, State.HOLDING, CAUSE_RUN_DONE, self.run_num)
-                self.run_ref = None
-                core.run_code = 0
-                self.blocks.h[H_RUN] = 0
-                core.hold(core.setpoint_nm, restart_grace=False)
-                self.go(State.HOLDING, CAUSE_RUN_DONE)
+                self.decide(Ev.RUN_DONE, CAUSE_RUN_DONE)
         elif st is State.STREAMING:
-            h = self.blocks.h
-            seq = int(h[H_SP_SEQ])
-            if seq != self.sp_seen:
-                self.sp_seen = seq
+            sp = self.link.new_setpoint()
+            if sp is not None:
                 self.sp_tick = self.k
-                core.set_hold(h[H_SP_NM])
+                core.set_hold(sp)
             elif self.k - self.sp_tick > self.stream_timeout_ticks:
-                core.fault = Fault.STREAM_WATCHDOG
-                core.mode = SAFE
-                self.go(State.FAULT, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
-        elif st is State.STOPPING:
-            if core.at_safe:
-                self.go(State.IDLE, CAUSE_AT_SAFE)
-        if self.await_safe and core.at_safe:
-            self.await_safe = False
-            self.emit(Event.OUTPUT_SAFE, self.state, self.state, 0, 0, core.fault)
-        if self.shutdown_at is not None and (core.at_safe or self.k - self.shutdown_at > SHUTDOWN_RAMP_S / self.dt):
+                self.decide(Ev.TRIP, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
+        if core.at_safe:
+            if self.sit.state is State.STOPPING or self.sit.exiting:
+                self.decide(Ev.AT_SAFE, CAUSE_AT_SAFE)
+            if self.await_safe:
+                self.await_safe = False
+                self.emit(Event.OUTPUT_SAFE, self.sit.state, self.sit.state, 0, 0, core.fault, arg=core.x_v)
+        if self.exit_by is not None and self.k >= self.exit_by:
             self.exit = True
 
-    # -- the loop ------------------------------------------------------------------------------
-    def run(self, clock) -> None:
-        h = self.blocks.h
+    def _publish(self) -> None:
         core = self.core
-        perf = time.perf_counter
-        parent = os.getppid()
-        self.clock = clock
-        self.t0_unix = clock.t0_unix
-        h[H_T0_UNIX] = clock.t0_unix
-        h[H_READY] = 1.0
-        executed = 0
-        dt = self.dt
+        ref = core.ref
+        self.link.publish(int(self.sit.state), int(core.fault), self.run_num, core.ref_i if self.run_num else 0,
+                          ref.size - 1 if self.run_num else 0, self.armed.run if self.armed is not None else 0,
+                          core.x_v, self.driver.position_nm, core.setpoint_nm, self.t,
+                          self.clock.missed if self.clock is not None else 0,
+                          self.late_max_us, self.executed, core.ring.seq)
+
+    def run(self, clock=None) -> None:
+        if clock is not None:
+            self.clock = clock
+        self.t0_unix = getattr(self.clock, "t0_unix", self.t0_unix)
+        self.link.set("t0_unix", self.t0_unix)
+        self.link.set("ready", 1.0)
         while not self.exit:
-            t = clock.wait()
-            start = perf()
-            self.t = t
-            self.k = int(t / dt + 0.5)
-            if self.pending is not None and self.pending[2] <= self.k and self.state is not State.FAULT:
-                self.start_pending(CAUSE_ARMED_START)  # an armed run starts on its tick, not after it
-            late_us = clock.lateness_s * 1e6
-            if late_us > self.late_max_us:
-                self.late_max_us = late_us
-            core.tick(self.k, t, late_us)
-            self.after_tick()
-            if h[H_CMD_SEQ] != self.cmd_seen:
-                self.poll_commands()
-            executed += 1
-            h[H_HEARTBEAT] = executed
-            h[H_VOLTAGE] = core.x_v
-            h[H_POSITION] = self.driver.position_nm
-            h[H_SETPOINT] = core.setpoint_nm
-            h[H_T] = t
-            h[H_MISSED] = clock.missed
-            h[H_LATE_MAX_US] = self.late_max_us
-            core.commit((perf() - start) * 1e6)
-            h[H_SAMPLE_SEQ] = self.ring.seq
-            h[H_TICKS] = executed
-            if executed % 4096 == 0 and os.getppid() != parent and self.shutdown_at is None:
-                self.handle((Command.SHUTDOWN,))  # the daemon died: bring the output to safe and end
+            self.tick_once()
 
     def close(self) -> None:
         try:
             self.driver.close()  # stop() drives the safe output
         finally:
-            if self.run_shm is not None:
-                self.run_shm.close()
-            self.blocks.h[H_VOLTAGE] = self.core.x_v
-            self.blocks.h[H_EXITED] = 1.0
+            self.core.x_v = self.driver.voltage_v if math.isfinite(self.driver.voltage_v) else self.core.x_v
+            self._publish()
+            self.link.set("exited", 1.0)
 
 
 def make_clock(cfg: DaemonConfig, driver):
@@ -378,32 +342,49 @@ def make_clock(cfg: DaemonConfig, driver):
     return RealTimeClock(dt, cfg.realtime.spin_us)
 
 
-def loop_main(cfg_data: dict, names, conn) -> None:
-    """Entry point of the loop process (multiprocessing, spawn). Set-up warnings and a fatal
-    error go back over ``conn`` (before and after the loop, never during it)."""
+def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
+    """Entry point of the loop process (multiprocessing, spawn). ``conn`` is one-way, loop →
+    daemon: set-up warnings, a driver's error text at a fault (never blocking: a full pipe drops
+    it), and why the loop died."""
     # the daemon coordinates shutdown: a SIGINT from the terminal or a SIGTERM to the whole
     # cgroup must not kill the loop before it has brought the output to its safe value
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    blocks = SharedBlocks.attach(names)
+    link, blocks = attach(names, token)
     engine = None
+
+    def note(text: str) -> None:
+        try:
+            conn.send(("warning", text))
+        except (OSError, BlockingIOError):
+            pass
+
     try:
         cfg = DaemonConfig.model_validate(cfg_data)
         for w in rt.apply(cfg.realtime.priority, cfg.realtime.cpu, cfg.realtime.lock_memory):
-            conn.send(("warning", w))
-        engine = Engine(cfg, blocks, conn)
+            note(w)
+        profile = load_profile(cfg.profile)
+        driver = create_driver(cfg.driver)
+        driver.open(cfg.driver_config)
+        driver.start()
+        controller = build_controller(cfg, profile, 1.0 / cfg.rate_hz)
+        os.set_blocking(conn.fileno(), False)
+        engine = Engine(cfg, link, driver, controller, profile, notes=note)
         # the loop makes no reference cycles: keep the collector from pausing it
         gc.collect()
         gc.freeze()
         gc.disable()
-        engine.run(make_clock(cfg, engine.driver))
+        engine.run(make_clock(cfg, driver))
     except BaseException as exc:  # noqa: BLE001 - report why the loop died, then let the daemon see it
-        blocks.h[H_READY] = -1.0
+        link.set("ready", -1.0)
         try:
+            os.set_blocking(conn.fileno(), True)
             conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
         except OSError:
             pass
     finally:
         if engine is not None:
             engine.close()
-        blocks.h[H_EXITED] = 1.0
+        link.set("exited", 1.0)
+        del engine, link
+        blocks.close()

@@ -1,5 +1,5 @@
 """The loop core: one tick = read → sensor checks → setpoint → controller → safety clamp →
-write → record (DESIGN.md "Data flow").
+write → record (docs/architecture.md, "A tick").
 
 The same ``LoopCore.tick`` runs under every clock: the stepped clock in lockstep simulation and
 tests, the real-time clock in the daemon. It allocates nothing in steady state beyond Python's
@@ -132,6 +132,15 @@ class LoopCore:
     @property
     def setpoint_nm(self) -> float:
         return float(self.ref[min(self.ref_i, self.ref.size - 1)])
+
+    @property
+    def last_reading_nm(self) -> float:
+        """The last valid reading [nm] (NaN before the first)."""
+        return self._y_last
+
+    def trip(self, reason: Fault) -> None:
+        """A check made outside the tick (the stream watchdog, a stall) trips the same way."""
+        self._set_fault(reason)
 
     def clear_fault(self) -> None:
         self.fault = Fault.NONE

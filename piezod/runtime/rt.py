@@ -9,7 +9,7 @@ import ctypes.util
 import os
 
 PR_SET_TIMERSLACK = 29
-MCL_CURRENT, MCL_FUTURE = 1, 2
+MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 def _libc():
@@ -34,7 +34,8 @@ def apply(priority: int, cpu: int | None, lock_memory: bool) -> list[str]:
         except (OSError, PermissionError) as exc:
             warnings.append(f"realtime.priority = {priority}: SCHED_FIFO refused ({exc.strerror}); "
                             "running at normal priority")
-    if lock_memory and libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+    # ONFAULT: lock pages as they are touched, not the whole sparse reference arena at once
+    if lock_memory and libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) != 0:
         warnings.append(f"realtime.lock_memory: mlockall failed ({os.strerror(ctypes.get_errno())}); "
                         "raise LimitMEMLOCK")
     return warnings

@@ -26,6 +26,8 @@ class Fault(enum.IntEnum):
     STREAM_WATCHDOG = 7
     ESTOP = 8
     DRIVER_FAULT = 9
+    LOOP_STALL = 10
+    LOOP_DIED = 11
 
 
 FAULT_TEXT = {
@@ -39,6 +41,8 @@ FAULT_TEXT = {
     Fault.STREAM_WATCHDOG: "streaming: no setpoint for stream_timeout_s",
     Fault.ESTOP: "emergency stop",
     Fault.DRIVER_FAULT: "driver: a read or write returned FAULT",
+    Fault.LOOP_STALL: "loop: no tick for longer than safety.max_gap_s",
+    Fault.LOOP_DIED: "loop: the loop process ended; the output was brought to safe by the recovery path",
 }
 
 
@@ -50,6 +54,7 @@ class Event(enum.IntEnum):
     WARNING = 5
     COMMAND_REFUSED = 6
     OUTPUT_SAFE = 7  # after a fault or a stop: the output has reached the safe voltage
+    STALL = 8  # the loop had no tick for a while (arg: the gap [s])
 
 
 class Command(enum.IntEnum):
@@ -68,15 +73,5 @@ class Refusal(enum.IntEnum):
     IN_FAULT = 2  # only reset and estop are taken in fault
     NOT_APPLICABLE = 3  # e.g. hold while idle, reset while not in fault
     BAD_REQUEST = 4
+    FAILED = 5  # taken, but the device could not do it (e.g. recover() failed on reset)
 
-
-ACCEPTS = {
-    # command: the states it is taken in
-    Command.RUN: {State.IDLE, State.HOLDING},
-    Command.STREAM: {State.IDLE, State.HOLDING},
-    Command.HOLD: {State.RUNNING, State.STREAMING},
-    Command.STOP: {State.RUNNING, State.STREAMING, State.HOLDING, State.IDLE},
-    Command.ESTOP: set(State),
-    Command.RESET: {State.FAULT},
-    Command.SHUTDOWN: set(State),
-}

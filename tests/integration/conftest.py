@@ -40,7 +40,7 @@ class RunningDaemon:
         self.dir = Path(tempfile.mkdtemp(prefix="pzd-"))
         self.axis = "t" + uuid.uuid4().hex[:8]
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        self.state_file = self.dir / "sim-state.json"
+        self.state_file = self.dir / "sim-output.bin"  # the sim's output register (piezod_sim.read_state)
         cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
         cfg.update(config or {})
         self.axis = cfg["axis"]
@@ -93,6 +93,12 @@ class RunningDaemon:
                     raise AssertionError(
                         f"no {line!r} from piezod within {timeout_s} s; log:\n{self.log_text()[-3000:]}")
             return t
+
+    def output(self) -> dict:
+        """What the sim's output register holds now: {voltage_v, time_s, position_nm}."""
+        from piezod_sim import read_state
+
+        return read_state(str(self.state_file))
 
     def log_text(self) -> str:
         self.log.flush()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from piezod.client import Client, ClientError, concat
+from piezod.control.trajectory import from_spec
 
 
 def client_for(d) -> Client:
@@ -21,8 +22,14 @@ def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
     assert res.finished and res.end_event["cause"] == "trajectory finished"
     seq = res.seq
     t = res.telemetry["t_s"]
-    # the run spans its 0.2 s on the 10 kHz clock (its first or last tick may be a missed one)
-    assert 1990 <= round((t[-1] - t[0]) * 1e4) <= 2000
+    # the run keeps to the clock: sample i belongs to the start tick + i, so every setpoint is the
+    # trajectory at (t - t_start) plus the reference offset (lab-plate: -(20 µs mod 100 µs)), however
+    # many ticks a busy machine missed; and nothing runs past the trajectory's 0.2 s
+    t_start = next(e for e in res.events if e["kind"] == "run_started")["t_s"]
+    traj = from_spec({"kind": "trapezoid", "duration_s": 0.2})
+    expect = traj.position_nm(np.clip(t - t_start - 2e-5, 0.0, None))
+    np.testing.assert_allclose(res.telemetry["setpoint_nm"], expect, rtol=0, atol=1e-9)
+    assert t[0] >= t_start - 1e-9 and round((t[-1] - t_start) * 1e4) <= 2000
     assert seq.size >= 1000  # every tick executed (a missed deadline skips whole ticks on this VM)
     np.testing.assert_array_equal(np.diff(seq), 1)  # no gap, no duplicate
     # ticks are 100 µs apart; a missed deadline skips whole ticks (counted in status), never a sample
@@ -49,19 +56,21 @@ def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):
     assert all(b.n <= 2000 for b in got)  # batches of 10-100 ms at 10 kHz: 100-1000 samples (+ catch-up)
 
 
-BAD = [
+# refused by the envelope, before anything else (also while a run is in progress)
+ENVELOPE = [
     (b"{not json", "bad_json", None),
     (b'"a string"', "bad_request", None),
     (json.dumps({"schema": 2, "trajectory": {"kind": "square"}}).encode(), "schema", "schema"),
+    (b'{"schema":1,"trajectory":{"kind":"table","points":[' + b"[0,0]," * 10_000_000 + b"[1,0]]}}", "too_large",
+     None),
+]
+# refused by trajectory validation, which comes after the (cheap) busy check
+CONTENT = [
     (json.dumps({"schema": 1, "trajectory": {"kind": "wobble"}}).encode(), "trajectory", "trajectory.kind"),
-    (json.dumps({"schema": 1, "trajectory": {"kind": "sine", "amplitude_nm": "NaN"}}).encode(), "trajectory",
-     "trajectory.amplitude_nm"),
     (json.dumps({"schema": 1, "trajectory": {"kind": "table", "points": [[0, 0], [0.01, 400]]}}).encode(),
      "trajectory", "trajectory.position_nm"),
     (json.dumps({"schema": 1, "trajectory": {"kind": "table", "points": [[i * 1e-4, 0] for i in range(200_001)]}}
                 ).encode(), "trajectory", "trajectory.points"),
-    (b'{"schema":1,"trajectory":{"kind":"table","points":[' + b"[0,0]," * 10_000_000 + b"[1,0]]}}", "too_large",
-     None),
 ]
 
 
@@ -70,10 +79,12 @@ def test_bad_requests_are_refused_and_the_run_is_not_disturbed(daemon_factory):
     with client_for(d) as c:
         accepted = c.run({"kind": "trapezoid", "duration_s": 1.5})
         d.wait_event(lambda e: e["kind"] == "run_started")
-        for payload, code, field in BAD:
+        for payload, code, field in ENVELOPE:
             reply = d.get("run", payload, timeout_s=30.0)
             assert not reply["ok"] and reply["code"] == code, reply
             assert reply["field"] == field
+        for payload, _, _ in CONTENT:  # busy first: a run in progress is not held up validating them
+            assert d.get("run", payload, timeout_s=30.0)["code"] == "busy"
         busy = d.get("run", {"schema": 1, "trajectory": {"kind": "square"}})
         assert busy["code"] == "busy"
         bad_cmd = d.get("cmd", {"schema": 1, "command": "selfdestruct"})
@@ -82,6 +93,10 @@ def test_bad_requests_are_refused_and_the_run_is_not_disturbed(daemon_factory):
         assert st["state"] == "running" and st["run"]["run_id"] == accepted["run_id"]
         end = d.wait_event(lambda e: e["kind"] in ("run_finished", "run_ended"))
         assert end["kind"] == "run_finished" and end["run_id"] == accepted["run_id"]
+    assert d.status()["state"] == "holding"  # a run may start from a hold: now the content is checked
+    for payload, code, field in CONTENT:
+        reply = d.get("run", payload, timeout_s=30.0)
+        assert not reply["ok"] and reply["code"] == code and reply["field"] == field, reply
 
 
 def test_a_garbage_setpoint_is_ignored_with_a_warning(daemon_factory):

@@ -18,10 +18,10 @@ def test_ready_watchdog_and_a_clean_sigterm(daemon_factory):
     d = daemon_factory(watchdog_usec=100_000)
     first = d.wait_notify("WATCHDOG=1", 5.0)
     d.wait_notify("WATCHDOG=1", 5.0, after=first)
-    assert any(m.startswith("STATUS=") for _, m in d.messages if "READY=1" in m.split("\n")) or any(
-        "STATUS=" in m for _, m in d.messages)
+    ready = [m.split("\n") for _, m in d.messages if "READY=1" in m.split("\n")]
+    assert len(ready) == 1 and any(line.startswith("STATUS=idle") for line in ready[0]), ready
     assert d.terminate(timeout_s=2.0) == 0
-    final = json.loads(d.state_file.read_text())
+    final = d.output()
     assert final["voltage_v"] == 0.0  # the sim driver's own record of its last output
     assert "stopped: output at 0 V" in d.log_text()
 
@@ -32,7 +32,7 @@ def test_sigterm_during_a_run_brings_the_output_to_safe(daemon_factory):
     assert r["ok"], r
     d.wait_event(lambda e: e["kind"] == "state" and e["to"] == "running")
     assert d.terminate(timeout_s=2.0) == 0
-    assert json.loads(d.state_file.read_text())["voltage_v"] == 0.0
+    assert d.output()["voltage_v"] == 0.0
 
 
 def test_watchdog_stops_when_the_loop_stalls(daemon_factory):

@@ -25,7 +25,6 @@ import numpy as np
 from piezod.config import DaemonConfig
 from piezod.daemon import Daemon
 from piezod.runtime.ring import COLUMNS
-from piezod.runtime.shm import H_MISSED, H_PID, H_SAMPLE_SEQ
 
 LATE = COLUMNS.index("lateness_us")
 TICK = os.sysconf("SC_CLK_TCK")
@@ -57,13 +56,12 @@ def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
     try:
         d.submit_run({"kind": "trapezoid", "duration_s": seconds + 10})
         time.sleep(1.0)  # let the run settle in, then measure a window of `seconds`
-        h = d.blocks.h
-        pid = int(h[H_PID])
-        seq0, missed0, cpu0, t0 = int(h[H_SAMPLE_SEQ]), h[H_MISSED], cpu_s(pid), time.monotonic()
+        link = d.link.daemon
+        pid = int(link.get("pid"))
+        seq0, missed0, cpu0, t0 = link.sample_seq(), link.get("missed"), cpu_s(pid), time.monotonic()
         time.sleep(seconds)
-        seq1, missed1, cpu1, t1 = int(h[H_SAMPLE_SEQ]), h[H_MISSED], cpu_s(pid), time.monotonic()
-        idx = np.arange(seq0, seq1) % d.ring.capacity
-        late = d.ring.block[idx, LATE].copy()
+        seq1, missed1, cpu1, t1 = link.sample_seq(), link.get("missed"), cpu_s(pid), time.monotonic()
+        late = link.rows(seq0, seq1)[:, LATE]
     finally:
         d.stop_event.set()
         th.join(timeout=5)

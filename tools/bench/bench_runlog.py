@@ -22,7 +22,6 @@ from piezod.config import DaemonConfig
 from piezod.daemon import Daemon
 from piezod.runlog.recorder import RunRecorder
 from piezod.runtime.ring import COLUMNS
-from piezod.runtime.shm import H_MISSED, H_SAMPLE_SEQ
 
 N = 100_000
 BATCH = 5_000  # what the run logger sends at 10 kHz (a pass every 0.5 s)
@@ -66,13 +65,13 @@ def loop_with_logging(enabled: bool, port: int, runs_dir: str) -> dict:
     th = threading.Thread(target=d.serve, daemon=True)
     th.start()
     try:
-        h = d.blocks.h
+        link = d.link.daemon
         d.submit_run({"kind": "trapezoid", "duration_s": 10.5})
         time.sleep(0.3)
-        s0, m0 = int(h[H_SAMPLE_SEQ]), h[H_MISSED]
+        s0, m0 = link.sample_seq(), link.get("missed")
         time.sleep(10.0)
-        s1, m1 = int(h[H_SAMPLE_SEQ]), h[H_MISSED]
-        late = d.ring.block[np.arange(s0, s1) % d.ring.capacity, COLUMNS.index("lateness_us")]
+        s1, m1 = link.sample_seq(), link.get("missed")
+        late = link.rows(s0, s1)[:, COLUMNS.index("lateness_us")]
         cost = d.logger.cost_us_per_sample() if d.logger else None
     finally:
         d.stop_event.set()
