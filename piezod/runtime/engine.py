@@ -58,6 +58,22 @@ def cause_text(cause: int) -> str:
     return CAUSE_TEXT.get(cause, "")
 
 
+def wall_minus_perf_s(tries: int = 8) -> float:
+    """time.time() − time.perf_counter() [s], read as a tight pair: a pair the scheduler split
+    (the process preempted between the two reads, milliseconds on a busy machine) is read again,
+    and the tightest of ``tries`` is kept."""
+    best_spread, best = math.inf, 0.0
+    for _ in range(tries):
+        a = time.perf_counter()
+        w = time.time()
+        b = time.perf_counter()
+        if b - a < best_spread:
+            best_spread, best = b - a, w - 0.5 * (a + b)
+        if best_spread < 5e-6:
+            break
+    return best
+
+
 def safety_limits(cfg: DaemonConfig, profile, caps) -> SafetyLimits:
     s = cfg.safety
     lo_v = max(caps.voltage_range_v[0], profile.voltage_range_v[0])
@@ -145,7 +161,7 @@ class Engine:
         t0_perf = getattr(self.clock, "t0_perf", None)
         if t0_perf is None:
             return self.t0_unix + k * self.dt
-        return time.time() - (time.perf_counter() - (t0_perf + k * self.dt))
+        return t0_perf + k * self.dt + wall_minus_perf_s()
 
     # -- the supervisor's decisions, carried out -------------------------------------------------
     def decide(self, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0) -> Decision:

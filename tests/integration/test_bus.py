@@ -119,7 +119,10 @@ def test_client_errors_carry_code_and_field(daemon_factory):
 
 def test_two_axes_with_a_common_start_time_begin_within_one_tick(daemon_factory):
     a, b = daemon_factory(), daemon_factory()
-    start_at = time.time() + 1.0
+    # the start tick is computed, not measured: each daemon picks the first tick whose deadline, on the
+    # wall clock, is at or after start_at — the same instant for both, however busy the machine (3 s
+    # leave time for both requests to arrive; the event reports the start tick's nominal time)
+    start_at = time.time() + 3.0
     with client_for(a) as ca, client_for(b) as cb:
         ca.run({"kind": "square", "duration_s": 0.05}, start_at=start_at)
         cb.run({"kind": "square", "duration_s": 0.05}, start_at=start_at)

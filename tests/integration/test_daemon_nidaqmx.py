@@ -6,7 +6,9 @@ from pathlib import Path
 from piezod.client import Client
 
 FAKES = str(Path(__file__).resolve().parents[1] / "fakes")
-CONFIG = {"driver": "nidaqmx", "driver_config": {"rate_hz": 2000.0, "nm_per_v": 100.0}, "rate_hz": 2000.0,
+# the fake's watchdog runs on the wall clock: a 1 s timeout that a busy machine's stalls do not reach
+CONFIG = {"driver": "nidaqmx", "driver_config": {"rate_hz": 2000.0, "nm_per_v": 100.0, "watchdog": {"timeout_s": 1.0}},
+          "rate_hz": 2000.0,
           "realtime": {"clock": "driver"}, "safety": {"max_error_nm": 10.0}}
 
 
