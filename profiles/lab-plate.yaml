@@ -1,5 +1,5 @@
 # The default device of the simulator and the daemon: a physically consistent class I plate.
-# Derivation (REFERENCE.md §4): the demo set n = 1, A = D = 1, alpha = 0.7, beta = 0.024 /V,
+# Derivation (docs/science.md#the-lab-plate-parameter-set): the demo set n = 1, A = D = 1, alpha = 0.7, beta = 0.024 /V,
 # gamma = 0.016 /V over a 100 V span gives 12 % hysteresis; beta and gamma scale with 1/span, so
 # over the 20 V span of +-10 V they become 0.12 /V and 0.08 /V. k = 18 nm/V sets the scale:
 # the major loop's tips sit at -151.8 nm and +151.8 nm, which covers both seed trajectories
@@ -8,7 +8,7 @@
 spec: 1
 name: lab-plate
 description: Simulated single-phase piezo plate, +-10 V drive, about 12 % hysteresis.
-source: derived (REFERENCE.md §4 demo set, rescaled to a 20 V span; k chosen for +-150 nm)
+source: derived (docs/science.md#the-lab-plate-parameter-set demo set, rescaled to a 20 V span; k chosen for +-150 nm)
 units: {voltage: V, position: nm}
 voltage_range_v: [-10.0, 10.0]
 z_init: 0.0

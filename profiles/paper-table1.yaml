@@ -1,5 +1,5 @@
 # Seed paper, Table 1, as printed (identified parameters of the rig's piezo plate).
-# What it implies (REFERENCE.md §4): over 0..10 V it gives y of about 7.0e5 in the output unit
+# What it implies (docs/science.md#table-1-as-printed): over 0..10 V it gives y of about 7.0e5 in the output unit
 # (k = 1.9567e5 "N/m" times 10 V times alpha): not nanometres, so the printed units are not
 # coherent. D = 1.7339e-6 makes z relay-like: z0 = A/(beta + gamma) = 15.7 is reached within about
 # 1e-4 V of a reversal, so the loop width is about 1e-5 of the range (hysteresis ratio 9.8e-6):

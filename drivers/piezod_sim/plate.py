@@ -1,6 +1,6 @@
 r"""The plate's modal dynamics and the MSN-400 sampling, as compiled kernels.
 
-Signal chain (DESIGN.md, "The simulated driver"): the drive is a carrier at the excitation
+Signal chain (docs/sim.md): the drive is a carrier at the excitation
 frequency ω = 2π f_e whose amplitude x(t) [V] is the commanded voltage. Hysteresis sits between
 drive amplitude and displacement: F(t) = y_bw(x) [nm], the twin profile's Bouc–Wen output
 (seed eq. 1). The plate is a sum of modes, each a resonator driven by F(t) cos ωt:

@@ -1,4 +1,4 @@
-"""Zenoh keys of an axis (DESIGN.md "Zenoh API"): lowercase slash paths under piezod/<axis>/."""
+"""Zenoh keys of an axis (docs/protocol.md): lowercase slash paths under piezod/<axis>/."""
 
 from __future__ import annotations
 

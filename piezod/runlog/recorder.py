@@ -1,4 +1,4 @@
-"""One Rerun recording per run (DESIGN.md "Rerun"): application id ``piezod``, recording id = the
+"""One Rerun recording per run (docs/runlog.md): application id ``piezod``, recording id = the
 run id, saved to ``<runs_dir>/<axis>/<run_id>.rrd``; an explicit RecordingStream, never the
 global one; signals written with ``send_columns`` in batches by the logger, never by the loop.
 

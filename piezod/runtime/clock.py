@@ -6,7 +6,7 @@ clock's start). ``lateness_s`` is how late the tick started; ``missed`` counts s
 * ``SteppedClock``: tick k at k·dt, at once — lockstep simulation as fast as the CPU allows,
   through the same loop code.
 * ``RealTimeClock``: absolute deadlines t0 + k·dt on CLOCK_MONOTONIC; sleeps until
-  ``spin_us`` before the deadline, then spins (REFERENCE.md §5: plain sleep is ~100 µs late,
+  ``spin_us`` before the deadline, then spins (docs/science.md#timing-on-the-development-vm: plain sleep is ~100 µs late,
   pure spinning under SCHED_FIFO trips RT throttling). A deadline missed by more than a period
   is skipped, not caught up in a burst: the clock jumps to the next future deadline and counts
   the ticks it skipped.
