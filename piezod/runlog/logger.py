@@ -80,6 +80,8 @@ class RunLogger(threading.Thread):
         self.write_s = 0.0
         self.last_run = 0
         self.disk_full: str | None = None  # why recording stopped, once it has
+        self.disk_low = False  # it stopped for want of free space (it resumes when space comes back)
+        self.stopped_runs: set[int] = set()  # runs whose recording was stopped: not reopened
         self.min_free_bytes = self.cfg.min_free_mb * 1e6
 
     def on_event(self, doc: dict) -> None:
@@ -106,16 +108,25 @@ class RunLogger(threading.Thread):
             self._finalize(num)
 
     def _check_disk(self) -> None:
-        if self.disk_full is None and self.min_free_bytes > 0:
-            free = disk_free_bytes(self.index.dir)
-            if free < self.min_free_bytes:
-                self._stop_recording(f"recording stopped: {free / 1e6:.0f} MB free on {self.index.dir}, below "
-                                     f"rerun.min_free_mb = {self.cfg.min_free_mb:g}")
+        """Stop recording below min_free_mb; start again (with the next run) once twice that is free."""
+        if self.min_free_bytes <= 0:
+            return
+        free = disk_free_bytes(self.index.dir)
+        if self.disk_full is None and free < self.min_free_bytes:
+            self._stop_recording(f"recording stopped: {free / 1e6:.0f} MB free on {self.index.dir}, below "
+                                 f"rerun.min_free_mb = {self.cfg.min_free_mb:g}")
+        elif self.disk_full is not None and self.disk_low and free >= 2 * self.min_free_bytes:
+            self.disk_full = None
+            self.disk_low = False
+            self.publish({"kind": "warning", "text": f"recording resumes with the next run: {free / 1e6:.0f} MB "
+                          f"free on {self.index.dir}", "run_id": None})
 
     def _stop_recording(self, why: str) -> None:
         if self.disk_full is not None:
             return
         self.disk_full = why
+        self.disk_low = why.startswith("recording stopped")
+        self.stopped_runs.update(self.open)
         log.error("%s", why)
         self.publish({"kind": "warning", "text": why, "run_id": None})
         for num in list(self.open):
@@ -153,6 +164,8 @@ class RunLogger(threading.Thread):
             block = rows[a:b]
             cols = {name: block[:, i] for i, name in enumerate(COLUMNS)}
             cols["error_nm"] = cols["position_nm"] - cols["setpoint_nm"]
+            if num in self.stopped_runs:
+                continue
             o = self.open.get(num) or self._open(num, float(cols["t_s"][0]))
             if o is None:
                 continue
