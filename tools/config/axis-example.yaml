@@ -18,6 +18,10 @@ safety:
   stale_ticks: 200
   max_jump_nm: 100
   stream_timeout_s: 0.1
+  max_gap_s: 0.1                 # a loop with no tick this long: fault loop_stall (idle: a warning)
+supervision:
+  loop_dead_s: 1.0               # no tick this long: the loop is killed, the output driven safe
+  on_loop_death: stay            # stay (fault; reset starts a new loop) | exit (1: systemd restarts)
 realtime:
   clock: realtime
   priority: 80                   # not the default (0): SCHED_FIFO, granted by LimitRTPRIO
@@ -28,3 +32,9 @@ zenoh:
   listen: ["tcp/127.0.0.1:7447"] # one port per axis on one host: give the next axis 7448, …
   config_file: null              # see tools/zenoh/ for routers, TLS, ACL
 runs_dir: /var/lib/piezod/runs
+rerun:
+  enabled: true
+  min_free_mb: 256               # recording stops (with an event) below this much free disk
+  max_total_gb: 20               # retention: the oldest recordings go above this total
+  max_age_days: 90               # retention: recordings older than this go
+ring_seconds: 10
