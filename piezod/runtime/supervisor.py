@@ -141,10 +141,8 @@ _CANCELS = {Ev.STOP, Ev.ESTOP, Ev.TRIP, Ev.STALL, Ev.SHUTDOWN}
 def step(s: Situation, ev: Ev) -> Decision:
     """The supervisor's decision on ``ev`` in situation ``s`` (pure: no side effects)."""
     st = s.state
-    if ev is Ev.RUN and (s.armed or s.exiting):
+    if ev in (Ev.RUN, Ev.STREAM) and (s.armed or s.exiting):  # after shutdown nothing new starts
         return Decision(s, (), Refusal.IN_FAULT if st is S.FAULT else Refusal.BUSY)
-    if ev is Ev.STREAM and s.armed:
-        return Decision(s, (), Refusal.BUSY)
     if ev is Ev.START_TIME and not s.armed:
         return Decision(s, (), Refusal.NOT_APPLICABLE)
     if ev is Ev.STOP and st is S.STOPPING and s.armed:  # stop cancels a run armed while stopping
