@@ -127,6 +127,11 @@ class LoopSamples:
     def capacity(self) -> int:
         return self._d.link.daemon.capacity
 
+    @property
+    def generation(self) -> int:
+        """Changes when a new loop process (and a new ring) replaces a dead one."""
+        return self._d.generation
+
     def seq(self) -> int:
         return self._d.link.daemon.sample_seq()
 
@@ -171,6 +176,10 @@ class Daemon:
         self.dead_status: dict | None = None
         self.wedged_seq = 0  # a command the loop took and did not finish: no other command until it does
         self.warnings = WarningLimiter()
+        self.death_lock = threading.Lock()  # one recovery, whoever sees the loop die first
+        self.events_lock = threading.Lock()
+        self.old_links: list[Link] = []  # links of dead loops: closed at shutdown (a reader may still hold a view)
+        self.generation = 0  # loop processes started: consumers of the sample ring restart their cursor on a change
         self.index = None
         self.controller_desc = build_controller(cfg, self.profile, self.dt).describe()
         self.samples = None
@@ -236,8 +245,9 @@ class Daemon:
         ctx = mp.get_context("spawn")
         capacity = int(self.cfg.ring_seconds * self.cfg.rate_hz)
         if self.link is not None:
-            self.link.close()
+            self.old_links.append(self.link)
         self.link = Link(capacity, ctx=ctx)
+        self.generation += 1
         self.conn, child = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(target=loop_main, args=(self.cfg.model_dump(), self.link.names, self.link.token, child),
                                 name=f"piezod-loop-{self.cfg.axis}", daemon=True)
@@ -266,12 +276,13 @@ class Daemon:
                 "driver_config": self.cfg.driver_config, "rate_hz": self.cfg.rate_hz}
 
     def drain_loop_messages(self) -> None:
-        while self.conn is not None:
+        while self.conn is not None and not self.conn.closed:
             try:
                 if not self.conn.poll():
                     return
                 msg = self.conn.recv()
-            except (EOFError, OSError):
+            except (EOFError, OSError):  # the loop process is gone: nothing more will come
+                self.conn.close()
                 return
             if msg[0] == "warning":
                 log.warning("loop: %s", msg[1])
@@ -287,11 +298,13 @@ class Daemon:
         last_beat, beat_at, last_poll, stall_reported = -1, time.monotonic(), time.monotonic(), False
         sup = self.cfg.supervision
         while not self.stop_event.is_set():
-            waitables = [self.conn] if self.loop_dead else [self.proc.sentinel, self.conn]
-            try:
-                wait_any(waitables, SERVE_PERIOD_S)
-            except OSError:
-                pass
+            if self.loop_dead:  # nothing to watch until reset starts a new loop
+                self.stop_event.wait(SERVE_PERIOD_S)
+            else:
+                try:
+                    wait_any([self.proc.sentinel, self.conn], SERVE_PERIOD_S)
+                except OSError:
+                    pass
             self.drain_events()
             self.drain_loop_messages()
             now = time.monotonic()
@@ -341,8 +354,11 @@ class Daemon:
 
     def on_loop_death(self, why: str) -> None:
         """The loop is gone: output to safe through the recovery path, fault published, run closed."""
-        if self.loop_dead:
-            return
+        with self.death_lock:
+            if not self.loop_dead:
+                self._handle_death(why)
+
+    def _handle_death(self, why: str) -> None:
         self.loop_dead = True
         t_dead = time.monotonic()
         self.drain_loop_messages()
@@ -403,7 +419,8 @@ class Daemon:
             self.bus.close()  # ends every serving thread and joins it: nothing left in native code
         self.proc.join(timeout=0.5)
         self.conn.close()
-        self.link.close()
+        for link in (*self.old_links, self.link):
+            link.close()
         self.lock.release()
         self.notifier.close()
         return self.exit_code
@@ -549,8 +566,9 @@ class Daemon:
     def drain_events(self) -> None:
         if self.link is None:
             return
-        for row in self.link.daemon.new_events():
-            self.publish_event(self.describe_event(row))
+        with self.events_lock:
+            for row in self.link.daemon.new_events():
+                self.publish_event(self.describe_event(row))
 
     def describe_event(self, row) -> dict:
         seq, t, kind, frm, to, cause, run, fault, unix, arg = row

@@ -61,6 +61,7 @@ class SampleSource(Protocol):
     dt: float
     capacity: int
     t0_unix: float
+    generation: int  # changes when a new ring replaces the old one
 
     def seq(self) -> int: ...
     def rows(self, start: int, end: int) -> np.ndarray: ...
@@ -178,13 +179,13 @@ class BusServer:
     def _telemetry(self) -> None:
         """Every BATCH_S, publish the samples the loop committed since the last batch."""
         src = self.samples
-        cap = src.capacity
+        cap, gen = src.capacity, src.generation
         sent = src.seq()  # clients get what happens from now on
         last_v = math.nan
         while not self.closed.wait(BATCH_S):
             try:
-                if src.capacity != cap:  # a new loop (reset after its death): a new ring
-                    cap, sent, last_v = src.capacity, src.seq(), math.nan
+                if src.generation != gen:  # a new loop (reset after its death): a new ring from 0
+                    cap, gen, sent, last_v = src.capacity, src.generation, 0, math.nan
                 end = src.seq()
                 if end <= sent:
                     continue

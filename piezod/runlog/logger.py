@@ -90,6 +90,7 @@ class RunLogger(threading.Thread):
     def run(self) -> None:
         self.cursor = self.source.seq()
         self.capacity = self.source.capacity
+        self.generation = self.source.generation
         last_flush = time.monotonic()
         while not self.stopping.wait(PERIOD_S):
             try:
@@ -134,8 +135,8 @@ class RunLogger(threading.Thread):
 
     def _pass(self) -> None:
         src = self.source
-        if src.capacity != self.capacity:  # a new loop process (reset after its death): a new ring
-            self.capacity, self.cursor = src.capacity, 0
+        if src.generation != self.generation:  # a new loop process (reset after its death): a new ring
+            self.capacity, self.generation, self.cursor = src.capacity, src.generation, 0
         cap = self.capacity
         end = src.seq()
         if end - self.cursor > cap - 1:

@@ -5,17 +5,34 @@ clock's start). ``lateness_s`` is how late the tick started; ``missed`` counts s
 
 * ``SteppedClock``: tick k at k·dt, at once — lockstep simulation as fast as the CPU allows,
   through the same loop code.
-* ``RealTimeClock``: absolute deadlines t0 + k·dt on CLOCK_MONOTONIC; sleeps until
-  ``spin_us`` before the deadline, then spins (docs/science.md#timing-on-the-development-vm: plain sleep is ~100 µs late,
-  pure spinning under SCHED_FIFO trips RT throttling). A deadline missed by more than a period
-  is skipped, not caught up in a burst: the clock jumps to the next future deadline and counts
-  the ticks it skipped.
+* ``RealTimeClock``: absolute deadlines t0 + k·dt on CLOCK_MONOTONIC; sleeps until ``spin_us``
+  before the deadline, then spins (docs/science.md#timing-on-the-development-vm: plain sleep is
+  ~100 µs late, pure spinning under SCHED_FIFO trips RT throttling). A deadline missed by more
+  than a period is skipped, not caught up in a burst: the clock jumps to the next future deadline
+  and counts the ticks it skipped.
 * ``DriverClock``: paced by the driver's sample clock (``wait_tick()``), for hardware-timed DAQs.
 """
 
 from __future__ import annotations
 
+import math
 import time
+
+
+def wall_minus_perf_s(tries: int = 8) -> float:
+    """time.time() − time.perf_counter() [s], read as a tight pair: a pair the scheduler split
+    (the process preempted between the two reads, milliseconds on a busy machine) is read again,
+    and the tightest of ``tries`` is kept."""
+    best_spread, best = math.inf, 0.0
+    for _ in range(tries):
+        a = time.perf_counter()
+        w = time.time()
+        b = time.perf_counter()
+        if b - a < best_spread:
+            best_spread, best = b - a, w - 0.5 * (a + b)
+        if best_spread < 5e-6:
+            break
+    return best
 
 
 class SteppedClock:

@@ -31,7 +31,7 @@ from piezod.driver import Driver, create_driver
 from piezod.model.loops import major_loop
 from piezod.model.profile import load_profile
 from piezod.runtime import rt
-from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock
+from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock, wall_minus_perf_s
 from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
 from piezod.runtime.loop import LoopCore, SafetyLimits
 from piezod.runtime.states import Command, Event, Fault, Refusal, State
@@ -56,22 +56,6 @@ def cause_text(cause: int) -> str:
     if cause >= CAUSE_COMMAND_BASE:
         return f"command {Command(cause - CAUSE_COMMAND_BASE).name.lower()}"
     return CAUSE_TEXT.get(cause, "")
-
-
-def wall_minus_perf_s(tries: int = 8) -> float:
-    """time.time() − time.perf_counter() [s], read as a tight pair: a pair the scheduler split
-    (the process preempted between the two reads, milliseconds on a busy machine) is read again,
-    and the tightest of ``tries`` is kept."""
-    best_spread, best = math.inf, 0.0
-    for _ in range(tries):
-        a = time.perf_counter()
-        w = time.time()
-        b = time.perf_counter()
-        if b - a < best_spread:
-            best_spread, best = b - a, w - 0.5 * (a + b)
-        if best_spread < 5e-6:
-            break
-    return best
 
 
 def safety_limits(cfg: DaemonConfig, profile, caps) -> SafetyLimits:

@@ -4,13 +4,13 @@ driver, FL controller, a trajectory running — at 1 kHz and 10 kHz.
 Figures from the loop's own sample ring (every tick's lateness against its absolute deadline)
 and counters: p50 / p99 / max lateness, missed deadlines (ticks skipped because one ran more than a
 period late), and the loop process's CPU share. The baseline, measured in the same run, is the same
-loop at normal priority (sleep-then-spin, unpinned). Then two real-time configurations, each for
-the full window: SCHED_FIFO priority 80 pinned to CPU 1 with memory locked, sleeping until 60 µs
-before each deadline (what tools/systemd/piezod@.service grants; the best measured on
-bare metal, docs/science.md#timing-on-the-development-vm), and a dedicated core: pinned to CPU 1 at normal priority, spinning the whole period
-(SCHED_FIFO cannot spin: RT throttling stalls it 50 ms a second). Last, the real-time clock alone
-with empty ticks under each real-time configuration: the floor this machine allows. Telemetry and run logging run in the
-daemon's process once they exist.
+loop at normal priority (sleep-then-spin, unpinned). Then two real-time configurations, each for the
+full window: SCHED_FIFO priority 80 pinned to CPU 1 with memory locked, sleeping until 60 µs before
+each deadline (what tools/systemd/piezod@.service grants; the best measured on bare metal,
+docs/science.md#timing-on-the-development-vm), and a dedicated core: pinned to CPU 1 at normal
+priority, spinning the whole period (SCHED_FIFO cannot spin: RT throttling stalls it 50 ms a
+second). Last, the real-time clock alone with empty ticks under each real-time configuration: the
+floor this machine allows. Telemetry and run logging run in the daemon's process once they exist.
 """
 
 from __future__ import annotations
