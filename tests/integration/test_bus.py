@@ -11,6 +11,16 @@ from piezod.client import Client, ClientError, concat
 from piezod.control.trajectory import from_spec
 
 
+def settled_after_skips(tick: np.ndarray, n: int) -> np.ndarray:
+    """True for the samples whose n preceding ticks all ran (no missed deadline among them)."""
+    ok = np.zeros(tick.size, dtype=bool)
+    run = 0
+    for i in range(1, tick.size):
+        run = run + 1 if tick[i] - tick[i - 1] == 1 else 0
+        ok[i] = run >= n
+    return ok
+
+
 def client_for(d) -> Client:
     return Client(d.axis, connect=[d.endpoint])
 
@@ -37,9 +47,13 @@ def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
     np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
     assert np.all(np.round(steps) >= 1)
     err = res.telemetry["error_nm"]
-    steady = res.telemetry["t_s"] >= res.telemetry["t_s"][0] + 0.02
-    # FL on the rig through the daemon: near the 0.4 nm of lockstep, plus what missed ticks cost here
-    assert np.sqrt(np.nanmean(err[steady] ** 2)) < 3.0
+    # FL through the daemon is lockstep's FL wherever the clock did not skip: a missed tick is a
+    # reference step the law recovers from in a few ticks, but 20 ticks after the last skip (and
+    # 20 ms after the start) the error is back at the noise floor — lockstep's 0.395 nm rms
+    # (README "Tracking"), bounded here at 0.6 nm, which no missed tick excuses
+    settled = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 20) & (t >= t[0] + 0.02)
+    assert settled.sum() >= 100
+    assert np.sqrt(np.nanmean(err[settled] ** 2)) < 0.6
 
 
 def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):
