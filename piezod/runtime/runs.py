@@ -42,7 +42,7 @@ class RunRegistry:
         with self._lock:
             self._runs[info.num] = info
             ended = [n for n in sorted(self._runs) if self._runs[n].ended is not None]
-            for n in ended[:-self._keep] if len(ended) > self._keep else []:
+            for n in ended[:max(len(ended) - self._keep, 0)]:
                 del self._runs[n]
 
     def remove(self, num: int) -> None:
@@ -54,10 +54,10 @@ class RunRegistry:
             return self._runs.get(num)
 
     def started(self, num: int) -> RunInfo | None:
-        return self._update(num, state="running")
+        return self._update(num, open_only=True, state="running")
 
     def finished(self, num: int, cause: str) -> RunInfo | None:
-        return self._update(num, state="finished", ended=cause)
+        return self._update(num, open_only=True, state="finished", ended=cause)
 
     def ended(self, num: int, cause: str, fault: str | None = None) -> RunInfo | None:
         with self._lock:
@@ -71,11 +71,11 @@ class RunRegistry:
     def logged(self, num: int, metrics: dict, ticks: int) -> RunInfo | None:
         return self._update(num, metrics=metrics, logged_ticks=ticks)
 
-    def _update(self, num: int, **changes) -> RunInfo | None:
+    def _update(self, num: int, open_only: bool = False, **changes) -> RunInfo | None:
         with self._lock:
             info = self._runs.get(num)
-            if info is None:
-                return None
+            if info is None or (open_only and info.ended is not None):  # an ended run stays as it ended
+                return info
             info = replace(info, **changes)
             self._runs[num] = info
             return info
