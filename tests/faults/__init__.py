@@ -1,0 +1,1 @@
+"""Fault injection against real piezod processes: real signals, real Zenoh on loopback."""
