@@ -1,16 +1,38 @@
-"""The run index: ``<runs_dir>/<axis>/index.jsonl``, one JSON line per start and per end of a run.
+"""The run index: ``<runs_dir>/<axis>/index.jsonl``, one JSON line per event of a run: ``started``,
+``ended``, ``recovered`` (its file repaired after a crash), ``recovery_failed`` (nothing could be
+read from it), ``deleted`` (its file removed by the retention policy).
 
 A run with a ``started`` line and no ``ended`` line did not end cleanly (the daemon was killed):
-it is reported ``incomplete``; its .rrd holds everything up to the last flush. Such a file loads
-(Rerun reads the stream) but has no footer; ``recover()``, run by the daemon at start-up, rewrites
-it through Rerun's own reader and writer so that it gets one, and notes ``recovered`` in the index.
+it is reported ``incomplete``; its .rrd holds everything up to the last flush but has no footer.
+``start_recovery()``, started by the daemon at start-up, repairs such files in a background thread
+(piezod/runlog/repair.py: bounded memory, a child process, never delaying READY) and notes
+``recovered``; ``recover()`` does the same synchronously. Any file without a footer is repaired —
+also that of a run whose recording stopped on a full disk. The runs this process started are never
+touched: they may be open.
+
+Writing a line raises :class:`RecordingError` (never a bare OSError) naming the index and the OS
+error, and leaves no partial line behind.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import logging
+import os
+import threading
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
+
+from piezod.runlog.disk import RecordingError
+from piezod.runlog.repair import RepairResult, has_footer, remove_stale_temp_files, repair_rrd
+
+__all__ = ["RecordingError", "RecoveryWorker", "RunIndex"]
+
+log = logging.getLogger("piezod.runlog")
+RECOVERY_NICE = 10  # the repair's thread and its child process: below the daemon's threads
 
 
 class RunIndex:
@@ -18,64 +40,196 @@ class RunIndex:
         self.dir = Path(runs_dir) / axis
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / "index.jsonl"
+        self._lock = threading.Lock()  # one line at a time
+        self.files_lock = threading.Lock()  # held while a run's file is claimed for repair or deleted
+        self.busy: set[str] = set()  # run ids whose file a repair is rewriting now
+        self.started_here: set[str] = set()  # runs started by this process: maybe open, never repaired
 
     def rrd_path(self, run_id: str) -> Path:
         return self.dir / f"{run_id}.rrd"
 
     def _append(self, doc: dict) -> None:
-        with self.path.open("a", encoding="utf-8") as fh:
-            fh.write(json.dumps(doc, default=str) + "\n")
-            fh.flush()
+        line = (json.dumps(doc, default=str) + "\n").encode("utf-8")
+        with self._lock:
+            size = None
+            try:
+                with self.path.open("ab") as fh:
+                    size = fh.tell()
+                    fh.write(line)
+                    fh.flush()
+            except OSError as exc:
+                if size is not None:  # no partial line: it would swallow the next one
+                    with contextlib.suppress(OSError):
+                        os.truncate(self.path, size)
+                what = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EIO: "I/O error",
+                        errno.EROFS: "read-only file system"}.get(exc.errno, exc.strerror or type(exc).__name__)
+                raise RecordingError(self.path, f"run index line ({doc.get('event')} of {doc.get('run_id')}) "
+                                                f"not written: {what}", exc.errno) from exc
 
-    def started(self, run_id: str, axis: str, trajectory: dict, duration_s: float, properties: dict) -> None:
+    def started(self, run_id: str, axis: str, trajectory: dict, duration_s: float, properties: dict,
+                start_unix: float | None = None) -> None:
+        self.started_here.add(run_id)
         self._append({"event": "started", "run_id": run_id, "axis": axis, "trajectory": trajectory,
-                      "duration_s": duration_s, "start_unix": time.time(), "file": str(self.rrd_path(run_id)),
-                      "properties": properties})
+                      "duration_s": duration_s, "start_unix": time.time() if start_unix is None else start_unix,
+                      "file": str(self.rrd_path(run_id)), "properties": properties})
 
     def ended(self, run_id: str, outcome: str, metrics: dict, ticks: int) -> None:
         self._append({"event": "ended", "run_id": run_id, "outcome": outcome, "metrics": metrics, "ticks": ticks,
                       "end_unix": time.time()})
 
-    def recover(self) -> list[str]:
-        """Give the files of incomplete runs their footer (once); returns the recovered run ids."""
-        from rerun.chunk import RrdReader
+    def recovered(self, run_id: str, result: RepairResult) -> None:
+        self._append({"event": "recovered", "run_id": run_id, "unix": time.time(), "bytes_in": result.bytes_in,
+                      "bytes_out": result.bytes_out, "seconds": round(result.seconds, 3)})
 
-        done = []
-        for r in self.runs():
-            path = Path(r["file"]) if r.get("file") else None
-            if r["outcome"] != "incomplete" or r.get("recovered") or path is None or not path.exists():
-                continue
-            tmp = path.with_suffix(".recovering.rrd")
-            try:
-                reader = RrdReader(path)
-                store = reader.recordings()[0]
-                reader.stream().collect().write_rrd(tmp, application_id=store.application_id,
-                                                    recording_id=store.recording_id)
-                tmp.replace(path)
-            except Exception:  # noqa: BLE001 - a file cut mid-message: leave it for a human
-                tmp.unlink(missing_ok=True)
-                continue
-            self._append({"event": "recovered", "run_id": r["run_id"], "unix": time.time()})
-            done.append(r["run_id"])
-        return done
+    def recovery_failed(self, run_id: str, why: str) -> None:
+        self._append({"event": "recovery_failed", "run_id": run_id, "unix": time.time(), "why": why})
+
+    def deleted(self, run_id: str, reason: str, size_bytes: int) -> None:
+        self._append({"event": "deleted", "run_id": run_id, "unix": time.time(), "reason": reason,
+                      "bytes": size_bytes})
 
     def runs(self) -> list[dict]:
-        """Every run in the index, oldest first: started runs merged with their end."""
+        """Every run in the index, oldest first: started runs merged with their end. Extras where
+        they apply: ``recovered`` (True), ``recovery_failed`` (why), ``deleted`` (True, and ``file``
+        is then None)."""
         if not self.path.exists():
             return []
         runs: dict[str, dict] = {}
-        for line in self.path.read_text(encoding="utf-8").splitlines():
+        for line in self.path.read_text(encoding="utf-8", errors="replace").splitlines():
             try:
                 doc = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by a crash
+            if not isinstance(doc, dict):
+                continue
             rid = doc.get("run_id")
-            if doc.get("event") == "started":
+            event = doc.get("event")
+            if event == "started":
                 runs[rid] = {"run_id": rid, "axis": doc.get("axis"), "trajectory": doc.get("trajectory"),
                              "start_unix": doc.get("start_unix"), "duration_s": doc.get("duration_s"),
                              "file": doc.get("file"), "outcome": "incomplete", "metrics": None, "ticks": None}
-            elif doc.get("event") == "ended" and rid in runs:
+            elif rid not in runs:
+                continue
+            elif event == "ended":
                 runs[rid].update(outcome=doc.get("outcome"), metrics=doc.get("metrics"), ticks=doc.get("ticks"))
-            elif doc.get("event") == "recovered" and rid in runs:
+            elif event == "recovered":
                 runs[rid]["recovered"] = True
+            elif event == "recovery_failed":
+                runs[rid]["recovery_failed"] = doc.get("why") or "unreadable"
+            elif event == "deleted":
+                runs[rid].update(file=None, deleted=True)
         return list(runs.values())
+
+    # -- repair of files left without a footer ------------------------------------------------------
+    def needs_repair(self, skip: Iterable[str] = ()) -> list[dict]:
+        """The runs whose file has no footer and was not repaired (or found unreadable) before,
+        except ``skip`` and the runs this process started. Reads 12 bytes of each run's file."""
+        skip = set(skip) | self.started_here
+        out = []
+        for r in self.runs():
+            if r["run_id"] in skip or r.get("recovered") or r.get("recovery_failed") or not r.get("file"):
+                continue
+            path = Path(r["file"])
+            if path.is_file() and not has_footer(path):
+                out.append(r)
+        return out
+
+    def repair_run(self, run: dict, stop: threading.Event | None = None) -> RepairResult | None:
+        """Repair one run's file (see ``needs_repair``) and note the outcome in the index: ``recovered``,
+        or ``recovery_failed`` when the file itself is unreadable (not when stopped or short of disk:
+        the next start tries again). None if the file went away (deleted) before the repair began."""
+        rid = run["run_id"]
+        with self.files_lock:
+            path = Path(run["file"])
+            if rid in self.busy or not path.is_file():
+                return None
+            self.busy.add(rid)
+        try:
+            res = repair_rrd(path, stop=stop)
+        finally:
+            with self.files_lock:
+                self.busy.discard(rid)
+        try:
+            if res.ok:
+                self.recovered(rid, res)
+                log.info("run %s: recording repaired (%d → %d bytes, %.1f s)", rid, res.bytes_in, res.bytes_out,
+                         res.seconds)
+            elif res.bad_file and not (stop is not None and stop.is_set()):
+                self.recovery_failed(rid, res.why)
+                log.error("run %s: recording cannot be repaired: %s", rid, res.why)
+            else:
+                log.warning("run %s: recording not repaired: %s", rid, res.why)
+        except RecordingError as exc:
+            log.error("run %s: %s", rid, exc)
+        return res
+
+    def recover(self, skip: Iterable[str] = ()) -> list[str]:
+        """Repair every file that needs it, now, in this thread; returns the recovered run ids."""
+        remove_stale_temp_files(self.dir)
+        done = []
+        for r in self.needs_repair(skip):
+            res = self.repair_run(r)
+            if res is not None and res.ok:
+                done.append(r["run_id"])
+        return done
+
+    def start_recovery(self, on_done: Callable[[list[str]], None] | None = None, skip: Iterable[str] = (),
+                       nice: int = RECOVERY_NICE) -> RecoveryWorker:
+        """Repair in a background thread what ``recover()`` would; returns the started thread at once.
+        The list of what to repair is taken now (the runs this process starts later are not on it).
+        ``on_done(run_ids)`` is called from that thread with the recovered run ids when it is done —
+        also after ``stop()``, with what it finished. Call ``worker.stop()`` at shutdown: it ends the
+        repair in progress within ~1 s, leaving that file as it was and no temporary file behind."""
+        worker = RecoveryWorker(self, self.needs_repair(skip), on_done, nice)
+        worker.start()
+        return worker
+
+
+class RecoveryWorker(threading.Thread):
+    """The background repair (``RunIndex.start_recovery``). ``results``: a RepairResult per file
+    tried; ``recovered_ids``: the run ids repaired; ``stop(timeout_s)``: end it and wait for it."""
+
+    def __init__(self, index: RunIndex, todo: list[dict], on_done: Callable[[list[str]], None] | None,
+                 nice: int) -> None:
+        super().__init__(name=f"rrd-repair-{index.dir.name}", daemon=False)
+        self.index = index
+        self.todo = todo
+        self.on_done = on_done
+        self.nice = nice
+        self.stopping = threading.Event()
+        self.results: list[RepairResult] = []
+        self.recovered_ids: list[str] = []
+
+    def run(self) -> None:
+        if self.nice:
+            try:  # Linux: the nice value is per thread; the repair's child process inherits it
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+            except OSError as exc:
+                log.debug("repair thread keeps its priority: %s", exc)
+        try:
+            remove_stale_temp_files(self.index.dir)
+            for run in self.todo:
+                if self.stopping.is_set():
+                    break
+                res = self.index.repair_run(run, stop=self.stopping)
+                if res is None:
+                    continue
+                self.results.append(res)
+                if res.ok:
+                    self.recovered_ids.append(run["run_id"])
+        except Exception:  # noqa: BLE001 - a background thread: log, never take the daemon down
+            log.exception("recording repair failed")
+        finally:
+            if self.on_done is not None:
+                try:
+                    self.on_done(list(self.recovered_ids))
+                except Exception:  # noqa: BLE001
+                    log.exception("recording repair: on_done callback failed")
+
+    def stop(self, timeout_s: float = 2.0) -> bool:
+        """Stop the repair (the file being repaired stays as it was) and wait up to ``timeout_s`` [s];
+        True if the thread has ended."""
+        self.stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout_s)
+        return not self.is_alive()

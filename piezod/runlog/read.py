@@ -4,6 +4,7 @@ timeline, the recording properties and the text log."""
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,12 @@ class RunFile:
 
 
 def read_run(path) -> RunFile:
-    reader = RrdReader(path)
+    """Everything in the file, in memory (for tests and tools: not for hour-long runs). A file
+    without a footer (a killed writer's) is read by scanning it; Rerun's reader refuses a file cut
+    mid-message (RuntimeError) until it is repaired (piezod/runlog/repair.py)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*no footer.*")  # expected of a crash's file
+        reader = RrdReader(path)
     store = reader.recordings()[0]
     props: dict = {}
     scal: dict[str, list] = {}

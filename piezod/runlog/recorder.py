@@ -23,6 +23,9 @@ version. A default blueprint opens the run on position (measured vs setpoint), e
 
 from __future__ import annotations
 
+import atexit
+import ctypes
+import errno
 import json
 from pathlib import Path
 
@@ -31,6 +34,12 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from piezod import __version__
+from piezod.runlog.disk import DiskGuard, RecordingError, disk_free_bytes
+
+FLUSH_TIMEOUT_S = 2.0  # a flush of 1 s of 10 kHz samples (~2 MB) takes milliseconds
+RECORDER_MIN_FREE_BYTES = 16_000_000  # the recorder's own last line; the logger stops at rerun.min_free_mb
+FULL_DISK_BYTES = 1_000_000  # below this much free space a failed flush is reported as a full disk
+_ABANDONED: list = []  # wedged streams: kept, never called (see _abandon)
 
 SCALARS = (
     ("position/measured", "position_nm"),
@@ -67,36 +76,90 @@ def blueprint(axis: str) -> rrb.Blueprint:
 
 class RunRecorder:
     """Write one run. ``write(columns)`` takes consecutive samples (dict of (n,) arrays with the
-    telemetry column names, plus ``t_s``); ``event(t_s, text)``; ``flush()``; ``close()``."""
+    telemetry column names, plus ``t_s``); ``event(t_s, text)``; ``flush()``; ``close()``.
+
+    Failures. Rerun's file sink writes on a native thread: a write that fails there (a full disk,
+    an I/O error) surfaces only at the next ``flush()`` — as an error, or as a flush that never
+    returns (docs/runlog.md, "A full disk"). So ``flush()`` waits at most ``flush_timeout_s`` [s],
+    and the first failure — there, or refused by the free-space check (``min_free_bytes``, checked
+    before every ``write`` and ``flush``) — raises :class:`RecordingError` and sets ``failed`` (why).
+    From then on ``write``/``flush`` raise RecordingError at once without touching Rerun, ``event``
+    is dropped and ``close()`` releases what can be released without blocking. ``wedged``: Rerun's
+    pipeline stopped answering (a flush timed out); its stream is then abandoned, never called
+    again, so that neither this thread nor the process's exit can hang on it.
+
+    What is known of the file: ``bytes_on_disk`` (its size now) and ``bytes_flushed`` (its size after
+    the last flush that succeeded: everything up to there is complete messages).
+    """
 
     def __init__(self, path: str | Path, run_id: str, axis: str, properties: dict, t0_s: float,
-                 live_url: str | None = None) -> None:
+                 live_url: str | None = None, flush_timeout_s: float = FLUSH_TIMEOUT_S,
+                 min_free_bytes: int = RECORDER_MIN_FREE_BYTES) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.axis = axis
         self.t0_s = t0_s
         self.ticks = 0
+        self.flush_timeout_s = flush_timeout_s
+        self.guard = DiskGuard(self.path.parent, min_free_bytes)
+        self.failed: str | None = None
+        self.wedged = False
+        self.closed = False
+        self.bytes_flushed = 0
+        self._errno: int | None = None
+        self.guard.check()
         self.rec = rr.RecordingStream("piezod", recording_id=run_id)
-        sinks = [rr.FileSink(str(self.path))]
-        if live_url:
-            sinks.append(rr.GrpcSink(live_url))
-        self.rec.set_sinks(*sinks)
-        self.rec.send_recording_name(run_id)
-        props = {"axis": axis, "run_id": run_id, "version": __version__, **properties}
-        for key, value in props.items():
-            text = value if isinstance(value, str) else json.dumps(value, default=str)
-            self.rec.send_property(key, rr.AnyValues(value=text))
-        self.rec.send_blueprint(blueprint(axis), make_active=True, make_default=True)
-        a = axis
-        self.rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"), static=True)
-        self.rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"), static=True)
-        self.rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
-        self.rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+        try:
+            sinks = [rr.FileSink(str(self.path))]
+            if live_url:
+                sinks.append(rr.GrpcSink(live_url))
+            self.rec.set_sinks(*sinks)
+            self.rec.send_recording_name(run_id)
+            props = {"axis": axis, "run_id": run_id, "version": __version__, **properties}
+            for key, value in props.items():
+                text = value if isinstance(value, str) else json.dumps(value, default=str)
+                self.rec.send_property(key, rr.AnyValues(value=text))
+            self.rec.send_blueprint(blueprint(axis), make_active=True, make_default=True)
+            a = axis
+            self.rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"),
+                         static=True)
+            self.rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"),
+                         static=True)
+            self.rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
+            self.rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+        except RuntimeError as exc:  # the sink could not write the recording's first messages
+            raise self._fail(f"recording not started: {exc}") from exc
+
+    @property
+    def bytes_on_disk(self) -> int:
+        """The file's size now [bytes] (0 if it is not there)."""
+        try:
+            return self.path.stat().st_size
+        except OSError:
+            return 0
+
+    def _fail(self, why: str, errno_: int | None = None, wedged: bool = False) -> RecordingError:
+        if self.failed is None:
+            self.failed = why
+            self._errno = errno_ if errno_ is not None else (errno.ENOSPC if "space" in why.lower() else errno.EIO)
+        if wedged and not self.wedged:
+            self.wedged = True
+            _abandon(self.rec)
+        return RecordingError(self.path, self.failed, self._errno)
+
+    def _usable(self) -> None:
+        if self.failed is not None:
+            raise RecordingError(self.path, f"recording stopped earlier: {self.failed}", self._errno)
+        if self.closed:
+            raise RecordingError(self.path, "recording already closed", errno.EBADF)
+        if not self.guard.ok():
+            raise self._fail(f"recording stopped: {self.guard.why()}", errno.ENOSPC)
 
     def write(self, cols: dict[str, np.ndarray]) -> None:
         n = int(cols["t_s"].size)
         if n == 0:
             return
+        self._usable()
         ticks = np.arange(self.ticks, self.ticks + n, dtype=np.int64)
         self.ticks += n
         t = np.asarray(cols["t_s"], dtype=np.float64) - self.t0_s
@@ -118,13 +181,56 @@ class RunRecorder:
             self.rec.send_columns(f"{a}/hysteresis/loop", indexes=sub, columns=rr.Points2D.columns(positions=pts))
 
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        """Log a text event at run time ``t_s`` [s, the daemon's clock]; dropped once ``failed``."""
+        if self.failed is not None or self.closed:
+            return
         self.rec.set_time("time", duration=max(0.0, t_s - self.t0_s))
         self.rec.log(f"{self.axis}/events", rr.TextLog(text, level=level))
         self.rec.reset_time()
 
     def flush(self) -> None:
-        self.rec.flush()
+        """Wait (at most ``flush_timeout_s``) until everything written so far is in the file."""
+        self._usable()
+        try:
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
+        except RuntimeError as exc:  # Rerun reports a dead or stuck file writer this way
+            timed_out = "timed out" in str(exc).lower()
+            why = (f"the file writer did not finish a flush in {self.flush_timeout_s:g} s ({exc}); "
+                   f"{self.bytes_on_disk} bytes on disk" if timed_out else
+                   f"the file writer stopped ({exc}); {self.bytes_on_disk} bytes on disk")
+            free = disk_free_bytes(self.path.parent)
+            raise self._fail(why + (", disk full" if free < FULL_DISK_BYTES else ""),
+                             errno.ENOSPC if free < FULL_DISK_BYTES else errno.EIO, wedged=timed_out) from exc
+        self.bytes_flushed = self.bytes_on_disk
 
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+        """Flush and close the file (it gets its footer); raises RecordingError if that fails. After
+        a failure seen earlier it only releases, without blocking and without raising: a stopped
+        writer is disconnected, a wedged one left alone."""
+        if self.closed:
+            return
+        err = None
+        if self.failed is None:
+            try:
+                self.flush()
+            except RecordingError as exc:
+                err = exc
+        self.closed = True
+        if not self.wedged:
+            try:
+                self.rec.disconnect()
+            except RuntimeError as exc:
+                if err is None and self.failed is None:
+                    err = self._fail(f"closing failed: {exc}")
+        if err is not None:
+            raise err
+
+
+def _abandon(stream: rr.RecordingStream) -> None:
+    """Never call a wedged stream again, not even at exit: its flush would block for ever (measured
+    with rerun-sdk 0.41 on a full disk). Rerun's exit hook flushes every stream and so is dropped
+    (the recordings still open must be closed explicitly, as the logger does), and the stream is
+    kept alive so that its destructor, which flushes too, never runs."""
+    atexit.unregister(rr.rerun_shutdown)
+    _ABANDONED.append(stream)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(stream))  # not even collected at interpreter shutdown
