@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench faults clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +47,10 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_runlog.py
 	$(BIN)/python tools/bench/bench_rt.py
+	$(BIN)/python tools/bench/bench_faults.py
+
+faults: $(STAMP)
+	$(BIN)/python tools/bench/bench_faults.py $(FAULTS_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
