@@ -7,6 +7,8 @@ replaced, nothing simulated); the simulated rig with physics is the ``sim`` driv
 
 * ``NullDriver``: the contract's lifecycle checks and nothing else (the bench's baseline).
 * ``RecordingDriver``: a ``NullDriver`` that records every voltage that reaches its output.
+* ``ScriptedDriver``: a ``RecordingDriver`` whose readings and read results follow a script
+  (arrays or callables): dropouts, a stuck or jumping sensor, saturation, a device FAULT.
 * ``NullController``: asks for no change of the voltage, ever (u = 0 V/s).
 
 No module of piezod imports this one (an import-linter contract keeps it so).
@@ -14,10 +16,11 @@ No module of piezod imports this one (an import-linter contract keeps it so).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from piezod.control.base import Controller
-from piezod.driver import OK, Capabilities, Driver, TickResult
+from piezod.driver import OK, Capabilities, Driver, Status, TickResult
 
 
 class NullDriver(Driver):
@@ -94,6 +97,81 @@ class RecordingDriver(NullDriver):
         self.write_times_s.append(t)
         self.output_v.append(voltage_v)
         return super()._write(t, dt, voltage_v)
+
+
+class ScriptedDriver(RecordingDriver):
+    """A ``RecordingDriver`` whose sensor and device status follow a script: faults on demand.
+
+    Per ``read``, with ``i`` the read's index since that script was given (0: the first read
+    after it; ``reads`` counts all reads):
+
+    * ``readings``: the position [nm], either a sequence (its last value repeats once it runs
+      out) or a callable ``f(i, t, voltage_v) -> nm``, where ``voltage_v`` [V] is the output last
+      applied, so a test can close the loop through a plant of its own. NaN or ±inf: a dropout.
+    * ``results``: the read's ``TickResult`` (``piezod.driver.OK``, ``error(reason)``,
+      ``fault(reason)``): None for always OK, a sequence (OK once it runs out) or a callable
+      ``f(i, t) -> TickResult``. A FAULT sets ``last_error`` to ``fault_text``.
+
+    Either script may be replaced between ticks (``driver.results = [error(Reason.SENSOR_SATURATED)]``:
+    the next read saturates). ``position_nm`` is the scripted reading whatever the result (the
+    loop ignores a reading whose result is not OK). ``recover()`` counts in ``recovers``, drives
+    the safe output (recorded in ``output_v``) and raises ``recover_error`` when one is given: a
+    device that cannot be recovered.
+    """
+
+    name = "scripted"
+
+    def __init__(self, readings: Sequence[float] | Callable[[int, float, float], float] = (0.0,),
+                 results: Sequence[TickResult] | Callable[[int, float], TickResult] | None = None,
+                 voltage_range_v: tuple[float, float] = (-10.0, 10.0), max_tick_rate_hz: float = 1e6,
+                 safe_voltage_v: float = 0.0, fault_text: str = "scripted device fault",
+                 recover_error: Exception | None = None) -> None:
+        super().__init__(voltage_range_v, max_tick_rate_hz, safe_voltage_v)
+        self.reads = 0
+        self.recovers = 0
+        self.readings = readings
+        self.results = results
+        self.fault_text = fault_text
+        self.recover_error = recover_error
+
+    @property
+    def readings(self):
+        return self._readings
+
+    @readings.setter
+    def readings(self, script) -> None:
+        self._readings, self._readings_from = script, self.reads
+
+    @property
+    def results(self):
+        return self._results
+
+    @results.setter
+    def results(self, script) -> None:
+        self._results, self._results_from = script, self.reads
+
+    def _read(self, t: float, dt: float) -> TickResult:
+        r, res = self._readings, self._results
+        i, j = self.reads - self._readings_from, self.reads - self._results_from
+        self.reads += 1
+        y = float(r(i, t, self.voltage_v)) if callable(r) else float(r[min(i, len(r) - 1)])
+        if res is None:
+            out = OK
+        elif callable(res):
+            out = res(j, t)
+        else:
+            out = res[j] if j < len(res) else OK
+        if out.status is Status.FAULT:
+            self.last_error = self.fault_text
+        self.position_nm = y
+        self.measured_at_s = t
+        return out
+
+    def _recover(self, safe_voltage_v: float) -> None:
+        self.recovers += 1
+        if self.recover_error is not None:
+            raise self.recover_error
+        super()._recover(safe_voltage_v)
 
 
 class NullController(Controller):
