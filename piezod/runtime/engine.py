@@ -130,7 +130,7 @@ class Engine:
         self.executed = 0
         self._missed_seen = 0
         self._parent = os.getppid()
-        self.t0_unix = time.time()
+        self.t0_unix = getattr(clock, "t0_unix", None) or time.time()  # the clock's t = 0 when given one
         link.set("pid", os.getpid())
         self._publish()
 
