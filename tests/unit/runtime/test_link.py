@@ -13,6 +13,7 @@ import pytest
 from piezod.runtime.link import (
     EVENT_CAPACITY,
     EVENT_FIELDS,
+    INDEX,
     STATUS_FIELDS,
     CommandRecord,
     Link,
@@ -120,8 +121,6 @@ def test_a_status_read_while_the_loop_is_mid_write_waits_for_the_write(link):
     loop, d = link.loop_side(), link.daemon
     publish_all(loop, 1.0)
     h = link.blocks.h
-    from piezod.runtime.link import INDEX
-
     h[INDEX["status_seq"]] += 1  # the loop is writing (odd) …
     h[INDEX["state"]] = 9.0  # … and has written only the first field
     st = d.status()  # the loop never finishes (it died mid-write): the best there is, after retrying
