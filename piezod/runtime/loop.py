@@ -218,6 +218,8 @@ class LoopCore:
             elif step < -self._max_step:
                 step, clamped = -self._max_step, 2
             cmd = x + step
+            if self.mode == SAFE and abs(self._safe - x) <= self._max_step:
+                cmd = self._safe  # the last step lands exactly: (safe − x)/dt·dt may miss it by an ulp
             if cmd > self._hi:
                 cmd, clamped = self._hi, clamped | 1
             elif cmd < self._lo:
