@@ -210,8 +210,8 @@ class Daemon:
                                     self.publish_event)
             self.event_listeners.append(self.logger.on_event)
             self.logger.start()
-            self.repair = self.index.start_recovery(on_done=self._recovered) \
-                if hasattr(self.index, "start_recovery") else None
+            # a crash's incomplete recordings get their footer in the background: READY does not wait
+            self.repair = self.index.start_recovery(on_done=self._recovered)
         self.notifier.send("READY=1", f"STATUS={self.status_line()}", f"MAINPID={os.getpid()}")
         log.info("piezod %s axis %s ready: driver %s, profile %s, %s at %g Hz, loop pid %d",
                  __version__, self.cfg.axis, self.cfg.driver, self.profile.name, self.cfg.controller.kind,
@@ -239,6 +239,8 @@ class Daemon:
     def _recovered(self, run_ids) -> None:
         for run_id in run_ids:
             log.warning("run %s was cut short by a crash; its recording was given a footer", run_id)
+            self.publish_event({"kind": "recording_repaired", "run_id": run_id,
+                                "text": "cut short by a crash; the recording was given its footer"})
 
     def start_loop(self) -> None:
         """Create the link, spawn the loop process (which opens the driver) and wait for it to loop."""

@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import queue
 import threading
 import time
 
 import numpy as np
 
+from piezod.runlog.disk import disk_free_bytes
 from piezod.runlog.index import RunIndex
 from piezod.runlog.recorder import RunRecorder
+from piezod.runlog.retention import RetentionPolicy
 from piezod.runtime.ring import COLUMNS
 from piezod.runtime.runs import RunRegistry
 
@@ -56,11 +57,6 @@ class _Open:
                 "metrics_from_s": SETTLE_S}
 
 
-def disk_free_bytes(path) -> float:
-    st = os.statvfs(path)
-    return float(st.f_bavail) * st.f_frsize
-
-
 class RunLogger(threading.Thread):
     def __init__(self, cfg, index: RunIndex, source, runs: RunRegistry, properties, publish) -> None:
         """cfg: the daemon's config (axis, rerun, rate); source: the sample source; runs: the run
@@ -83,11 +79,25 @@ class RunLogger(threading.Thread):
         self.disk_low = False  # it stopped for want of free space (it resumes when space comes back)
         self.stopped_runs: set[int] = set()  # runs whose recording was stopped: not reopened
         self.min_free_bytes = self.cfg.min_free_mb * 1e6
+        self.retention = RetentionPolicy.from_config(self.cfg.max_total_gb, self.cfg.max_age_days)
 
     def on_event(self, doc: dict) -> None:
         self.events.put(doc)
 
+    def _retain(self) -> None:
+        """The retention policy: oldest finished recordings deleted above the size or age limits."""
+        try:
+            deleted = self.retention.apply(self.index, keep={o.run_id for o in self.open.values()})
+        except Exception as exc:  # noqa: BLE001 - retention must never stop the recording
+            log.error("retention: %s", exc)
+            return
+        if deleted:
+            self.publish({"kind": "warning", "run_id": None, "text": f"retention: {len(deleted)} old recording(s) "
+                          f"deleted (rerun.max_total_gb, rerun.max_age_days): {', '.join(deleted[:5])}"
+                          + (" …" if len(deleted) > 5 else "")})
+
     def run(self) -> None:
+        self._retain()
         self.cursor = self.source.seq()
         self.capacity = self.source.capacity
         self.generation = self.source.generation
@@ -226,6 +236,7 @@ class RunLogger(threading.Thread):
         except OSError as exc:
             log.error("run index not written for %s: %s", o.run_id, exc)
         self.runs.logged(num, metrics, o.ticks)
+        self._retain()
 
     def stop(self) -> None:
         self.stopping.set()

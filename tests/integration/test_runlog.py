@@ -91,9 +91,14 @@ def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_fact
     np.testing.assert_array_equal(tick, np.arange(tick.size))
     runs = RunIndex(d.dir / "runs", d.axis).runs()
     assert runs[-1]["run_id"] == run["run_id"] and runs[-1]["outcome"] == "incomplete"
-    # the next start of the daemon gives the file its footer; the run stays marked incomplete
+    # the next start of the daemon gives the file its footer, in the background (READY does not wait
+    # for it). The index notes it, then a recording_repaired event says so: either it is noted by the
+    # time the test's subscription (made at READY) is up, or the event comes after; the run stays
+    # marked incomplete
     again = daemon_factory({"axis": d.axis, "runs_dir": str(d.dir / "runs")})
     assert again.status()["state"] == "idle"
+    if not RunIndex(d.dir / "runs", d.axis).runs()[-1].get("recovered"):
+        again.wait_event(lambda e: e["kind"] == "recording_repaired" and e["run_id"] == run["run_id"], 120)
     verify(path)
     assert read_run(path).scalars[f"{d.axis}/position/setpoint"][0].size == tick.size
     after = RunIndex(d.dir / "runs", d.axis).runs()[-1]
