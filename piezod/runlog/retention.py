@@ -2,7 +2,7 @@
 recordings take more than ``max_total_bytes`` or are older than ``max_age_s``.
 
 Defaults (the daemon's ``rerun.max_total_gb`` and ``rerun.max_age_days``): 20 GB (20·10⁹ bytes,
-about 26 hours of 10 kHz recording at ~211 bytes per sample) and 90 days; the newest
+about 2.6 hours of 10 kHz recording at ~211 bytes per sample) and 90 days; the newest
 ``DEFAULT_KEEP_NEWEST`` runs are always kept. Never deleted either: the runs in ``keep`` (e.g. the
 open ones), the runs this process started that have not ended (maybe open), a file being repaired,
 and a file still waiting for its repair (no footer yet). A deleted run stays in the index —
