@@ -226,6 +226,9 @@ def kill_loop(n: int) -> dict:
 
 # -- 4. restart over a big incomplete recording ----------------------------------------------
 def make_incomplete_recording(runs_dir: Path, axis: str, gb: float) -> tuple[Path, float]:
+    """A footerless recording of ~gb GB for a run the index lists as started and never ended. Made by
+    bench_repair.py's helper (the logger's layout, a child SIGKILLed after its last flush) where it
+    exists, else by RunRecorder in a child of this script, SIGKILLed the same way."""
     from piezod.runlog.index import RunIndex
 
     index = RunIndex(runs_dir, axis)
@@ -233,6 +236,14 @@ def make_incomplete_recording(runs_dir: Path, axis: str, gb: float) -> tuple[Pat
     path = index.rrd_path(run_id)
     index.started(run_id, axis, {"kind": "trapezoid", "duration_s": 3600.0}, 3600.0, {"profile": "lab-plate"})
     t0 = time.monotonic()
+    helper = ROOT / "tools" / "bench" / "bench_repair.py"
+    if helper.exists():
+        spec = importlib.util.spec_from_file_location("piezod_bench_repair", helper)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        if hasattr(mod, "make_incomplete"):
+            mod.make_incomplete(path, gb * 1e9)
+            return path, time.monotonic() - t0
     w = subprocess.Popen([sys.executable, "-c", WRITER, str(path), run_id, axis, str(int(gb * 1e9))],
                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     w.stdout.readline()
@@ -266,7 +277,8 @@ def restart_over(runs_dir: Path, axis: str, watch_s: float) -> dict:
             d.status()
             worst_status = max(worst_status, time.monotonic() - asked)
             text = index.read_text() if index.exists() else ""
-            if '"recovered"' in text or '"recovery_failed"' in text:
+            if ('"recovered"' in text or '"recovery_failed"' in text
+                    or d.events_of(lambda e: e["kind"] == "recording_repaired")):
                 done_s = time.monotonic() - t0
                 break
             time.sleep(0.05)
