@@ -107,7 +107,8 @@ class RunRecorder:
         self.closed = False
         self.bytes_flushed = 0
         self._errno: int | None = None
-        self.guard.check()
+        if not self.guard.ok():
+            raise RecordingError(self.path, f"recording refused: {self.guard.why()}", errno.ENOSPC)
         self.rec = rr.RecordingStream("piezod", recording_id=run_id)
         try:
             sinks = [rr.FileSink(str(self.path))]

@@ -44,8 +44,9 @@ def test_the_guard_refuses_below_its_minimum(tmp_path):
 
 
 def test_a_recorder_refuses_to_start_or_go_on_below_its_minimum(tmp_path):
-    with pytest.raises(RecordingError, match="recording refused"):
+    with pytest.raises(RecordingError, match="recording refused") as info:
         RunRecorder(tmp_path / "r.rrd", "r", "x", {}, 0.0, min_free_bytes=10**18)
+    assert info.value.filename == str(tmp_path / "r.rrd") and not (tmp_path / "r.rrd").exists()
     rec = RunRecorder(tmp_path / "r.rrd", "r", "x", {}, 0.0)
     cols = {k: np.zeros(10) for k in ("position_nm", "setpoint_nm", "error_nm", "voltage_v", "z", "lateness_us",
                                       "compute_us")}
