@@ -17,9 +17,19 @@ def killed_small(tmp_path_factory) -> Killed:
 
 
 @pytest.fixture(scope="session")
-def killed_large(tmp_path_factory) -> Killed:
+def killed_large(tmp_path_factory):
     """~400 MB: large enough that a repair holding the file in memory would show in its RSS."""
-    return record_and_kill(tmp_path_factory.mktemp("large") / "x-large.rrd", 400_000_000 // BYTES_PER_SAMPLE, seed=2)
+    killed = record_and_kill(tmp_path_factory.mktemp("large") / "x-large.rrd", 400_000_000 // BYTES_PER_SAMPLE, seed=2)
+    yield killed
+    killed.path.unlink(missing_ok=True)  # pytest keeps the temporary directories of its last runs
+
+
+@pytest.fixture
+def scratch(tmp_path):
+    """tmp_path, its recordings deleted afterwards (no copies of the large file left behind)."""
+    yield tmp_path
+    for p in tmp_path.rglob("*.rrd*"):
+        p.unlink(missing_ok=True)
 
 
 @pytest.fixture

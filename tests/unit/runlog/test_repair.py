@@ -98,10 +98,10 @@ def test_a_missing_file_or_too_little_disk_is_reported_not_raised(killed_small, 
     assert not res.ok and "needs" in res.why and not res.bad_file and not has_footer(path)
 
 
-def test_the_repair_streams_in_bounded_memory(killed_large, tmp_path):
+def test_the_repair_streams_in_bounded_memory(killed_large, scratch):
     """The repair's peak RSS, measured in a fresh process (RUSAGE_CHILDREN there covers Rerun's
     child), stays under a bound that is a fraction of the file size: the file is never in memory."""
-    path = copy_to(killed_large, tmp_path)
+    path = copy_to(killed_large, scratch)
     size = path.stat().st_size
     assert size > 350_000_000
     code = ("import json, resource, sys\n"
@@ -122,8 +122,8 @@ def test_the_repair_streams_in_bounded_memory(killed_large, tmp_path):
     assert rows == killed_large.ticks
 
 
-def test_stop_ends_a_repair_and_leaves_the_file_as_it_was(killed_large, tmp_path):
-    path = copy_to(killed_large, tmp_path)
+def test_stop_ends_a_repair_and_leaves_the_file_as_it_was(killed_large, scratch):
+    path = copy_to(killed_large, scratch)
     before = (path.stat().st_size, path.stat().st_mtime_ns, digest(path))
     stop = threading.Event()
     box = {}
@@ -199,11 +199,11 @@ def test_recover_synchronously(killed_small, tmp_path):
     assert index.runs()[0]["recovered"] is True and index.recover() == []
 
 
-def test_a_worker_stopped_mid_repair_notes_nothing_and_tries_again_next_start(killed_large, tmp_path):
-    writer = RunIndex(tmp_path, "x")
+def test_a_worker_stopped_mid_repair_notes_nothing_and_tries_again_next_start(killed_large, scratch):
+    writer = RunIndex(scratch, "x")
     path = write_run(writer, "x-big", killed_large, ended=False)
     size = path.stat().st_size
-    index = RunIndex(tmp_path, "x")
+    index = RunIndex(scratch, "x")
     done = []
     worker = index.start_recovery(on_done=done.append)
     tmp = temp_path(path)
@@ -212,4 +212,4 @@ def test_a_worker_stopped_mid_repair_notes_nothing_and_tries_again_next_start(ki
     assert worker.stop(timeout_s=5.0)  # the daemon's shutdown: the thread ends, at once
     assert done == [[]] and not tmp.exists() and path.stat().st_size == size and not has_footer(path)
     assert "recovered" not in index.runs()[0] and "recovery_failed" not in index.runs()[0]
-    assert [r["run_id"] for r in RunIndex(tmp_path, "x").needs_repair()] == ["x-big"]
+    assert [r["run_id"] for r in RunIndex(scratch, "x").needs_repair()] == ["x-big"]
