@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
 from .harness import vm_hwm_kb
 
 SHORT_RUN = {"kind": "square", "duration_s": 0.05}
@@ -59,3 +61,20 @@ def test_a_run_during_a_run_is_refused_busy_before_validation(fault_daemon):
     assert vm_hwm_kb(d.proc.pid) - hwm0 < 100 * 1024  # 36 M samples were never built (~290 MB each array)
     st = d.status()
     assert st["state"] == "running" and st["run"]["run_id"] == run_id, st
+
+
+@pytest.mark.xfail(strict=False, reason="defect: the loop acknowledges an estop (engine.tick_once: ack_estop) before "
+                   "it publishes that tick's status, and Daemon.estop reads the state right after the ack, so the "
+                   "reply sometimes gives the state before the estop (seen: 2-5 in 100 on 2 busy cores)")
+def test_the_estop_reply_gives_the_state_after_the_estop(fault_daemon):
+    d = fault_daemon({"safety": {"stream_timeout_s": 30.0}})
+    stale = []
+    for i in range(100):
+        assert d.cmd("stream")["ok"]
+        r = d.ask("cmd", {"schema": 1, "command": "estop"})
+        assert r.ok and r.doc["via"] == "loop", r
+        if r.doc["state"] != "fault":
+            stale.append((i, r.doc["state"]))
+        d.poll(lambda: d.status()["state"] == "fault", 5.0, 0.001, "status fault after the estop")
+        assert d.cmd("reset")["ok"]
+    assert stale == [], f"{len(stale)} of 100 estop replies gave a stale state: {stale}"

@@ -23,8 +23,9 @@ def estop_during_a_long_run_works(d, run_id: str) -> None:
     r = d.ask("cmd", {"schema": 1, "command": "estop"})
     assert r.ok and r.doc["ok"] and r.doc["via"] == "loop", r
     d.wait_output(0.0, timeout_s=10.0)
-    st = d.status()
-    assert st["state"] == "fault" and st["fault"]["code"] == "estop" and st["voltage_v"] == 0.0, st
+    # the reply's state may lag the loop's status by a tick (test_commands: the estop reply's state)
+    st, _ = d.poll(lambda: (s := d.status())["state"] == "fault" and s, 5.0, 0.005, "status fault")
+    assert st["fault"]["code"] == "estop" and st["voltage_v"] == 0.0, st
     _, ended = d.wait_for_event(lambda e: e["kind"] == "run_ended" and e["run_id"] == run_id)
     assert ended["fault"]["code"] == "estop"
 

@@ -164,30 +164,34 @@ def sigterm_tries(tries: int, mid_run: bool) -> dict:
 
 
 # -- 2. estop under a flood ------------------------------------------------------------------
-def estop_cycles(d, n: int) -> list[float]:
-    lat = []
+def estop_cycles(d, n: int) -> tuple[list[float], int]:
+    """n times: stream, estop (timed), wait for status fault, reset. Returns the latencies and how
+    many replies gave a stale state (the loop acks before it publishes the tick's status)."""
+    lat, stale = [], 0
     for _ in range(n):
         assert d.cmd("stream")["ok"]
         asked = time.monotonic()
         r = d.ask("cmd", {"schema": 1, "command": "estop"})
         lat.append(time.monotonic() - asked)
-        assert r.ok and r.doc["state"] == "fault", r
+        assert r.ok and r.doc["ok"], r
+        stale += r.doc["state"] != "fault"
+        d.poll(lambda: d.status()["state"] == "fault", 5.0, 0.001, "status fault after the estop")
         reset = d.cmd("reset")
         assert reset["ok"], reset
-    return lat
+    return lat, stale
 
 
 def estop_latency(n: int) -> dict:
     d = H.FaultDaemon({"safety": {"stream_timeout_s": 30.0, "max_error_nm": None}})
     try:
-        base = estop_cycles(d, n)
+        base, stale_base = estop_cycles(d, n)
         flood = subprocess.Popen([sys.executable, "-c", FLOOD, d.endpoint, d.key("setpoint"), "600", "100000"],
                                  stdout=subprocess.PIPE, text=True)
         try:
             assert flood.stdout.readline().strip() == "go"
             time.sleep(0.5)  # the flood reaches its rate
             t0 = time.monotonic()
-            loaded = estop_cycles(d, n)
+            loaded, stale_flood = estop_cycles(d, n)
             flood_s = time.monotonic() - t0
         finally:
             flood.send_signal(signal.SIGTERM)
@@ -196,7 +200,7 @@ def estop_latency(n: int) -> dict:
         missed = d.status()["loop"]["missed"]
     finally:
         d.close()
-    return {"base": base, "flood": loaded, "flood_s": flood_s, "missed": missed,
+    return {"base": base, "flood": loaded, "flood_s": flood_s, "missed": missed, "stale": (stale_base, stale_flood),
             "flood_rate": puts["puts"] / puts["seconds"]}
 
 
@@ -325,8 +329,10 @@ def main() -> None:
                      f"median {ms(r['median'])} ms", f"worst {ms(r['worst'])} ms"))
         print(f"  ... {rows[-1]}", flush=True)
     e = estop_latency(args.estops)
-    for name, lat in (("estop, no flood (baseline)", e["base"]), ("estop, 100k/s setpoint flood", e["flood"])):
-        rows.append((name, f"n {len(lat)}", f"p50 {ms(pct(lat, 50))} ms", f"p99 {ms(pct(lat, 99))} ms"))
+    for name, lat, stale in (("estop, no flood (baseline)", e["base"], e["stale"][0]),
+                             ("estop, 100k/s setpoint flood", e["flood"], e["stale"][1])):
+        rows.append((name, f"n {len(lat)}, {stale} stale state", f"p50 {ms(pct(lat, 50))} ms",
+                     f"p99 {ms(pct(lat, 99))} ms"))
     print(f"  ... {rows[-2:]}", flush=True)
     k = kill_loop(args.kills)
     rows.append(("kill -9 loop → register 0 V", f"n {len(k['to_safe'])}",
