@@ -109,13 +109,16 @@ def test_the_repair_streams_in_bounded_memory(killed_large, scratch):
             "r = repair_rrd(sys.argv[1])\n"
             "print(json.dumps({'ok': r.ok, 'why': r.why, 'child_rss': r.peak_rss_bytes,\n"
             "  'children': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024,\n"
-            "  'self': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}))\n")
+            "  'self': next(int(x.split()[1]) * 1024 for x in open('/proc/self/status')\n"
+            "               if x.startswith('VmHWM:'))}))\n")
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     m = json.loads(out.stdout)
     assert m["ok"], m["why"]
     assert m["children"] < min(RSS_LIMIT_BYTES, 0.5 * size), m  # Rerun's process: it streams
-    assert m["self"] < RSS_LIMIT_BYTES, m  # the caller (the daemon's side) holds no data either
+    # the caller (the daemon's side) holds no data either: its own peak, VmHWM (reset at exec; not
+    # ru_maxrss, which keeps the peak of the pytest process this child was forked from)
+    assert m["self"] < RSS_LIMIT_BYTES, m
     assert m["child_rss"] == pytest.approx(m["children"], rel=0.05)  # VmHWM sampled vs the kernel's figure
     rows = sum(ch.num_rows for ch in RrdReader(path).stream().filter(content="/x/position/setpoint",
                                                                            is_static=False))
