@@ -255,6 +255,7 @@ class Engine:
         self.k = k = int(t / self.dt + 0.5)
         if link.estop_requested():
             self.decide(Ev.ESTOP, CAUSE_COMMAND_BASE + Command.ESTOP, Fault.ESTOP)
+            self._publish()  # the status first: whoever sees the acknowledgement sees its effect
             link.ack_estop()
         missed = clock.missed
         if missed - self._missed_seen > self.max_gap_ticks:
@@ -271,7 +272,9 @@ class Engine:
         if link.command_posted():
             rec = link.take_command()
             if rec is not None:
-                link.ack_command(self.on_command(rec))
+                verdict = self.on_command(rec)
+                self._publish()  # the status first: whoever sees the acknowledgement sees its effect
+                link.ack_command(verdict)
         self.executed += 1
         core.commit((time.perf_counter() - start) * 1e6)
         self._publish()
