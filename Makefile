@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_identify.py
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_runlog.py
+	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_faults.py
 
