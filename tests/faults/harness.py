@@ -64,6 +64,21 @@ class FaultDaemon(RunningDaemon):
             self.all_events.append((time.monotonic(), doc))
             self._ev_lock.notify_all()
 
+    def wait_notify(self, line: str, timeout_s: float, after: float | None = None) -> float:
+        """RunningDaemon.wait_notify, which also gives up as soon as the daemon has exited (a start
+        that fails is reported at once, not after the 90 s start timeout)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return super().wait_notify(line, max(0.0, min(0.5, deadline - time.monotonic())), after)
+            except AssertionError:
+                if time.monotonic() >= deadline:
+                    raise AssertionError(f"no {line!r} from piezod within {timeout_s} s; log:\n"
+                                         f"{self.log_text()[-3000:]}") from None
+                if self.proc.poll() is not None:
+                    raise AssertionError(f"piezod exited with {self.proc.returncode} before {line!r}; log:\n"
+                                         f"{self.log_text()[-3000:]}") from None
+
     def key(self, leaf: str) -> str:
         return f"piezod/{self.axis}/{leaf}"
 

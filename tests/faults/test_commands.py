@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import time
 
-import pytest
-
 from .harness import vm_hwm_kb
 
 SHORT_RUN = {"kind": "square", "duration_s": 0.05}
@@ -63,10 +61,9 @@ def test_a_run_during_a_run_is_refused_busy_before_validation(fault_daemon):
     assert st["state"] == "running" and st["run"]["run_id"] == run_id, st
 
 
-@pytest.mark.xfail(strict=False, reason="defect: the loop acknowledges an estop (engine.tick_once: ack_estop) before "
-                   "it publishes that tick's status, and Daemon.estop reads the state right after the ack, so the "
-                   "reply sometimes gives the state before the estop (seen: 2-5 in 100 on 2 busy cores)")
 def test_the_estop_reply_gives_the_state_after_the_estop(fault_daemon):
+    """The loop publishes its status before it acknowledges the estop: the reply (which reads the
+    status once acknowledged) is never the state from before (it was in 2-5 of 100, on 2 busy cores)."""
     d = fault_daemon({"safety": {"stream_timeout_s": 30.0}})
     stale = []
     for i in range(100):
@@ -75,6 +72,6 @@ def test_the_estop_reply_gives_the_state_after_the_estop(fault_daemon):
         assert r.ok and r.doc["via"] == "loop", r
         if r.doc["state"] != "fault":
             stale.append((i, r.doc["state"]))
-        d.poll(lambda: d.status()["state"] == "fault", 5.0, 0.001, "status fault after the estop")
+        assert d.status()["state"] == "fault"
         assert d.cmd("reset")["ok"]
     assert stale == [], f"{len(stale)} of 100 estop replies gave a stale state: {stale}"

@@ -62,8 +62,8 @@ def test_fuzz_every_key_is_answered_and_estop_still_works(fault_daemon):
     one()
     print(f"\nfuzz refusals by key and code: {codes}")
     estop = d.cmd("estop")
-    assert estop["ok"] and estop["command"] == "estop", estop
+    assert estop["ok"] and estop["state"] == "fault", estop
     d.wait_output(0.0, timeout_s=10.0)
-    st, _ = d.poll(lambda: (s := d.status())["state"] == "fault" and s, 5.0, 0.005, "status fault")
-    assert d.proc.poll() is None and st["fault"]["code"] in ("estop", "loop_died"), st
+    st = d.status()
+    assert d.proc.poll() is None and st["state"] == "fault" and st["fault"]["code"] in ("estop", "loop_died"), st
     assert "query failed" not in d.log_text()  # no handler raised a defect

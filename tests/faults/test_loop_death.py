@@ -101,7 +101,7 @@ def test_a_run_posted_to_a_stopped_loop_is_cancelled_and_never_executes_after_si
         assert refusal["code"] in ("timeout", "in_fault"), refusal
         assert d.get("runs")["runs"] == []  # the refused run was taken out at once
     finally:
-        resumed = d.cont_loop(pid)
+        d.cont_loop(pid)
     ticks = d.status()["loop"]["ticks"]
     d.poll(lambda: d.status()["loop"]["ticks"] > ticks + 2000, 20.0, 0.01, "2000 more ticks after SIGCONT")
     assert d.status()["loop"]["pid"] == pid
@@ -112,7 +112,7 @@ def test_a_run_posted_to_a_stopped_loop_is_cancelled_and_never_executes_after_si
         assert d.cmd("reset")["ok"]
     new_id = d.run(SHORT_RUN)["run_id"]
     d.wait_for_event(lambda e: e["kind"] in ("run_finished", "run_ended") and e["run_id"] == new_id)
-    started = d.events_of(lambda e: e["kind"] == "run_started", after=resumed - 60)
+    started = d.events_of(lambda e: e["kind"] == "run_started")
     assert [e["run_id"] for e in started] == [new_id], started
     assert [r["run_id"] for r in d.get("runs")["runs"]] == [new_id]
     assert [doc["run_id"] for doc in index_lines(d) if doc["event"] == "started"] == [new_id]

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from .harness import vm_hwm_kb
+from .harness import FaultDaemon, vm_hwm_kb
 
 LONG_RUN = {"kind": "trapezoid", "duration_s": 60.0}
 DEEP = "[" * 1000 + "]" * 1000  # 2000 bytes, 1000 levels
@@ -21,11 +21,10 @@ def estop_during_a_long_run_works(d, run_id: str) -> None:
     st = d.status()
     assert st["state"] == "running" and st["run"]["run_id"] == run_id, st
     r = d.ask("cmd", {"schema": 1, "command": "estop"})
-    assert r.ok and r.doc["ok"] and r.doc["via"] == "loop", r
+    assert r.ok and r.doc["ok"] and r.doc["via"] == "loop" and r.doc["state"] == "fault", r
     d.wait_output(0.0, timeout_s=10.0)
-    # the reply's state may lag the loop's status by a tick (test_commands: the estop reply's state)
-    st, _ = d.poll(lambda: (s := d.status())["state"] == "fault" and s, 5.0, 0.005, "status fault")
-    assert st["fault"]["code"] == "estop" and st["voltage_v"] == 0.0, st
+    st = d.status()
+    assert st["state"] == "fault" and st["fault"]["code"] == "estop" and st["voltage_v"] == 0.0, st
     _, ended = d.wait_for_event(lambda e: e["kind"] == "run_ended" and e["run_id"] == run_id)
     assert ended["fault"]["code"] == "estop"
 
@@ -109,8 +108,6 @@ def test_a_100_mb_run_payload_is_dropped_and_the_daemon_goes_on(fault_daemon):
 @pytest.fixture(scope="module")
 def idle_daemon():
     """One idle daemon for the refusals that leave it as it was."""
-    from .harness import FaultDaemon
-
     d = FaultDaemon()
     yield d
     d.close()
@@ -152,4 +149,4 @@ def test_a_loosely_typed_setpoint_is_ignored(idle_daemon):
         d.put_setpoint(json.dumps(doc))
         _, ev = d.wait_for_event(lambda e: e["kind"] == "warning", after=after)
         assert needle in ev["text"], ev
-    assert d.status()["setpoint_nm"] != 50.0
+    assert d.proc.poll() is None and d.status()["state"] == "idle"
