@@ -161,9 +161,20 @@ def test_cancel_and_take_exactly_one_wins(link, fine_switching):
     for t in threads:
         t.join()
     wins = [(t is not None) + c for t, c in zip(took, cancelled, strict=True)]
-    assert wins == [1] * tries
-    assert any(t is not None for t in took) and any(cancelled)  # both sides won sometimes
+    assert wins == [1] * tries  # whoever came first, exactly one side won each race
     assert not link.token.acquire(False)  # no token left over
+
+
+def test_each_side_wins_when_it_comes_first(link):
+    """Both orders, made deterministic: the race above may fall one way only on a busy machine."""
+    loop, d = link.loop_side(), link.daemon
+    d.post(CommandRecord(Command.STOP))
+    assert loop.command_posted() and loop.take_command() is not None  # the loop first
+    assert not d.cancel()  # the daemon's cancel then fails: the loop has it
+    d.post(CommandRecord(Command.HOLD))
+    assert d.cancel()  # the daemon first
+    assert loop.command_posted() and loop.take_command() is None  # the loop then gets nothing
+    assert not link.token.acquire(False)
 
 
 def test_a_cancelled_command_is_never_taken_and_the_next_one_is(link):
