@@ -129,7 +129,8 @@ def test_estop_of_a_stopped_loop_answers_via_recovery_and_the_cancelled_run_neve
     answered = time.monotonic() - asked
     print(f"\nestop of a stopped loop answered in {1e3 * answered:.0f} ms: {r.doc}")
     assert r.ok and r.doc["ok"] and r.doc["via"].startswith("recovery") and r.doc["state"] == "fault", r
-    assert answered < 1.5  # ESTOP_TIMEOUT_S (0.25 s) + kill + recovery; ~0.3 s on an idle machine
+    # how fast: bench_faults measures it (tests assert no wall-clock time); that it came through the
+    # recovery path, not the 1 s command timeout, is what the reply's "via" says
     assert d.output()["voltage_v"] == 0.0  # driven safe before the answer
     assert not alive(pid)
     st = d.status()

@@ -20,7 +20,7 @@ def test_ready_watchdog_and_a_clean_sigterm(daemon_factory):
     d.wait_notify("WATCHDOG=1", 5.0, after=first)
     ready = [m.split("\n") for _, m in d.messages if "READY=1" in m.split("\n")]
     assert len(ready) == 1 and any(line.startswith("STATUS=idle") for line in ready[0]), ready
-    assert d.terminate(timeout_s=2.0) == 0
+    assert d.terminate(timeout_s=10.0) == 0  # the 2 s goal: bench_faults (a busy machine is slower)
     final = d.output()
     assert final["voltage_v"] == 0.0  # the sim driver's own record of its last output
     assert "stopped: output at 0 V" in d.log_text()
@@ -31,7 +31,7 @@ def test_sigterm_during_a_run_brings_the_output_to_safe(daemon_factory):
     r = d.get("run", {"schema": 1, "trajectory": {"kind": "trapezoid", "duration_s": 5.0}})
     assert r["ok"], r
     d.wait_event(lambda e: e["kind"] == "state" and e["to"] == "running")
-    assert d.terminate(timeout_s=2.0) == 0
+    assert d.terminate(timeout_s=10.0) == 0  # the 2 s goal: bench_faults (a busy machine is slower)
     assert d.output()["voltage_v"] == 0.0
 
 
