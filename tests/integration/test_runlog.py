@@ -61,9 +61,14 @@ def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_fa
     assert any("started" in x for x in f.texts) and any("finished" in x for x in f.texts)
     entry = next(r for r in runs if r["run_id"] == res.run["run_id"])
     assert entry["outcome"].startswith("finished") and entry["ticks"] == n and entry["file"] == str(path)
-    # recorded, and sane: tracking quality itself is tested in lockstep (deterministic); a real-time
-    # run on this VM loses ticks to host stalls, each a step of the 40 nm/ms ramp
-    assert 0.2 < entry["metrics"]["rms_error_nm"] < 5.0
+    # the metrics are those of the recorded ticks (after the first 20 ms), whatever ticks a busy machine
+    # missed; tracking quality itself is tested in lockstep and on the ticks the clock did not skip
+    tt, err = res.telemetry["t_s"], res.telemetry["error_nm"]
+    e = err[(tt - tt[0] >= 0.02) & np.isfinite(err)]
+    m = entry["metrics"]
+    assert m["rms_error_nm"] == pytest.approx(np.sqrt(np.mean(e * e)), rel=1e-9)
+    assert m["max_error_nm"] == pytest.approx(np.abs(e).max(), rel=1e-9)
+    assert m["rms_error_nm"] > 0.2  # at least the sensor's noise: something real was measured
 
 
 def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_factory):
