@@ -91,7 +91,8 @@ CONTENT = [
 def test_bad_requests_are_refused_and_the_run_is_not_disturbed(daemon_factory):
     d = daemon_factory()
     with client_for(d) as c:
-        accepted = c.run({"kind": "trapezoid", "duration_s": 1.5})
+        # long enough to outlast the bad requests on a busy machine; held at the end
+        accepted = c.run({"kind": "trapezoid", "duration_s": 60.0})
         d.wait_event(lambda e: e["kind"] == "run_started")
         for payload, code, field in ENVELOPE:
             reply = d.get("run", payload, timeout_s=30.0)
@@ -105,8 +106,9 @@ def test_bad_requests_are_refused_and_the_run_is_not_disturbed(daemon_factory):
         assert bad_cmd["code"] == "unknown_command"
         st = d.status()
         assert st["state"] == "running" and st["run"]["run_id"] == accepted["run_id"]
+        assert d.cmd("hold")["ok"]
         end = d.wait_event(lambda e: e["kind"] in ("run_finished", "run_ended"))
-        assert end["kind"] == "run_finished" and end["run_id"] == accepted["run_id"]
+        assert end["kind"] == "run_ended" and end["run_id"] == accepted["run_id"] and end["cause"] == "command hold"
     assert d.status()["state"] == "holding"  # a run may start from a hold: now the content is checked
     for payload, code, field in CONTENT:
         reply = d.get("run", payload, timeout_s=30.0)
