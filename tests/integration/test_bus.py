@@ -65,8 +65,10 @@ def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):
         # a run makes a known stretch of ticks to wait for, event-driven
         c.run_and_wait({"kind": "sine", "amplitude_nm": 20, "frequency_hz": 50, "duration_s": 0.1})
     cols, seq = concat(got)
-    assert seq.size > 1000 and seq[0] >= first - 10_000
+    assert seq[0] >= first - 10_000
     np.testing.assert_array_equal(np.diff(seq), 1)
+    # the batches span idle ticks before the run and the run's own (how many: the machine's business)
+    assert {0, 1} <= set(np.unique(cols["state"]).tolist())
     assert all(b.n <= 2000 for b in got)  # batches of 10-100 ms at 10 kHz: 100-1000 samples (+ catch-up)
 
 
