@@ -613,16 +613,17 @@ class Daemon:
             except Exception:  # noqa: BLE001 - a listener's failure must not stop the others
                 log.exception("event listener failed")
 
-    def state_name(self) -> str:
+    def state_name(self, st=None) -> str:
+        """The state's name, from ``st`` (a status snapshot already read) or a fresh one."""
         if self.loop_dead:
             return "fault"
-        return State(self.link.daemon.status().state).name.lower()
+        return State((st or self.link.daemon.status()).state).name.lower()
 
     def status_line(self) -> str:
         st = self.link.daemon.status()
         if self.loop_dead:
             return f"fault: {self.dead_status['why']}; {self.dead_status['recovery']}"
-        return (f"{self.state_name()}; ticks {st.heartbeat}, missed {st.missed}, "
+        return (f"{self.state_name(st)}; ticks {st.heartbeat}, missed {st.missed}, "
                 f"max lateness {st.late_max_us:.0f} us")
 
     def lateness_stats(self, seconds: float = 1.0) -> dict:
@@ -638,6 +639,7 @@ class Daemon:
     def status(self) -> dict:
         st = self.link.daemon.status()
         run = self.runs.get(st.run) if st.run else None
+        armed = self.runs.get(st.armed) if st.armed else None  # one snapshot: state, run, armed agree
         fault = Fault(st.fault)
         fault_doc = None if fault is Fault.NONE else {"code": fault.name.lower(), "text": FAULT_TEXT[fault]}
         if self.loop_dead:
@@ -645,7 +647,7 @@ class Daemon:
                          **self.dead_status}
             run = None
         return {
-            "axis": self.cfg.axis, "version": __version__, "state": self.state_name(), "fault": fault_doc,
+            "axis": self.cfg.axis, "version": __version__, "state": self.state_name(st), "fault": fault_doc,
             "profile": self.profile.name, "driver": self.cfg.driver, "rate_hz": self.cfg.rate_hz,
             "controller": {"kind": self.cfg.controller.kind},
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
@@ -655,7 +657,7 @@ class Daemon:
                      "alive": not self.loop_dead},
             "run": None if run is None else {"run_id": run.run_id, "tick": st.run_i, "ticks": st.run_n,
                                              "duration_s": run.duration_s},
-            "armed": None if not st.armed or self.runs.get(st.armed) is None else self.runs.get(st.armed).run_id,
+            "armed": armed.run_id if armed is not None else None,
             "limits": {"position_nm": [self.limits.position_min_nm, self.limits.position_max_nm],
                        "slew_v_per_s": self.limits.slew_v_per_s},
             "pid": os.getpid(), "uptime_s": time.time() - self.started_wall,
