@@ -83,11 +83,34 @@ def _cond(text: str, holds: bool, name: str, value: float) -> _Condition:
     return _Condition(text, holds, f"{name} = {value:.6g}")
 
 
+def _ratio_root(A: float, denominator: float, n: float) -> float | None:
+    """(A/denominator)^(1/n) where the ratio is positive (seed Table 2's z0, z1), else None."""
+    if denominator == 0.0:
+        return None
+    ratio = A / denominator
+    return ratio ** (1.0 / n) if ratio > 0 else None
+
+
 def classify(params: BoucWenParams, z_init: float = 0.0) -> StabilityReport:
     """Classify ``params`` as class I–V of seed Table 2, or say why no class applies."""
-    A, beta, gamma = params.A, params.beta, params.gamma
+    return classify_coefficients(params.A, params.beta, params.gamma, params.n, z_init)
+
+
+def classify_coefficients(A: float, beta: float, gamma: float, n: float, z_init: float = 0.0) -> StabilityReport:
+    r"""Classify the raw coefficients of seed eq. (1)'s z equation (D = 1 after dividing by D),
+
+    .. math::  \dot z = A\,\dot x - \beta\,|\dot x|\,|z|^{n-1} z - \gamma\,\dot x\,|z|^n,
+
+    as class I–V of seed Table 2, or say why no class applies. Unlike :func:`classify` it needs no
+    :class:`BoucWenParams` (whose validation asks 0 < α < 1, k > 0, …): any finite A, β, γ and
+    n > 0, e.g. a hysteresis that is not a piezo's (docs/benchmark.md, where A = α [N/m],
+    β = β_bw γ_bw and γ = β_bw δ_bw [1/m]). z0 = (A/(β+γ))^(1/n) [units of z], z1 = (A/(γ−β))^(1/n).
+    """
+    A, beta, gamma, n = float(A), float(beta), float(gamma), float(n)
+    if not all(math.isfinite(v) for v in (A, beta, gamma, n)) or n <= 0:
+        raise ValueError(f"classify_coefficients needs finite A, beta, gamma and n > 0, got {A}, {beta}, {gamma}, {n}")
     bpg, bmg = beta + gamma, beta - gamma
-    z0, z1 = params.z0, params.z1
+    z0, z1 = _ratio_root(A, bpg, n), _ratio_root(A, gamma - beta, n)
     c_bpg_pos = _cond("beta + gamma > 0", bpg > 0, "beta + gamma", bpg)
     c_bmg_nonneg = _cond("beta - gamma >= 0", bmg >= 0, "beta - gamma", bmg)
     c_bmg_neg = _cond("beta - gamma < 0", bmg < 0, "beta - gamma", bmg)
