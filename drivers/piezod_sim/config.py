@@ -2,7 +2,9 @@
 
 Every field has a default, so ``SimDriver().open({})`` is the seed's rig: the twin profile
 ``sim-twin``, excitation at the 215 kHz base mode, three plate modes, and an MSN-400 emulator with
-1 nm accuracy. Errors name the field and the constraint.
+1 nm accuracy. ``stage: {frequency_hz, damping_ratio}`` swaps the resonant plate for a DC-driven
+stage with one mechanical mode (docs/sim.md#a-stage-with-a-mechanical-mode). Errors name the field
+and the constraint.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from piezod.driver import config_error
 
@@ -59,6 +61,30 @@ class FaultConfig(_Strict):
     offset_nm_per_s: float = 0.0
 
 
+class StageConfig(_Strict):
+    """A DC-driven stage with one mechanical mode: ÿ + 2ζω_n ẏ + ω_n² y = ω_n² F, ω_n = 2π f_n.
+
+    frequency_hz is f_n [Hz] (at most sensor.rate_hz / 4, checked by SimConfig); damping_ratio
+    is ζ, in (0, 1): the mode is underdamped.
+    """
+
+    frequency_hz: float = Field(gt=0)
+    damping_ratio: float
+
+    @field_validator("damping_ratio")
+    @classmethod
+    def _underdamped(cls, zeta: float) -> float:
+        if not (math.isfinite(zeta) and 0.0 < zeta < 1.0):
+            raise ValueError(f"{zeta!r} must be in (0, 1): the stage's mode is underdamped "
+                             "(0 < damping_ratio < 1)")
+        return zeta
+
+    def mode(self) -> ModeConfig:
+        """The stage as a plate mode: Q = 1/(2ζ), unit static gain (no range checks: a mode the
+        kernels take as is, evaluated at excitation frequency 0)."""
+        return ModeConfig.model_construct(frequency_hz=self.frequency_hz, q=0.5 / self.damping_ratio, gain=1.0)
+
+
 DEFAULT_MODES = (
     ModeConfig(frequency_hz=215_000.0, q=40.0, gain=1.0),
     ModeConfig(frequency_hz=88_000.0, q=30.0, gain=0.15),
@@ -68,7 +94,13 @@ DEFAULT_MODES = (
 
 class SimConfig(_Strict):
     """The rig. modes[0] is the base mode: the profile's gain holds there (the seed calibrated
-    its identification at that excitation)."""
+    its identification at that excitation).
+
+    ``stage`` (default None: the resonant plate): a DC-driven stage instead, with one mechanical
+    mode of unit static gain driven directly by the hysteresis output F [nm], held between writes;
+    the sensor reads its displacement. No carrier: excitation_hz is None, no sweep, and
+    ``modes``, ``excitation_hz`` and ``fidelity`` must keep their defaults (envelope).
+    """
 
     profile: str | dict = "sim-twin"  # a name, a path, or an inline profile mapping
     excitation_hz: float = Field(default=215_000.0, gt=0, le=5e6)
@@ -80,6 +112,7 @@ class SimConfig(_Strict):
     safe_voltage_v: float = 0.0
     max_tick_rate_hz: float | None = Field(default=None, gt=0)
     state_file: str | None = None  # the output register, mapped: see driver.open_register (tests, demos)
+    stage: StageConfig | None = None  # a DC-driven stage with one mode instead of the resonant plate
 
     @model_validator(mode="after")
     def _faults_fit_ring(self) -> SimConfig:
@@ -87,6 +120,21 @@ class SimConfig(_Strict):
             if f.kind == "latency_spike" and self.sensor.latency_samples + f.extra_samples >= RING_SAMPLES:
                 raise ValueError(
                     f"faults[{i}].extra_samples + sensor.latency_samples must be < {RING_SAMPLES}")
+        return self
+
+    @model_validator(mode="after")
+    def _stage_alone(self) -> SimConfig:
+        if self.stage is None:
+            return self
+        if self.modes != list(DEFAULT_MODES):
+            raise ValueError("modes: must be left at the default with stage (the stage has its one mode)")
+        if self.excitation_hz != SimConfig.model_fields["excitation_hz"].default:
+            raise ValueError("excitation_hz: must be left at the default with stage (a stage has no carrier)")
+        if self.fidelity != "envelope":
+            raise ValueError("fidelity: must be envelope with stage (a stage has no carrier)")
+        if self.stage.frequency_hz > self.sensor.rate_hz / 4:
+            raise ValueError(f"stage.frequency_hz = {self.stage.frequency_hz:g} must be <= sensor.rate_hz / 4 "
+                             f"= {self.sensor.rate_hz / 4:g}")
         return self
 
 

@@ -4,7 +4,8 @@ A 215 kHz-excited piezo plate (Bouc–Wen hysteresis from drive amplitude to dis
 response over 0–500 kHz, envelope dynamics) measured by an emulated MSN-400 vibrometer (noise,
 resolution, sample rate, latency, range), with faults on demand. It advances only on the (t, dt)
 it is given — never on the wall clock — so a lockstep loop runs it as fast as the CPU allows.
-See plate.py for the physics and config.py for every setting.
+With ``stage`` set it is instead a DC-driven stage: the hysteresis output drives one mechanical
+mode directly (no carrier, no sweep). See plate.py for the physics and config.py for every setting.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from piezod.driver import (
     Reason,
     SweepResult,
     TickResult,
+    UnsupportedError,
     error,
 )
 from piezod.errors import ProfileError
@@ -55,8 +57,10 @@ class SimDriver(Driver):
         self._register: np.ndarray | None = None
 
     @property
-    def excitation_hz(self) -> float:
-        """The excitation frequency [Hz] (the plate's base mode by default)."""
+    def excitation_hz(self) -> float | None:
+        """The excitation frequency [Hz] (the plate's base mode by default); None for a stage."""
+        if self.config is not None and self.config.stage is not None:
+            return None
         return self._excitation_hz
 
     # -- lifecycle hooks ---------------------------------------------------------------------
@@ -85,12 +89,16 @@ class SimDriver(Driver):
         self._ps[plate.FS] = cfg.sensor.rate_hz
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
-        self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(cfg.modes[0].frequency_hz, cfg.modes))
-        self._poles, residues = plate.poles_residues(cfg.modes)
+        stage = cfg.stage is not None
+        # a stage is its one mode seen at DC: excitation frequency 0, INV_GAIN = 1/|H(0)| = 1
+        self._modes = [cfg.stage.mode()] if stage else list(cfg.modes)
+        f_cal = 0.0 if stage else cfg.modes[0].frequency_hz
+        self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(f_cal, self._modes))
+        self._poles, residues = plate.poles_residues(self._modes)
         self._C = np.zeros((5, self._poles.size), dtype=np.complex128)
         self._C[plate.C_RES] = residues
         self._carrier = cfg.fidelity == "carrier"
-        self._xi = np.zeros((len(cfg.modes), 2))
+        self._xi = np.zeros((len(self._modes), 2))
         self._cs = np.array([1.0, 0.0])
         self._lock = np.zeros(cfg.carrier_samples_per_cycle + 1, dtype=np.complex128)
         self._x_v = 0.0
@@ -102,15 +110,20 @@ class SimDriver(Driver):
         self._range_nm = cfg.sensor.range_nm
         if cfg.state_file:
             self._register = open_register(cfg.state_file)
-        self.set_excitation(cfg.excitation_hz)
+        if stage:
+            self._set_carrier(0.0)
+        else:
+            self.set_excitation(cfg.excitation_hz)
         self._apply_drive(cfg.safe_voltage_v, 0.0)
+        if stage:  # at rest at the safe voltage's static displacement: Ȧ = pA + rF = 0
+            self._C[plate.C_A] = -self._C[plate.C_RES] * self._ps[plate.F_NM] / self._C[plate.C_SLOPE]
         self._take_first_sample()
         return Capabilities(
             voltage_range_v=(lo, hi),
             max_tick_rate_hz=cfg.max_tick_rate_hz or cfg.sensor.rate_hz,
             safe_voltage_v=cfg.safe_voltage_v,
             hardware_clock=False,
-            sweep=True,
+            sweep=not stage,
             acquire=True,
             sensor_delay_s=cfg.sensor.latency_samples / cfg.sensor.rate_hz,
         )
@@ -135,12 +148,19 @@ class SimDriver(Driver):
     # -- the plant -----------------------------------------------------------------------------
     def set_excitation(self, frequency_hz: float) -> None:
         """Excite at frequency_hz [Hz]; the lock-in phase follows (calibrated at that frequency)."""
+        if self.config is not None and self.config.stage is not None:
+            raise UnsupportedError("sim driver with stage: no excitation frequency to set (a DC-driven stage)")
         if not (math.isfinite(frequency_hz) and frequency_hz > 0):
             raise DriverConfigError(f"excitation_hz = {frequency_hz!r} must be a positive frequency")
-        cfg = self.config
         self._excitation_hz = float(frequency_hz)
+        self._set_carrier(float(frequency_hz))
+
+    def _set_carrier(self, frequency_hz: float) -> None:
+        """The envelope slopes, one-sample steps, lock-in phase and carrier matrices at frequency_hz
+        [Hz]; at 0 (a stage) the envelopes are the mode's own state and there is no carrier."""
+        cfg = self.config
         w = 2 * math.pi * frequency_hz
-        h = complex(plate.response(frequency_hz, cfg.modes))
+        h = complex(plate.response(frequency_hz, self._modes))
         u = h / abs(h)
         self._ps[plate.UREF_RE], self._ps[plate.UREF_IM] = u.real, u.imag
         C = self._C
@@ -148,10 +168,12 @@ class SimDriver(Driver):
         hs = 1.0 / cfg.sensor.rate_hz
         C[plate.C_E] = np.exp(C[plate.C_SLOPE] * hs)
         C[plate.C_G] = (C[plate.C_E] - 1.0) / C[plate.C_SLOPE] * C[plate.C_RES]
+        if frequency_hz == 0.0:
+            return
         fc = cfg.carrier_samples_per_cycle * frequency_hz
         self._ps[plate.FS_CARRIER] = fc
         self._ps[plate.N_CARRIER] = math.floor(self._ps[plate.T_PLANT] * fc)
-        self._phi, self._gam, rot = plate.carrier_matrices(cfg.modes, frequency_hz, 1.0 / fc)
+        self._phi, self._gam, rot = plate.carrier_matrices(self._modes, frequency_hz, 1.0 / fc)
         self._rot = np.array(rot)
 
     def _drift(self, t: float) -> tuple[float, float]:
@@ -271,6 +293,9 @@ class SimDriver(Driver):
         then the vibrometer's magnitude |X + jY| is averaged over 32 samples. Simulated time
         advances; the excitation frequency and the drive are restored afterwards.
         """
+        if self.config is not None and self.config.stage is not None:
+            raise UnsupportedError("sim driver with stage: cannot sweep the excitation frequency (a DC-driven "
+                                   "stage has no carrier)")
         self._require_started("sweep")
         freqs = np.asarray(frequencies_hz, dtype=np.float64)
         if freqs.ndim != 1 or freqs.size == 0 or not np.all(np.isfinite(freqs)) or np.any(freqs <= 0):
@@ -279,7 +304,7 @@ class SimDriver(Driver):
         if not lo <= drive_amplitude_v <= hi:
             raise DriverConfigError(f"sweep: drive_amplitude_v = {drive_amplitude_v} outside [{lo}, {hi}] V")
         f_before, v_before = self.excitation_hz, self.voltage_v
-        settle = SWEEP_SETTLE_TAU * float(plate.envelope_tau_s(self.config.modes).max())
+        settle = SWEEP_SETTLE_TAU * float(plate.envelope_tau_s(self._modes).max())
         period = 1.0 / self.config.sensor.rate_hz
         mags = np.empty(freqs.size)
         t = self.time_s
@@ -303,7 +328,9 @@ class SimDriver(Driver):
 
         Sample i holds waveform_v[i] during (t_i − 1/rate, t_i] and reads the position at t_i, as a
         DAQ whose output updates and input samples on one sample clock would. Goes through the
-        same write/read path as the loop. The drive stays at the last sample.
+        same write/read path as the loop. The drive stays at the last sample. The reading is the
+        sensor's: the newest sensor sample at or before t_i, ``latency_samples`` sensor samples
+        back (docs/sim.md#a-stage-with-a-mechanical-mode).
         """
         self._require_started("acquire")
         v = np.asarray(waveform_v, dtype=np.float64)

@@ -27,6 +27,10 @@ Two fidelities compute the same thing:
   carrier oscillator, so F·Γ·[cos, sin] is exact), and a lock-in that averages 2 d e^{−jωt} over
   exactly one carrier cycle (a boxcar that nulls the 2ω term).
 
+A stage (``stage:`` in the config) is the ``envelope`` kernel at excitation frequency ω = 0 with
+one mode of Q = 1/(2ζ), gain 1, u_ref = 1 and the scale 1/|H(0)| = 1: then Ȧ_i = p_i A_i + r_i F
+is the partial-fraction form of ÿ + 2ζω_n ẏ + ω_n² y = ω_n² F, Σ A_i = y, exact for F held.
+
 Both write MSN-400 samples at the sensor rate into one ring: noisy in-phase, noisy quadrature,
 sample time, and the noise-free in-phase value (for tests). Noise is N(0, σ²) per quadrature,
 drawn from a buffer the driver fills from a seeded numpy Generator; values are quantized to the
