@@ -158,3 +158,40 @@ def test_a_near_linear_plate_has_a_small_ratio():
 
 def test_escaping_profile_has_no_ratio():
     assert hysteresis_ratio(bw(1.0, 0.5, -1.5, n=2.0), 0.0, math.pi) is None
+
+
+# classify_coefficients: the raw z-equation coefficients, no BoucWenParams validation
+
+
+@pytest.mark.parametrize(("A", "beta", "gamma", "n"), [(1.0, 0.12, 0.08, 1.0), (1.0, 0.1, 0.5, 1.0),
+                                                       (-1.0, 0.5, 0.1, 1.0), (-1.0, 0.1, -0.5, 2.0),
+                                                       (0.0, 0.5, 0.1, 1.0), (1.0, 0.05, -0.2, 1.0)])
+def test_classify_is_classify_coefficients_of_its_params(A, beta, gamma, n):
+    from piezod.model.stability import classify_coefficients
+
+    for z_init in (0.0, 3.0):
+        assert classify(bw(A, beta, gamma, n), z_init) == classify_coefficients(A, beta, gamma, n, z_init)
+
+
+def test_classify_coefficients_takes_the_benchmark_oscillator_and_says_why_no_class():
+    """The Bouc–Wen benchmark's z equation (docs/benchmark.md) in the seed's form: A = α = 5e4 N/m,
+    β = βγ = 800 /m, γ = βδ = −1100 /m, n = 1, which BoucWenParams would refuse (α is not in (0, 1))."""
+    from piezod.model.stability import classify_coefficients
+
+    r = classify_coefficients(5e4, 800.0, -1100.0, 1.0)
+    assert r.bw_class is None and r.bound is None and r.z0 is None
+    assert r.z1 is None  # γ − β = −1900 < 0 too
+    assert "beta + gamma = -300" in r.reason and "class I needs" in r.reason
+    big = classify_coefficients(5e4, 1100.0, 800.0, 1.0)  # the same sizes with the signs of class I
+    assert big.bw_class == "I" and big.bound == pytest.approx(5e4 / 1900.0)
+
+
+def test_classify_coefficients_on_the_class_boundaries_and_bad_input():
+    from piezod.model.stability import classify_coefficients
+
+    r = classify_coefficients(1.0, 0.5, -0.5, 1.0)  # β + γ = 0: no z0, and not class I
+    assert r.bw_class is None and r.z0 is None and "beta + gamma = 0" in r.reason
+    assert classify_coefficients(1.0, 0.5, 0.5, 1.0).z1 is None  # γ = β
+    for bad in [(1.0, 0.1, 0.1, 0.0), (math.nan, 0.1, 0.1, 1.0), (1.0, math.inf, 0.1, 1.0)]:
+        with pytest.raises(ValueError):
+            classify_coefficients(*bad)
