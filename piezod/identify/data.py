@@ -9,6 +9,7 @@ samples, a flat input.
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -122,3 +123,27 @@ def excitation(v_min: float, v_max: float, cycles: int, points_per_sweep: int) -
             pos = target
     path.append(ramp(pos, mid))
     return np.concatenate(path)
+
+
+def chirp(centre_v: float, amplitude_v: float, f_start_hz: float, f_stop_hz: float, duration_s: float,
+          rate_hz: float) -> np.ndarray:
+    r"""A logarithmic sine sweep around centre_v [V], sampled at rate_hz [Hz]:
+
+    .. math::
+
+        x(t) = c + a\,\mathrm{tw}(t)\,\sin\Bigl(\frac{2\pi f_0 T}{\ln(f_1/f_0)}\bigl(e^{t \ln(f_1/f_0)/T} - 1\bigr)\Bigr),
+        \qquad 0 \le t < T
+
+    whose instantaneous frequency rises from f_0 to f_1 in T = duration_s, equal time per octave, so
+    every frequency in between (a mechanical mode among them) is excited. tw is a cosine taper over
+    the first and last 5 % so the sweep leaves and returns to c without a step."""
+    n = max(2, int(round(duration_s * rate_hz)))
+    t = np.arange(n) / rate_hz
+    k = math.log(f_stop_hz / f_start_hz)
+    phase = 2 * math.pi * f_start_hz * duration_s / k * np.expm1(t * k / duration_s)
+    taper = np.ones(n)
+    m = max(1, int(0.05 * n))
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(m) / m)
+    taper[:m] = ramp
+    taper[n - m:] = ramp[::-1]
+    return centre_v + amplitude_v * taper * np.sin(phase)

@@ -12,6 +12,12 @@ Format (``spec: 1``, every field documented in docs/profiles.md)::
     bouc_wen: {alpha: 0.7, k: 18.0, D: 1.0, A: 1.0, beta: 0.12, gamma: 0.08, n: 1.0}
     dynamics: {lag_s: 5.9e-5, delay_s: 2.0e-5}   # optional, default 0 and 0
 
+``spec: 2`` (a stage with a mechanical mode, docs/profiles.md#spec-2-a-mechanical-mode) adds one
+optional field, and is written only by a profile that has it, so a static profile stays
+``spec: 1`` and every spec-1 file loads unchanged::
+
+    dynamics: {lag_s: 0.0, delay_s: 2.0e-5, mode: {frequency_hz: 2500.0, damping_ratio: 0.03}}
+
 Errors name the file, the line and the field (``profiles/x.yaml:12: bouc_wen.D: D = -1.0
 violates D > 0``). A file with a newer ``spec`` than this version knows is refused, not guessed.
 """
@@ -23,13 +29,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, create_model, field_validator
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, create_model, field_validator
 
 from piezod.errors import ParameterError, ProfileError
+from piezod.model.dynamic import MAX_DAMPING_RATIO, StageMode
 from piezod.model.params import PAPER_FIELDS, BoucWenParams
 from piezod.yamlfile import line_of, parse_yaml, read_text
 
-SPEC_VERSION = 1
+SPEC_VERSION = 2
+MODE_SPEC = 2  # the first spec with dynamics.mode
 PROFILES_DIR = Path(__file__).resolve().parents[2] / "profiles"
 
 
@@ -47,9 +55,15 @@ class _Units(_Strict):
 _BoucWen = create_model("_BoucWen", __base__=_Strict, **{name: (float, ...) for name in PAPER_FIELDS})
 
 
+class _Mode(_Strict):
+    frequency_hz: float = Field(gt=0, le=1e7, allow_inf_nan=False)
+    damping_ratio: float = Field(gt=0, le=MAX_DAMPING_RATIO, allow_inf_nan=False)
+
+
 class _Dynamics(_Strict):
     lag_s: float = Field(default=0.0, ge=0, le=1.0)
     delay_s: float = Field(default=0.0, ge=0, le=1.0)
+    mode: _Mode | None = None
 
 
 class _ProfileFile(_Strict):
@@ -73,6 +87,14 @@ class _ProfileFile(_Strict):
             raise ValueError("spec must be >= 1")
         return v
 
+    @field_validator("dynamics")
+    @classmethod
+    def _mode_needs_spec_2(cls, v: _Dynamics, info: ValidationInfo) -> _Dynamics:
+        spec = info.data.get("spec", SPEC_VERSION)
+        if v.mode is not None and spec < MODE_SPEC:
+            raise ValueError(f"mode needs spec: {MODE_SPEC} (this file says spec: {spec})")
+        return v
+
     @field_validator("voltage_range_v")
     @classmethod
     def _range(cls, v: tuple[float, float]) -> tuple[float, float]:
@@ -87,12 +109,14 @@ class Dynamics:
     """What lies between the hysteresis and the sensor reading, for controllers that compensate it.
 
     lag_s [s]: first-order lag of the displacement behind the Bouc–Wen output (a resonantly driven
-    plate's envelope time constant τ = Q/(π f0)); delay_s [s]: the sensor's latency. Both 0 by
-    default: the seed's static model.
+    plate's envelope time constant τ = Q/(π f0)); delay_s [s]: the sensor's latency; mode: the
+    stage's mechanical mode (spec 2; ``piezod.model.dynamic``). All absent by default: the seed's
+    static model.
     """
 
     lag_s: float = 0.0
     delay_s: float = 0.0
+    mode: StageMode | None = None
 
 
 @dataclass(frozen=True)
@@ -112,11 +136,15 @@ class Profile:
 
 def profile_mapping(profile: Profile) -> dict:
     """The profile as the mapping its YAML file holds (``parse_mapping`` reads it back)."""
+    dyn = profile.dynamics
+    dynamics = {"lag_s": dyn.lag_s, "delay_s": dyn.delay_s}
+    if dyn.mode is not None:
+        dynamics["mode"] = dyn.mode.as_dict()
     return {
-        "spec": SPEC_VERSION, "name": profile.name, "description": profile.description, "source": profile.source,
+        "spec": MODE_SPEC if dyn.mode is not None else 1, "name": profile.name, "description": profile.description, "source": profile.source,
         "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": list(profile.voltage_range_v),
         "z_init": profile.z_init, "bouc_wen": profile.params.as_dict(),
-        "dynamics": {"lag_s": profile.dynamics.lag_s, "delay_s": profile.dynamics.delay_s},
+        "dynamics": dynamics,
         **({"provenance": profile.provenance} if profile.provenance else {}),
     }
 
@@ -166,7 +194,9 @@ def parse_profile(text: str, path: str = "<string>") -> Profile:
         name=raw.name, description=raw.description, source=raw.source, params=params,
         voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),
         z_init=raw.z_init, path=None if path == "<string>" else Path(path),
-        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s), provenance=raw.provenance,
+        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s,
+                          mode=None if raw.dynamics.mode is None else StageMode(**raw.dynamics.mode.model_dump())),
+        provenance=raw.provenance,
     )
 
 
