@@ -1,9 +1,9 @@
 """piezocal: the calibration tool (docs/piezocal.md, docs/identify.md).
 
 Subcommands: check (the BIBO class of profiles), sweep (find the excitation frequency), collect
-(record identification data on a rig), identify (a profile from that data), simulate (a lockstep
-tracking run on the simulated rig). Each parses its arguments, calls the core, and prints; exit
-0 ok, 1 the verdict failed, 2 bad input."""
+(record identification data on a rig), identify (a profile from that data), predict (a profile's
+open-loop displacement for a voltage file), simulate (a lockstep tracking run on the simulated rig).
+Each parses its arguments, calls the core, and prints; exit 0 ok, 1 the verdict failed, 2 bad input."""
 
 from __future__ import annotations
 
@@ -46,6 +46,12 @@ def _print_check(c: ProfileCheck) -> None:
         print(f"  reach       {y_lo:.6g} .. {y_hi:.6g} nm over {lo:g} .. {hi:g} V")
     else:
         print(f"  hysteresis  - (z escapes at x = {_fmt(c.escape_voltage_v, 'V')})")
+    mode = c.dynamics["mode"]
+    if mode is not None:
+        print(f"  mode        f_n = {mode['frequency_hz']:.6g} Hz, zeta = {mode['damping_ratio']:.4g} "
+              f"(resonance x{mode['peak_gain']:.3g} at {mode['peak_hz']:.6g} Hz)")
+    else:
+        print("  mode        none (static model)")
     print(f"  verdict     {c.verdict}")
 
 
@@ -276,14 +282,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
         driver, config = _open_driver(args, "acquire", "acquire a block")
         with driver:
             data = collect(driver, range_v=range_v, cycles=args.cycles, points=args.points, rate_hz=args.rate,
-                           sweep=not args.no_sweep,
+                           sweep=not args.no_sweep, chirp_to_hz=args.chirp_to, chirp_s=args.chirp_s,
+                           chirp_amplitude_v=args.chirp_amplitude,
                            provenance={"piezocal": "collect", "driver": args.driver, "driver_config": config})
     except (DriverNotFoundError, DriverConfigError, UnsupportedError, YamlFileError, CollectError, ValueError) as exc:
         return _fail("collect", str(exc))
     data.write_csv(args.out)
     lo, hi = data.settings["range_v"]
     doc = {"out": args.out, "samples": int(data.t_s.size), "duration_s": data.duration_s, "range_v": [lo, hi],
-           **{k: data.settings[k] for k in ("lag_s", "base_mode_hz", "q", "delay_s") if k in data.settings}}
+           **{k: data.settings[k] for k in ("lag_s", "base_mode_hz", "q", "delay_s", "chirp_from_hz", "chirp_to_hz",
+                                            "chirp_s", "chirp_amplitude_v") if k in data.settings}}
     print(json.dumps(doc, indent=2) if args.json else
           f"wrote {args.out}: {doc['samples']} samples over {doc['duration_s']:.3g} s, {lo:g} .. {hi:g} V")
     return EXIT_OK
@@ -304,8 +312,11 @@ def cmd_identify(args: argparse.Namespace) -> int:
         return _fail("identify", "--particles must be >= 2 and --iters >= 1")
     if args.n_fixed is not None and not (math.isfinite(args.n_fixed) and args.n_fixed >= 1):
         return _fail("identify", f"--n-fixed {args.n_fixed}: n >= 1")
-    ident = identify_dataset(data, space=args.space, n_fixed=args.n_fixed, particles=args.particles,
-                             iters=args.iters, seed=args.seed, verbose=not args.json)
+    try:
+        ident = identify_dataset(data, space=args.space, n_fixed=args.n_fixed, particles=args.particles,
+                                 iters=args.iters, seed=args.seed, verbose=not args.json, model=args.model)
+    except ValueError as exc:  # not uniformly sampled, the data cannot show the mode (ExcitationError)
+        return _fail("identify", f"{args.data}: {exc}" if not str(exc).startswith(args.data) else str(exc))
     name = args.name or Path(args.out).stem
     try:
         profile = identified_profile(data, ident, name, args.out)
@@ -317,10 +328,14 @@ def cmd_identify(args: argparse.Namespace) -> int:
     doc = {"out": args.out, **ident.fit, "wall_s": ident.wall_s, "class": ident.stability.bw_class,
            "bibo_stable": ident.stability.bibo_stable, "hysteresis_ratio": ident.hysteresis_ratio,
            "normalized": q.as_dict(), "paper": params.as_dict(), **ident.report}
+    if ident.mode is not None:
+        doc["mode"] = ident.mode.as_dict()
     if args.plot or args.rrd:
-        from piezod.model.simulate import simulate
+        from piezod.model.dynamic import predict
 
-        fitted = simulate(params, x)
+        dyn = profile.dynamics
+        fitted = predict(params, x, float(np.median(np.diff(data.t_s))), dyn.lag_s if ident.mode else 0.0, ident.mode,
+                         dyn.delay_s if ident.mode else 0.0)
     if args.plot:
         from piezod.plotting import plot_identification
 
@@ -353,9 +368,53 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_predict(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from piezod.errors import FiniteEscapeError
+    from piezod.identify.data import DataError, read_voltage_csv
+    from piezod.identify.dynamic import sample_period_s
+    from piezod.model.dynamic import predict
+
+    try:
+        profile = load_profile(args.profile)
+        t, v = read_voltage_csv(args.data)
+        lo, hi = profile.voltage_range_v
+        out = np.flatnonzero((v < lo) | (v > hi))
+        if out.size:
+            raise DataError(args.data, f"sample {out[0]} (t = {t[out[0]]:g} s): voltage {v[out[0]]:g} V is outside the "
+                            f"profile's range [{lo:g}, {hi:g}] V")
+        dyn = profile.dynamics
+        dynamic = dyn.mode is not None
+        if dynamic and t.size < 2:
+            raise DataError(args.data, "one sample: a dynamic profile needs a sample period")
+        dt = sample_period_s(t, args.data) if dynamic else 1.0
+        pred = predict(profile.params, v, dt, dyn.lag_s if dynamic else 0.0, dyn.mode, dyn.delay_s if dynamic else 0.0,
+                       z_init=0.0)
+    except (ProfileError, DataError, ValueError) as exc:
+        return _fail("predict", str(exc))
+    except FiniteEscapeError as exc:
+        return _fail("predict", f"{args.profile}: the model's state escapes on this path ({exc})")
+    body = np.column_stack([t, v, pred.y_nm])
+    with open(args.out, "w", encoding="utf-8") as fh:
+        fh.write(f"# piezocal predict --profile {args.profile} --data {args.data}: open loop from rest "
+                 f"({'dynamic' if dynamic else 'static'} model)\n")
+        fh.write("time,voltage,displacement\n")
+        np.savetxt(fh, body, delimiter=",", fmt=["%.9f", "%.9g", "%.9g"])
+    doc = {"out": args.out, "samples": int(t.size), "model": "dynamic" if dynamic else "static",
+           "profile": profile.name, "displacement_nm": [float(pred.y_nm.min()), float(pred.y_nm.max())]}
+    if dynamic:
+        doc["mode"] = dyn.mode.as_dict()
+        doc["sample_period_s"] = dt
+    print(json.dumps(doc, indent=2) if args.json else
+          f"wrote {args.out}: {t.size} samples, {doc['model']} model, displacement "
+          f"{doc['displacement_nm'][0]:.6g} .. {doc['displacement_nm'][1]:.6g} nm")
+    return EXIT_OK
+
+
 def _print_identification(args: argparse.Namespace, ident) -> None:
     q, rmse, ratio = ident.normalized, ident.rmse_nm, ident.hysteresis_ratio
-    print(f"\nidentified {args.out} in {ident.wall_s:.2f} s ({args.space} space, "
+    print(f"\nidentified {args.out} in {ident.wall_s:.2f} s ({args.model} model, {args.space} space, "
           f"{args.particles} particles x {args.iters})")
     print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {ident.nrmse:.3g}; noise floor in the data "
           f"{ident.noise_floor_nm:.4g} nm")
@@ -365,6 +424,11 @@ def _print_identification(args: argparse.Namespace, ident) -> None:
                                            for k, v in q.as_dict().items() if k in ident.std_errors or k == "n"))
         if ident.weak:
             print(f"  weakly identified by this excitation: {', '.join(ident.weak)}")
+    if ident.mode is not None:
+        se = ident.std_errors
+        print(f"  mode         f_n = {ident.mode.frequency_hz:.6g} Hz (+-{100 * se.get('frequency_hz', 0):.2g} %), "
+              f"zeta = {ident.mode.damping_ratio:.6g} (+-{100 * se.get('damping_ratio', 0):.2g} %); "
+              f"{100 * ident.report['band_power_near_mode']:.3g} % of the drive's power within an octave of f_n")
     print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in ident.params.as_dict().items()))
     bw_class = ident.stability.bw_class
     print(f"  class        {bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else f"  class        {bw_class}")
@@ -441,6 +505,12 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--rate", type=float, default=1000.0, metavar="HZ",
                      help="sample rate (default 1000: each sample settles the plate's 59 us envelope)")
     col.add_argument("--no-sweep", action="store_true", help="do not measure the base mode's lag first")
+    col.add_argument("--chirp-to", type=float, metavar="HZ",
+                     help="then a logarithmic chirp from HZ/100 to HZ around mid-range, to show a stage's mechanical "
+                     "mode (choose >= 2 f_n, with --rate >= 10 f_n; HZ <= 0.45 x rate)")
+    col.add_argument("--chirp-s", type=float, default=1.0, metavar="S", help="the chirp's duration (default 1 s)")
+    col.add_argument("--chirp-amplitude", type=float, metavar="V",
+                     help="the chirp's amplitude (default 5 %% of the range)")
     col.add_argument("--json", action="store_true")
     col.set_defaults(func=cmd_collect)
     idf = sub.add_parser("identify", help="identify a profile from collected data (PSO + local polish)")
@@ -453,10 +523,25 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--seed", type=int, default=0)
     idf.add_argument("--space", choices=["normalized", "paper"], default="normalized",
                      help="search the 5 identifiable numbers (default) or the seed's 7")
+    idf.add_argument("--model", choices=["static", "dynamic"], default="static",
+                     help="static: seed eq. 1, rate independent (default); dynamic: hysteresis then one mechanical "
+                     "mode (f_n, zeta), for data that excites it (piezocal collect --chirp-to)")
     idf.add_argument("--plot", metavar="FILE.png", help="measured vs fitted loop and the residual")
     idf.add_argument("--rrd", metavar="FILE.rrd", help="record data, model and residual for the Rerun viewer")
     idf.add_argument("--json", action="store_true")
     idf.set_defaults(func=cmd_identify)
+    pre = sub.add_parser(
+        "predict",
+        help="a profile's open-loop displacement for a voltage file (static or dynamic profile)",
+        description="Reads time,voltage (s, V), writes time,voltage,displacement (s, V, nm): the profile's model "
+        "from rest (z = 0, the stage still at the first sample's voltage). A dynamic profile needs uniform "
+        "sampling (the drive is held between samples). Exit 0, or 2 on bad input.",
+    )
+    pre.add_argument("--profile", required=True, metavar="PROFILE", help="a profile file or a shipped name")
+    pre.add_argument("--data", required=True, metavar="V.csv", help="header time,voltage")
+    pre.add_argument("--out", required=True, metavar="Y.csv")
+    pre.add_argument("--json", action="store_true")
+    pre.set_defaults(func=cmd_predict)
     return parser
 
 

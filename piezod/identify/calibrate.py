@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from piezod.identify.data import Dataset
+from piezod.identify.dynamic import identify_dynamic, sample_period_s
 from piezod.identify.pso import identify, identify_paper, noise_floor_nm
+from piezod.model.dynamic import StageMode
 from piezod.model.loops import hysteresis_ratio
 from piezod.model.params import BoucWenParams, NormalizedParams
 from piezod.model.profile import Dynamics, Profile, parse_mapping, profile_mapping
@@ -56,6 +58,7 @@ class Identification:
     wall_s: float
     settings: dict
     report: dict = field(default_factory=dict)
+    mode: StageMode | None = None  # the mechanical mode (--model dynamic)
 
     @property
     def fit(self) -> dict:
@@ -77,17 +80,54 @@ class Identification:
         return self.report.get("weakly_identified", [])
 
 
+NOISE_BLOCK = 512
+
+
+def quiet_noise_floor_nm(y_nm: np.ndarray) -> float:
+    """The sensor noise of a record whose signal is fast in places (a chirp through a mode, whose
+    second difference is no longer small): ``noise_floor_nm`` over blocks of 512 samples, the
+    quietest quarter's (25th percentile) taken."""
+    y = np.asarray(y_nm, dtype=np.float64)
+    if y.size < 4 * NOISE_BLOCK:
+        return noise_floor_nm(y)
+    blocks = [noise_floor_nm(y[i:i + NOISE_BLOCK]) for i in range(0, y.size - NOISE_BLOCK + 1, NOISE_BLOCK)]
+    return float(np.percentile(blocks, 25))
+
+
 def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float | None = None,
-                     particles: int = 30, iters: int = 40, seed: int = 0, verbose: bool = False) -> Identification:
+                     particles: int = 30, iters: int = 40, seed: int = 0, verbose: bool = False,
+                     model: str = "static") -> Identification:
     """Identify a Bouc–Wen parameter set from ``data`` (x: voltage_v [V], y: displacement_nm [nm]).
 
-    space: "normalized" (the default: PSO over (ρ, σ, n) with (κx, κw) solved exactly, then the
-    polish) or "paper" (PSO over the seed's seven numbers); n_fixed: fix the exponent n.
+    model: "static" (seed eq. 1, rate independent) or "dynamic" (hysteresis then one mechanical
+    mode, ``piezod.identify.dynamic``; needs uniformly sampled data that excites the mode, else
+    ValueError / ``ExcitationError``). space (static only): "normalized" (the default: PSO over
+    (ρ, σ, n) with (κx, κw) solved exactly, then the polish) or "paper" (PSO over the seed's seven
+    numbers); n_fixed: fix the exponent n.
     """
     x, y = data.voltage_v, data.displacement_nm
     noise = noise_floor_nm(y)
     t0 = time.perf_counter()
-    if space == "paper":
+    mode = None
+    if model == "dynamic":
+        noise = quiet_noise_floor_nm(y)
+        if space != "normalized":
+            raise ValueError("--model dynamic searches the normalized space only")
+        dt = sample_period_s(data.t_s, data.path)
+        lag, delay = float(data.settings.get("lag_s", 0.0)), float(data.settings.get("delay_s", 0.0))
+        res = identify_dynamic(x, y, dt, lag_s=lag, delay_s=delay, n_fixed=n_fixed, particles=particles,
+                               iters=iters, seed=seed, verbose=verbose)
+        q, mode = res.polished.params, res.polished.mode
+        params = q.paper()
+        rmse = res.polished.rmse_nm
+        report = {"space": "normalized", "model": "dynamic", "pso_rmse_nm": res.pso.rmse_nm,
+                  "pso": {**res.pso.params.as_dict(), **res.pso.mode.as_dict()}, "polished_rmse_nm": rmse,
+                  "relative_std_errors": res.std_errors, "weakly_identified": res.weak,
+                  "evaluations": res.evaluations, "history_rmse_nm": res.history, "sample_period_s": dt,
+                  "known_lag_s": lag, "known_delay_s": delay, "band_power_near_mode": res.band_power}
+    elif model != "static":
+        raise ValueError(f"model = {model!r}: needs 'static' or 'dynamic'")
+    elif space == "paper":
         params, rmse, hist = identify_paper(x, y, particles, iters, seed, verbose=verbose)
         q = params.normalized()
         report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
@@ -107,8 +147,9 @@ def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float
         space=space, params=params, normalized=q, rmse_nm=rmse, noise_floor_nm=noise,
         nrmse=rmse / float(np.ptp(y)), samples=int(x.size), range_v=(float(lo), float(hi)),
         stability=classify(params), hysteresis_ratio=hysteresis_ratio(params, lo, hi), wall_s=wall,
-        settings={"space": space, "particles": particles, "iters": iters, "seed": seed, "n_fixed": n_fixed},
-        report=report)
+        settings={"model": model, "space": space, "particles": particles, "iters": iters, "seed": seed,
+                  "n_fixed": n_fixed},
+        report=report, mode=mode)
 
 
 def identified_profile(data: Dataset, ident: Identification, name: str, where: str = "<identified>") -> Profile:
@@ -123,7 +164,7 @@ def identified_profile(data: Dataset, ident: Identification, name: str, where: s
         voltage_range_v=ident.range_v,
         z_init=0.0,
         dynamics=Dynamics(lag_s=float(data.settings.get("lag_s", 0.0)),
-                          delay_s=float(data.settings.get("delay_s", 0.0))),
+                          delay_s=float(data.settings.get("delay_s", 0.0)), mode=ident.mode),
         provenance={"data_file": data.path, "data_sha256": data.sha256, "collect": data.settings,
                     "identify": ident.settings, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fit": ident.fit,
                     "normalized": ident.normalized.as_dict()},

@@ -9,8 +9,8 @@ samples, a flat input.
 from __future__ import annotations
 
 import hashlib
-import math
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,7 +131,8 @@ def chirp(centre_v: float, amplitude_v: float, f_start_hz: float, f_stop_hz: flo
 
     .. math::
 
-        x(t) = c + a\,\mathrm{tw}(t)\,\sin\Bigl(\frac{2\pi f_0 T}{\ln(f_1/f_0)}\bigl(e^{t \ln(f_1/f_0)/T} - 1\bigr)\Bigr),
+        x(t) = c + a\,\mathrm{tw}(t)\,
+               \sin\Bigl(\frac{2\pi f_0 T}{\ln(f_1/f_0)}\bigl(e^{t \ln(f_1/f_0)/T} - 1\bigr)\Bigr),
         \qquad 0 \le t < T
 
     whose instantaneous frequency rises from f_0 to f_1 in T = duration_s, equal time per octave, so
@@ -147,3 +148,45 @@ def chirp(centre_v: float, amplitude_v: float, f_start_hz: float, f_stop_hz: flo
     taper[:m] = ramp
     taper[n - m:] = ramp[::-1]
     return centre_v + amplitude_v * taper * np.sin(phase)
+
+
+def read_voltage_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A voltage file for ``piezocal predict``: optional ``#`` comment lines, the header
+    ``time,voltage`` (s, V; other columns ignored), one row per sample. Returns (t_s, voltage_v),
+    shape (N,); ``DataError`` naming the file and line: missing columns, a row that is not numbers,
+    a non-finite value, time not strictly increasing, no samples."""
+    src = str(path)
+    try:
+        text = Path(path).read_bytes().decode("utf-8", errors="replace")
+    except (FileNotFoundError, IsADirectoryError):
+        raise DataError(src, "file not found") from None
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines) and lines[i].startswith("#"):
+        i += 1
+    if i >= len(lines):
+        raise DataError(src, "no header line 'time,voltage'")
+    header = [c.strip() for c in lines[i].split(",")]
+    missing = [c for c in ("time", "voltage") if c not in header]
+    if missing:
+        raise DataError(src, f"line {i + 1}: missing column(s) {', '.join(missing)}; the header must name "
+                        f"'time,voltage' (s, V), got {lines[i]!r}")
+    cols = [header.index("time"), header.index("voltage")]
+    rows = [(n, ln) for n, ln in enumerate(lines[i + 1:], start=i + 2) if ln.strip()]
+    if not rows:
+        raise DataError(src, "no samples after the header")
+    data = np.empty((len(rows), 2))
+    for r, (n, ln) in enumerate(rows):
+        parts = ln.split(",")
+        try:
+            data[r] = [float(parts[c]) for c in cols]
+        except (ValueError, IndexError):
+            raise DataError(src, f"line {n}: {ln!r} is not numbers in the time and voltage columns") from None
+        if not np.isfinite(data[r]).all():
+            raise DataError(src, f"line {n}: a non-finite value (NaN or inf) in {ln!r}")
+    t, v = data.T
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        raise DataError(src, f"line {rows[back[0] + 1][0]}: time does not increase ({t[back[0]]} then "
+                        f"{t[back[0] + 1]})")
+    return t, v

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from piezod.errors import FiniteEscapeError
@@ -29,6 +30,19 @@ class ProfileCheck:
         return self.stability.bibo_stable and self.loop is not None
 
     @property
+    def dynamics(self) -> dict:
+        """The profile's linear dynamics: lag_s, delay_s, and its mechanical mode (f_n [Hz], ζ, the
+        resonance's peak gain 1/(2ζ√(1−ζ²)) at f_n√(1−2ζ²) for ζ < 1/√2), or mode None."""
+        d = self.profile.dynamics
+        mode = None
+        if d.mode is not None:
+            z = d.mode.damping_ratio
+            mode = {**d.mode.as_dict(),
+                    "peak_gain": 1.0 / (2 * z * math.sqrt(1 - z * z)) if z < 1 / math.sqrt(2) else 1.0,
+                    "peak_hz": d.mode.frequency_hz * math.sqrt(1 - 2 * z * z) if z < 1 / math.sqrt(2) else 0.0}
+        return {"lag_s": d.lag_s, "delay_s": d.delay_s, "mode": mode}
+
+    @property
     def verdict(self) -> str:
         if self.ok:
             return "BIBO stable"
@@ -49,6 +63,7 @@ class ProfileCheck:
             "output_range_nm": None if loop is None else loop.range_nm,
             "reach_nm": None if loop is None else list(loop.reach_nm),
             "escape_voltage_v": self.escape_voltage_v,
+            "dynamics": self.dynamics,
             "ok": self.ok,
             "verdict": self.verdict,
         }
