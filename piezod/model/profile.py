@@ -141,7 +141,8 @@ def profile_mapping(profile: Profile) -> dict:
     if dyn.mode is not None:
         dynamics["mode"] = dyn.mode.as_dict()
     return {
-        "spec": MODE_SPEC if dyn.mode is not None else 1, "name": profile.name, "description": profile.description, "source": profile.source,
+        "spec": MODE_SPEC if dyn.mode is not None else 1, "name": profile.name, "description": profile.description,
+        "source": profile.source,
         "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": list(profile.voltage_range_v),
         "z_init": profile.z_init, "bouc_wen": profile.params.as_dict(),
         "dynamics": dynamics,
