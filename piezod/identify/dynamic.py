@@ -252,8 +252,9 @@ def check_excitation(prob: DynamicProblem, mode: StageMode) -> float:
                               f"the mode; {advice}")
     share = band_power_fraction(prob.x, prob.dt_s, f / 2, 2 * f)
     if share < MIN_BAND_POWER:
-        raise ExcitationError(f"the data cannot show the mode, no excitation near it: {share:.2e} of the drive's power lies within an octave "
-                              f"of f_n = {f:.4g} Hz (needs >= {MIN_BAND_POWER:g}); {advice}")
+        raise ExcitationError(f"the data cannot show the mode, no excitation near it: {share:.2e} of the drive's "
+                              f"power lies within an octave of f_n = {f:.4g} Hz (needs >= {MIN_BAND_POWER:g}); "
+                              f"{advice}")
     return share
 
 
