@@ -26,6 +26,11 @@ Each tick:
    model's branch, g = ∂ŷ/∂x (the correct g of eq. 6, branch sgn(Δx)), each step evaluated with the
    exact model; g is floored at ½αk where it would approach zero (only possible outside class I).
    u = Δx/T.
+
+A profile with ``dynamics.mode`` (a stage's mechanical mode, spec 2) selects another kernel at
+construction, ``piezod.control.fl_mode.fl_mode_step``: the mode is compensated by an internal
+model (docs/control.md#a-stage-with-a-mechanical-mode). Without a mode this module's ``fl_step``
+runs, unchanged.
 """
 
 from __future__ import annotations
@@ -36,6 +41,13 @@ import numba as nb
 import numpy as np
 
 from piezod.control.base import Controller
+from piezod.control.fl_mode import (
+    DEFAULT_LAMBDA_OVER_OMEGA,
+    DEFAULT_MODE_DAMPING_RATIO,
+    MS_Z,
+    ModeCompensation,
+    fl_mode_step,
+)
 from piezod.errors import PiezodError
 from piezod.model import kernels
 from piezod.model.profile import Profile
@@ -121,16 +133,25 @@ class FeedbackLinearization(Controller):
     """The seed's feedback-linearization controller (eq. 5–8), discrete, observer-based.
 
     lambda_per_s [1/s]: the error decay rate λ; default 0.5/dt. compensate_dynamics: use the
-    profile's ``dynamics`` (lag, delay) if it has them.
+    profile's ``dynamics`` (lag, delay, mode) if it has them. With a mode, λ is the rate of the
+    mismatch filter (default ω_n/4, ``piezod.control.fl_mode``) and mode_damping_ratio the damping
+    the internal model is given about the reference (default 0.7).
     """
 
     name = "fl"
 
     def __init__(self, profile: Profile, dt_s: float, lambda_per_s: float | None = None,
-                 allow_lambda_dt_above_1: bool = False, compensate_dynamics: bool = True) -> None:
+                 allow_lambda_dt_above_1: bool = False, compensate_dynamics: bool = True,
+                 mode_damping_ratio: float = DEFAULT_MODE_DAMPING_RATIO) -> None:
         if not (math.isfinite(dt_s) and dt_s > 0):
             raise ControllerConfigError(f"dt_s = {dt_s!r} must be > 0")
-        lam = DEFAULT_LAMBDA_DT / dt_s if lambda_per_s is None else float(lambda_per_s)
+        mode = profile.dynamics.mode if compensate_dynamics else None
+        if lambda_per_s is not None:
+            lam = float(lambda_per_s)
+        elif mode is not None:
+            lam = min(DEFAULT_LAMBDA_OVER_OMEGA * mode.omega_rad_s, DEFAULT_LAMBDA_DT / dt_s)
+        else:
+            lam = DEFAULT_LAMBDA_DT / dt_s
         lam_dt = lam * dt_s
         if not (math.isfinite(lam) and lam > 0):
             raise ControllerConfigError(f"lambda_per_s = {lambda_per_s!r} must be > 0")
@@ -163,6 +184,17 @@ class FeedbackLinearization(Controller):
         self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
         self._s = np.zeros(N_S)
         self._hist = np.zeros((2, int(m) + 2))
+        self.mode = mode
+        self._mode = None
+        if mode is not None:
+            if self.lag_s > 0:
+                raise ControllerConfigError(f"profile {profile.name!r}: dynamics has both lag_s and mode; the "
+                                            "mode compensation models the mode alone (set lag_s: 0)")
+            if not (math.isfinite(mode_damping_ratio) and 0 < mode_damping_ratio <= 2):
+                raise ControllerConfigError(f"mode_damping_ratio = {mode_damping_ratio!r} must be in (0, 2]")
+            self.mode_damping_ratio = float(mode_damping_ratio)
+            self._mode = ModeCompensation(self._p, self._c[C_KY], self._c[C_KZ], self._c[C_GFLOOR], mode,
+                                          self.delay_s, dt_s, lam, damping_ratio_closed=mode_damping_ratio)
         self.reset(0.0, math.nan, dt_s)
 
     def reset(self, x0_v: float, y0_nm: float, dt_s: float) -> None:
@@ -173,17 +205,29 @@ class FeedbackLinearization(Controller):
         self._s[:] = (z0, x0_v, f0, 0.0, (y0_nm - f0) if math.isfinite(y0_nm) else 0.0)
         self._hist[0, :] = f0
         self._hist[1, :] = f0
+        if self._mode is not None:
+            self._mode.reset(z0, x0_v, y0_nm)
 
     def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v) -> float:
+        if self._mode is not None:
+            m = self._mode
+            return fl_mode_step(self._p, m.c, m.s, m.mats, m.vecs, m.hist, y_nm, ym_nm, ym_next_nm,
+                                x_applied_v) / dt_s
         return fl_step(self._p, self._c, self._s, self._hist, y_nm, ym_nm, ym_next_nm, x_applied_v) / dt_s
 
     @property
     def z(self) -> float:
+        if self._mode is not None:
+            return float(self._mode.s[MS_Z])
         return float(self._s[S_Z])
 
     def describe(self) -> dict:
         d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,
              "lag_s": self.lag_s, "delay_s": self.delay_s, "profile": self.profile.name}
+        if self.mode is not None:
+            d["mode"] = self.mode.as_dict()
+            d["mode_damping_ratio"] = self.mode_damping_ratio
+            d["compensation"] = "internal model (fl_mode)"
         if self.lambda_dt > 1.0:
             d["warning"] = f"lambda*dt = {self.lambda_dt:g} > 1: the error overshoots"
         return d
