@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
 	$(BIN)/python tools/bench/bench_sim.py
 	$(BIN)/python tools/bench/bench_loop.py
+	$(BIN)/python tools/bench/bench_scan.py
 	$(BIN)/python tools/bench/bench_identify.py
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_runlog.py

@@ -134,7 +134,7 @@ class FeedbackLinearization(Controller):
 
     lambda_per_s [1/s]: the error decay rate λ; default 0.5/dt. compensate_dynamics: use the
     profile's ``dynamics`` (lag, delay, mode) if it has them. With a mode, λ is the rate of the
-    mismatch filter (default ω_n/4, ``piezod.control.fl_mode``) and mode_damping_ratio the damping
+    mismatch filter (default ω_n/2, ``piezod.control.fl_mode``) and mode_damping_ratio the damping
     the internal model is given about the reference (default 0.7).
     """
 

@@ -34,7 +34,7 @@ diverges. Here the mode is kept out of the feedback loop. Each tick k (period T 
 
 With an exact model, d is the sensor noise and the drive is feedforward. With a model error the
 loop is y − y_m = (1 − 𝓛)·(output error), stable while |𝓛(jω)|·|P/M − 1|(jω) < 1 (the relative
-error of the linear part; the IMC bound): λ = ω_n/4 gives |𝓛(jω_n)| = 1/17, where a few per cent
+error of the linear part; the IMC bound): λ = ω_n/2 gives |𝓛(jω_n)| = 1/5, where a few per cent
 of frequency make the relative error of order one.
 """
 
@@ -59,7 +59,7 @@ X_PHI, X_PHIR, X_PHIF = range(3)
 V_GAM, V_GAMR, V_C, V_GAMF = range(4)
 
 NEWTON_STEPS = 4
-DEFAULT_LAMBDA_OVER_OMEGA = 0.25  # λ = ω_n/4: |𝓛(jω_n)| = 1/17 (docs/control.md)
+DEFAULT_LAMBDA_OVER_OMEGA = 0.5  # λ = ω_n/2: |𝓛(jω_n)| = 1/5 (docs/control.md)
 DEFAULT_MODE_DAMPING_RATIO = 0.7  # the internal model's mode, damped about the reference
 
 
