@@ -202,8 +202,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         twin = with_mismatch(load_profile(args.twin) if args.twin else profile, args.mismatch)
         driver = create_driver("sim")
         noise = args.noise
-        driver.open({"profile": profile_mapping(twin), "sensor": {"seed": args.seed, "noise_rms_nm": noise},
-                     "fidelity": args.fidelity})
+        sim_config = {"profile": profile_mapping(twin), "sensor": {"seed": args.seed, "noise_rms_nm": noise},
+                      "fidelity": args.fidelity}
+        if args.stage:  # F_HZ:ZETA: the sim's DC-driven stage with one mode (docs/sim.md)
+            try:
+                f_hz, zeta = (float(v) for v in args.stage.split(":"))
+            except ValueError:
+                raise DriverConfigError(f"--stage {args.stage!r}: expected F_HZ:ZETA, e.g. 2500:0.03") from None
+            sim_config["stage"] = {"frequency_hz": f_hz, "damping_ratio": zeta}
+        driver.open(sim_config)
         driver.start()
         run = run_lockstep(driver, controller, traj, profile, args.rate)
         driver.close()
@@ -490,6 +497,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--profile", default="lab-plate", help="the controller's profile (default lab-plate)")
     sim.add_argument("--duration", type=float, metavar="S", help="run length [s] (default: the trajectory's)")
     sim.add_argument("--fidelity", choices=["envelope", "carrier"], default="envelope")
+    sim.add_argument("--stage", metavar="F_HZ:ZETA", help="the sim's DC-driven stage with one mechanical mode "
+                     "(e.g. 2500:0.03; the controller compensates it if --profile has dynamics.mode)")
     sim.add_argument("--plot", metavar="FILE.png", help="y, y_m, e and the voltage against time")
     sim.add_argument("--rrd", metavar="FILE.rrd", help="also record the run for the Rerun viewer")
     sim.add_argument("--twin", metavar="PROFILE", help="the twin's true profile (default: --profile itself, "
