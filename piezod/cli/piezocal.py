@@ -519,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "mode (choose >= 2 f_n, with --rate >= 10 f_n; HZ <= 0.45 x rate)")
     col.add_argument("--chirp-s", type=float, default=1.0, metavar="S", help="the chirp's duration (default 1 s)")
     col.add_argument("--chirp-amplitude", type=float, metavar="V",
-                     help="the chirp's amplitude (default 5 %% of the range)")
+                     help="the chirp's amplitude (default 2.5 %% of the range)")
     col.add_argument("--json", action="store_true")
     col.set_defaults(func=cmd_collect)
     idf = sub.add_parser("identify", help="identify a profile from collected data (PSO + local polish)")

@@ -14,7 +14,7 @@ On an opened driver that can ``acquire``:
    envelope has settled when it is read).
 4. With ``chirp_to_hz`` (``piezocal collect --chirp-to``): then a logarithmic chirp
    (``piezod.identify.data.chirp``) from chirp_to/100 to chirp_to over ``chirp_s`` around the
-   middle of the range, ``chirp_amplitude_v`` (default 5 % of the span: enough for a mode's
+   middle of the range, ``chirp_amplitude_v`` (default 2.5 % of the span: enough for a mode's
    resonance to stand far above a sensor's noise, small enough to keep the hysteresis path short).
    It shows a stage's mechanical mode to ``piezocal identify --model dynamic``; choose chirp_to
    ≥ 2 f_n and a rate ≥ 10 f_n. It needs chirp_to ≤ 0.45·rate (below Nyquist).
@@ -94,7 +94,7 @@ def measure_lag(driver: Driver, amplitude_v: float) -> dict:
     return {"base_mode_hz": b.frequency_hz, "q": b.q_estimate, "lag_s": b.q_estimate / (math.pi * b.frequency_hz)}
 
 
-CHIRP_AMPLITUDE_OF_SPAN = 0.05
+CHIRP_AMPLITUDE_OF_SPAN = 0.025
 CHIRP_START_OF_STOP = 0.01
 CHIRP_MAX_OF_RATE = 0.45
 

@@ -11,8 +11,10 @@ identification does, plus log f_n over [rate/2000, 0.45·rate] and log ζ over [
 the swarm steps the hysteresis at a tolerance of 1e-6 (``SWARM_RTOL``: 4× faster than the default
 1e-8, an error of 2e-4 of the loop, i.e. about 5e-3 nm on the lab plate's), the polish at the
 default. The polish
-(scipy ``least_squares``, trust-region reflective) then moves all seven from the swarm's best; its
-Jacobian gives the relative standard errors, and a parameter above 0.5 % is reported weak.
+(scipy ``least_squares``, trust-region reflective) moves the five from the swarm's best with (κx, κw)
+still projected out, its forward-difference Jacobian simulated in one batched call; the Jacobian of
+all seven at the answer gives the relative standard errors, and a parameter above 0.5 % is
+reported weak.
 
 **Can the data show the mode?** A mode is only identified by data that excites it. Two checks,
 after the fit:
@@ -44,8 +46,8 @@ from piezod.model.simulate import DEFAULT_RTOL, simulate_batch
 MIN_BAND_POWER = 1e-4
 ZETA_RANGE = (1e-3, 1.0)
 F_RANGE_OF_RATE = (1.0 / 2000.0, 0.45)
-SWARM_RTOL = 1e-6  # the swarm's hysteresis tolerance: 5e-3 nm on a 300 nm loop, far below a sensor's noise
-POLISH_DIFF_STEP = 1e-6  # relative finite-difference step: far above the kernel's 1e-8 tolerance (for n > 1)
+SWARM_RTOL = 1e-5  # the swarm's hysteresis tolerance: 0.03 nm on a 300 nm loop, far below a sensor's noise
+POLISH_DIFF_STEP = 1e-5  # the polish's forward-difference step in θ: far above the kernel's 1e-8 tolerance
 NAMES = ("rho", "sigma", "n", "kappa_x", "kappa_w", "frequency_hz", "damping_ratio")
 
 
@@ -196,41 +198,89 @@ class DynamicProblem:
 
 
 def _polish(prob: DynamicProblem, fit: DynamicFit) -> tuple[DynamicFit, dict[str, float]]:
-    names = [k for k in NAMES if not (k == "n" and prob.n_fixed is not None)]
+    """Variable projection, polished: scipy ``least_squares`` (trust-region reflective) over the
+    five nonlinear numbers θ = (log ρ, σ, n, log f_n, log ζ) — n left out when fixed — with
+    (κx, κw) solved exactly inside every residual. The Jacobian is a forward difference
+    (``POLISH_DIFF_STEP``) whose rows are simulated in one batched, parallel call. At the answer
+    the full Jacobian of the seven numbers (κ held, plus the columns 𝓛[x], 𝓛[w]) gives the
+    covariance s²(JᵀJ)⁻¹ and so the relative standard errors."""
+    free_n = prob.n_fixed is None
+    names = ["rho", "sigma", "n", "frequency_hz", "damping_ratio"] if free_n else [
+        "rho", "sigma", "frequency_hz", "damping_ratio"]
+    logs = {"rho", "frequency_hz", "damping_ratio"}
     start = {**fit.params.as_dict(), **fit.mode.as_dict()}
-    p0 = np.array([start[k] for k in names])
-    lo = {"rho": 1e-12, "sigma": 0.5, "n": 1.0, "kappa_x": 1e-12, "kappa_w": 1e-12,
-          "frequency_hz": math.exp(prob.log_f[0]), "damping_ratio": ZETA_RANGE[0]}
-    hi = {"rho": np.inf, "sigma": 1.5, "n": 3.0, "kappa_x": np.inf, "kappa_w": np.inf,
-          "frequency_hz": math.exp(prob.log_f[1]), "damping_ratio": ZETA_RANGE[1]}
+    lo = {"rho": -np.inf, "sigma": 0.5, "n": 1.0, "frequency_hz": prob.log_f[0], "damping_ratio": prob.log_zeta[0]}
+    hi = {"rho": np.inf, "sigma": 1.5, "n": 3.0, "frequency_hz": prob.log_f[1], "damping_ratio": prob.log_zeta[1]}
+    theta0 = np.array([math.log(start[k]) if k in logs else start[k] for k in names])
     lower = np.array([lo[k] for k in names])
     upper = np.array([hi[k] for k in names])
+    theta0 = np.clip(theta0, lower, upper)
 
-    def unpack(p):
-        d = dict(zip(names, p, strict=True))
-        d.setdefault("n", prob.n_fixed)
-        return d
+    def rows_of(thetas: np.ndarray) -> np.ndarray:
+        out = np.empty((thetas.shape[0], 5))
+        for col, k in enumerate(("rho", "sigma", "n", "frequency_hz", "damping_ratio")):
+            if k in names:
+                v = thetas[:, names.index(k)]
+                out[:, col] = np.exp(v) if k in logs else v
+            else:
+                out[:, col] = prob.n_fixed
+        return out
 
-    def resid(p):
-        d = unpack(p)
-        lx, lw = prob.responses(np.array([[d["rho"], d["sigma"], d["n"], d["frequency_hz"], d["damping_ratio"]]]))
-        r = prob.y - d["kappa_x"] * lx[0] - d["kappa_w"] * lw[0]
-        return np.where(np.isfinite(r), r, 1e6)
+    def steps(theta: np.ndarray) -> np.ndarray:
+        h = POLISH_DIFF_STEP * np.maximum(1.0, np.abs(theta))
+        return np.where(theta + h <= upper, h, -h)  # backwards at an upper bound
 
-    sol = least_squares(resid, np.clip(p0, lower, upper), bounds=(lower, upper), x_scale=np.abs(p0) + 1e-12,
-                        method="trf", diff_step=POLISH_DIFF_STEP, xtol=1e-10, ftol=1e-12)
-    d = unpack(sol.x)
-    polished = DynamicFit(params=NormalizedParams(rho=d["rho"], sigma=d["sigma"], n=d["n"], kappa_x=d["kappa_x"],
-                                                  kappa_w=d["kappa_w"]),
-                          mode=StageMode(d["frequency_hz"], d["damping_ratio"]), sse=float(2 * sol.cost),
-                          n_samples=prob.y.size)
-    s2 = 2 * sol.cost / max(1, prob.y.size - len(names))
+    def batch(theta: np.ndarray):
+        h = steps(theta)
+        thetas = np.vstack([theta, theta + np.diag(h)])
+        lx, lw = prob.responses(rows_of(thetas))
+        return h, lx, lw
+
+    cache: dict = {}
+
+    def evaluate(theta: np.ndarray):
+        key = theta.tobytes()
+        if key not in cache:
+            cache.clear()
+            h, lx, lw = batch(theta)
+            kx, kw, _ = prob.project(lx, lw)
+            r = prob.y[None, :] - kx[:, None] * lx - kw[:, None] * lw
+            r = np.where(np.isfinite(r), r, 1e6)
+            cache[key] = (h, lx, lw, kx, kw, r)
+        return cache[key]
+
+    def resid(theta):
+        return evaluate(theta)[5][0]
+
+    def jac(theta):
+        h, _, _, _, _, r = evaluate(theta)
+        return ((r[1:] - r[0][None, :]) / h[:, None]).T
+
+    sol = least_squares(resid, theta0, jac=jac, bounds=(lower, upper), method="trf", xtol=1e-12, ftol=1e-12,
+                        gtol=1e-12, max_nfev=200)
+    h, lx, lw, kx, kw, r = evaluate(sol.x)
+    row = rows_of(sol.x[None, :])[0]
+    polished = DynamicFit(params=NormalizedParams(rho=row[0], sigma=row[1], n=row[2], kappa_x=kx[0], kappa_w=kw[0]),
+                          mode=StageMode(row[3], row[4]), sse=float(np.sum(r[0] ** 2)), n_samples=prob.y.size)
+    # the full Jacobian of the model output: θ columns with κ held at the answer, then 𝓛[x], 𝓛[w]
+    model = kx[0] * lx + kw[0] * lw
+    J = np.column_stack([((model[1:] - model[0][None, :]) / h[:, None]).T, lx[0], lw[0]])
+    values = [row[0], row[1], row[2], row[3], row[4]]
+    full = names + ["kappa_x", "kappa_w"]
+    s2 = polished.sse / max(1, prob.y.size - len(full))
+    rel: dict[str, float] = {}
     try:
-        se = np.sqrt(np.clip(np.diag(np.linalg.inv(sol.jac.T @ sol.jac) * s2), 0, None))
-        rel = {k: float(se[i] / abs(sol.x[i])) for i, k in enumerate(names)}
+        se = np.sqrt(np.clip(np.diag(np.linalg.inv(J.T @ J)) * s2, 0, None))
+        for i, k in enumerate(full):
+            if k in logs:
+                rel[k] = float(se[i])  # the standard error of log v is the relative one of v
+            elif k in ("kappa_x", "kappa_w"):
+                rel[k] = float(se[i] / abs(kx[0] if k == "kappa_x" else kw[0]))
+            else:
+                rel[k] = float(se[i] / abs(values[("rho", "sigma", "n").index(k)]))
     except np.linalg.LinAlgError:
-        rel = {k: math.inf for k in names}
-    return polished, rel
+        rel = {k: math.inf for k in full}
+    return polished, {k: rel[k] for k in NAMES if k in rel}
 
 
 def check_excitation(prob: DynamicProblem, mode: StageMode) -> float:
@@ -259,7 +309,7 @@ def check_excitation(prob: DynamicProblem, mode: StageMode) -> float:
 
 
 def identify_dynamic(x_v, y_nm, dt_s: float, *, lag_s: float = 0.0, delay_s: float = 0.0,
-                     n_fixed: float | None = None, particles: int = 30, iters: int = 60, seed: int = 0,
+                     n_fixed: float | None = None, particles: int = 30, iters: int = 40, seed: int = 0,
                      verbose: bool = False, polish: bool = True) -> DynamicResult:
     """Identify (ρ, σ, n, κx, κw, f_n, ζ) from a uniformly sampled record (module docstring);
     raises ``ExcitationError`` when the data cannot show the mode."""

@@ -50,7 +50,7 @@ def chain(tmp_path_factory):
 def test_collect_records_the_chirp_and_the_latency(chain):
     _, _, _, _, col, _ = chain
     assert col["chirp_to_hz"] == 5000.0 and col["chirp_from_hz"] == 50.0
-    assert col["chirp_amplitude_v"] == pytest.approx(1.0)  # 5 % of the 20 V span
+    assert col["chirp_amplitude_v"] == pytest.approx(0.5)  # 2.5 % of the 20 V span
     assert col["delay_s"] == pytest.approx(2e-5)  # 2 samples of the 100 kHz sensor
     assert "lag_s" not in col  # a stage has no resonant drive to sweep
 
