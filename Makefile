@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_loop.py
 	$(BIN)/python tools/bench/bench_scan.py
 	$(BIN)/python tools/bench/bench_identify.py
+	$(BIN)/python tools/bench/bench_identify_dynamic.py
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_runlog.py
 	$(BIN)/python tools/bench/bench_repair.py
