@@ -2,7 +2,8 @@ r"""Feedback linearization on a stage with a mechanical mode: an internal-model 
 compensation of the mode, the hysteresis inverted as in ``piezod.control.fl``.
 
 Used by ``FeedbackLinearization`` when the profile has ``dynamics.mode``
-(docs/control.md#a-stage-with-a-mechanical-mode). The static law (``fl_step``) puts the reading inside a one-tick loop; with
+(docs/control.md#a-stage-with-a-mechanical-mode). The static law (``fl_step``) puts the reading
+inside a one-tick loop; with
 a lightly damped mode between the hysteresis output F [nm] and the reading, that loop rings or
 diverges. Here the mode is kept out of the feedback loop. Each tick k (period T [s]):
 

@@ -1,5 +1,6 @@
 """FL on a stage with a mechanical mode (piezod.control.fl_mode,
-docs/control.md#a-stage-with-a-mechanical-mode): the sim stage (2.5 kHz, ζ = 0.03, lab-plate hysteresis, 20 µs sensor latency)
+docs/control.md#a-stage-with-a-mechanical-mode): the sim stage (2.5 kHz, ζ = 0.03, lab-plate
+hysteresis, 20 µs sensor latency)
 tracking a ±100 nm, 500 Hz smoothed triangle at 20 kHz. Seeded, lockstep (no wall clock)."""
 
 import dataclasses
