@@ -8,7 +8,9 @@ a ±100 nm, 500 Hz triangle at 20 kHz (docs/control.md#a-stage-with-a-mechanical
   λT = 0.5 and at λT = 0.005 (the best of 0.005–0.2: a slower loop rings less);
 * ``dynamic``: FL with the sim's true mode (``piezod.control.fl_mode``);
 * ``f +2 %``, ``zeta +30 %``, ``f -2 %, zeta -30 %``, ``f +5 %``: FL with a mode off the truth;
-* ``hysteresis 10 % off``: the true mode, the sim's hysteresis moved by 10 % (``with_mismatch``).
+* ``hysteresis 10 % off``: the true mode, the sim's hysteresis moved by 10 % (``with_mismatch``);
+* ``identified``: the whole chain — ``collect`` with a 5 kHz chirp on the same stage (another noise
+  seed), ``identify --model dynamic``, and FL with the profile it wrote.
 
 The reference is ``fl_mode.smoothed_triangle`` (corners rounded over 2 × 0.2 ms, jerk-limited),
 and the sharp triangle for the dynamic profile. RMS and max of the reading's error [nm] (after the
@@ -50,6 +52,28 @@ def scan(ctrl_profile, traj, seed: int, noise_nm: float = 1.0 / 3.0, hysteresis_
     return tracking_metrics(run)
 
 
+def identified_profile():
+    """collect (20 kHz, chirp to 5 kHz) on the sim stage, identify --model dynamic, the profile."""
+    import tempfile
+    from pathlib import Path
+
+    from piezod.identify.calibrate import identified_profile as build
+    from piezod.identify.calibrate import identify_dataset
+    from piezod.identify.collect import collect
+    from piezod.identify.data import read_csv
+
+    d = SimDriver()
+    d.open({"profile": "lab-plate", "stage": {"frequency_hz": F_N, "damping_ratio": ZETA}, "sensor": {"seed": 99}})
+    c = collect(d, rate_hz=RATE, chirp_to_hz=2 * F_N)
+    d.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "stage.csv"
+        c.write_csv(path)
+        data = read_csv(path)
+        ident = identify_dataset(data, model="dynamic")
+        return build(data, ident, "identified-stage")
+
+
 def main() -> None:
     smooth = smoothed_triangle(100.0, 500.0, 2e-4, 0.04)
     sharp = Triangle(low_nm=-100.0, high_nm=100.0, period_s_=2e-3, duration_s=0.04)
@@ -65,16 +89,19 @@ def main() -> None:
         ("static, sharp triangle", stage_profile(None), sharp),
         ("dynamic, sharp triangle", stage_profile(StageMode(F_N, ZETA)), sharp),
     ]
+    ident = identified_profile()
+    m = ident.dynamics.mode
+    cases.insert(3, (f"dynamic, identified ({m.frequency_hz:.5g} Hz, {m.damping_ratio:.4g})", ident, smooth))
     print(f"bench_scan: ±100 nm 500 Hz triangle (corners smoothed over 0.2 ms unless sharp) on the sim stage "
           f"f_n = {F_N:g} Hz, zeta = {ZETA:g}, FL at {RATE:g} Hz, 1/3 nm rms noise, median of {len(SEEDS)} seeds")
-    print(f"{'controller profile':<32}{'rms nm':>9}{'max nm':>9}")
+    print(f"{'controller profile':<44}{'rms nm':>9}{'max nm':>9}")
     for name, prof, traj, *extra in cases:
         opts = extra[0] if extra else {}
         pct = extra[1] if len(extra) > 1 else 0.0
         ms = [scan(prof, traj, s, hysteresis_pct=pct, **opts) for s in SEEDS]
         rms = statistics.median(m["rms_error_nm"] for m in ms)
         mx = statistics.median(m["max_error_nm"] for m in ms)
-        print(f"{name:<32}{rms:>9.3g}{mx:>9.3g}")
+        print(f"{name:<44}{rms:>9.3g}{mx:>9.3g}")
 
 
 if __name__ == "__main__":
