@@ -212,7 +212,7 @@ class FeedbackLinearization(Controller):
         if self._mode is not None:
             m = self._mode
             return fl_mode_step(self._p, m.c, m.s, m.mats, m.vecs, m.hist, y_nm, ym_nm, ym_next_nm,
-                                x_applied_v) / dt_s
+                                x_applied_v, t_s) / dt_s
         return fl_step(self._p, self._c, self._s, self._hist, y_nm, ym_nm, ym_next_nm, x_applied_v) / dt_s
 
     @property

@@ -54,12 +54,14 @@ from piezod.model.dynamic import StageMode, discretize
 (M_LAMDT, M_M, M_GFLOOR, M_RTOL, M_KY, M_KZ, M_W2INV, M_TWOZW, M_DT, M_LAM, M_POSFRAC, M_LAM2,
  M_ACCFRAC, M_K0, M_K1, M_NOWFRAC, M_W, M_N) = range(18)
 # state s[...]
-(MS_Z, MS_XOBS, MS_HEAD, MS_D, MS_DF, MS_VF, MS_YMPREV, MS_S0, MS_S1, MS_FLAST, MS_ACCPREV, MS_N) = range(12)
+(MS_Z, MS_XOBS, MS_HEAD, MS_D, MS_DF, MS_VF, MS_YMPREV, MS_S0, MS_S1, MS_FLAST, MS_ACCPREV, MS_TLAST,
+ MS_N) = range(13)
 # matrices mats[...] (6, 2, 2): phi, phi_r, phi_f; vectors vecs[...] (4, 2): gam, gam_r, c, gam_f
 X_PHI, X_PHIR, X_PHIF = range(3)
 V_GAM, V_GAMR, V_C, V_GAMF = range(4)
 
 NEWTON_STEPS = 4
+MAX_CATCHUP_TICKS = 1_000_000  # a stall longer than this (100 s at 10 kHz): the mode has long settled
 DEFAULT_LAMBDA_OVER_OMEGA = 0.5  # λ = ω_n/2: |𝓛(jω_n)| = 1/5 (docs/control.md)
 DEFAULT_MODE_DAMPING_RATIO = 0.7  # the internal model's mode, damped about the reference
 
@@ -93,8 +95,13 @@ def damping_gains(phi: np.ndarray, gam: np.ndarray, omega_rad_s: float, zeta_clo
 
 
 @nb.njit(cache=True)
-def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied):
-    """One tick of the FL law with the mode compensated; returns Δx [V]. See the module docstring."""
+def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
+    """One tick of the FL law with the mode compensated; returns Δx [V]. See the module docstring.
+
+    t_s [s]: the tick's time. When the loop missed ticks (t_s − the last call's t_s is k > 1 periods),
+    the drive was held over them while the stage went on moving: the internal model is advanced
+    over the k − 1 missed ticks with the drive held, and the reference's second difference, whose
+    samples are no longer one tick apart, restarts from zero instead of an impulse."""
     ky = c[M_KY]
     kz = c[M_KZ]
     rtol = c[M_RTOL]
@@ -106,12 +113,32 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied):
         s[MS_XOBS] = x_applied
     z = s[MS_Z]
     F = ky * x_applied + kz * z
-    # the model's mode over the last tick (F held), and the reading it predicts for now
+    R = hist.shape[1]
+    gap = 1
+    t_last = s[MS_TLAST]
+    if t_last == t_last:
+        g = math.floor((t_s - t_last) / c[M_DT] + 0.5)
+        if g > 1.0:
+            gap = int(min(g, MAX_CATCHUP_TICKS))
+    s[MS_TLAST] = t_s
     s0 = s[MS_S0]
     s1 = s[MS_S1]
+    if gap > 1:
+        head = int(s[MS_HEAD])
+        for _ in range(gap - 1):  # the missed ticks: F held, the model's mode moving on
+            hist[0, head % R] = s0
+            hist[1, head % R] = s1
+            hist[2, head % R] = F
+            a = mats[X_PHI, 0, 0] * s0 + mats[X_PHI, 0, 1] * s1 + vecs[V_GAM, 0] * F
+            s1 = mats[X_PHI, 1, 0] * s0 + mats[X_PHI, 1, 1] * s1 + vecs[V_GAM, 1] * F
+            s0 = a
+            head += 1
+        s[MS_HEAD] = head
+        s[MS_YMPREV] = ym - (ym_next - ym)  # the reference's curvature restarts at 0 after the gap
+        s[MS_ACCPREV] = math.nan
+    # the model's mode over the last tick (F held), and the reading it predicts for now
     n0 = mats[X_PHI, 0, 0] * s0 + mats[X_PHI, 0, 1] * s1 + vecs[V_GAM, 0] * F
     n1 = mats[X_PHI, 1, 0] * s0 + mats[X_PHI, 1, 1] * s1 + vecs[V_GAM, 1] * F
-    R = hist.shape[1]
     head = int(s[MS_HEAD])
     hist[0, head % R] = s0  # s_{k−1}
     hist[1, head % R] = s1
@@ -238,6 +265,7 @@ class ModeCompensation:
         s[MS_D] = (y0_nm - f0) if math.isfinite(y0_nm) else 0.0
         s[MS_YMPREV] = math.nan
         s[MS_ACCPREV] = math.nan
+        s[MS_TLAST] = math.nan
         s[MS_S0] = self.rest[0] * f0
         s[MS_S1] = self.rest[1] * f0
         s[MS_FLAST] = f0
@@ -245,9 +273,9 @@ class ModeCompensation:
         self.hist[1, :] = s[MS_S1]
         self.hist[2, :] = f0
 
-    def step(self, y_nm: float, ym_nm: float, ym_next_nm: float, x_applied_v: float) -> float:
+    def step(self, t_s: float, y_nm: float, ym_nm: float, ym_next_nm: float, x_applied_v: float) -> float:
         return fl_mode_step(self.p, self.c, self.s, self.mats, self.vecs, self.hist, y_nm, ym_nm, ym_next_nm,
-                            x_applied_v)
+                            x_applied_v, t_s)
 
 
 def smoothed_triangle(peak_nm: float = 100.0, frequency_hz: float = 500.0, blend_s: float = 2e-4,

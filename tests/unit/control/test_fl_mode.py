@@ -163,13 +163,65 @@ def test_the_mode_kernel_allocates_nothing_in_steady_state():
     args = (c._p, m.c, m.s, m.mats, m.vecs, m.hist)
     x = 0.0
     for i in range(100):  # compile and warm up
-        x += fl_mode_step(*args, 0.0, 10.0 * math.sin(i / 5), 10.0 * math.sin((i + 1) / 5), x)
+        x += fl_mode_step(*args, 0.0, 10.0 * math.sin(i / 5), 10.0 * math.sin((i + 1) / 5), x, i * DT)
     tracemalloc.start()
     try:
         before = tracemalloc.get_traced_memory()[0]
         for i in range(100, 5100):
-            x += fl_mode_step(*args, 0.0, 10.0 * math.sin(i / 5), 10.0 * math.sin((i + 1) / 5), x)
+            x += fl_mode_step(*args, 0.0, 10.0 * math.sin(i / 5), 10.0 * math.sin((i + 1) / 5), x, i * DT)
         after = tracemalloc.get_traced_memory()[0]
     finally:
         tracemalloc.stop()
     assert after - before < 1024  # nothing kept per tick (5000 ticks)
+
+
+def _loop_with_a_stall(scan, stall_ticks: int, gap_aware: bool):
+    """The loop by hand on the sim stage (noise-free), ticks 400 .. 400 + stall_ticks missed: no
+    read, no write, the drive held — as when the daemon's loop misses deadlines. Returns the
+    readings and the reference at each tick that ran (NaN where missed)."""
+    d = started(SimDriver(), {"profile": profile_mapping(stage_profile(TRUE_MODE)),
+                              "stage": {"frequency_hz": F_N, "damping_ratio": ZETA},
+                              "sensor": {"noise_rms_nm": 0.0, "resolution_nm": 0.0, "latency_samples": 2}})
+    c = make_controller("fl", stage_profile(TRUE_MODE), DT)
+    off = 2e-5  # the loop takes the reference at the reading's instant (20 µs latency)
+    n = 800
+    x = 0.0
+    c.reset(0.0, math.nan, DT)
+    y = np.full(n, np.nan)
+    ref = np.full(n, np.nan)
+    calls = 0
+    for k in range(n):
+        t = k * DT
+        if 400 <= k < 400 + stall_ticks:
+            continue
+        d.read(t, DT)
+        y[k] = d.position_nm
+        ref[k] = scan.position_nm(np.array([max(t - off, 0.0)]))[0]
+        ym_next = scan.position_nm(np.array([t + DT - off]))[0]
+        t_ctrl = t if gap_aware else calls * DT  # a controller told nothing of the gap
+        x = float(np.clip(x + c.update(t_ctrl, DT, y[k], ref[k], ym_next, x) * DT, -10.0, 10.0))
+        d.write(t, DT, x)
+        calls += 1
+    d.close()
+    return y, ref
+
+
+def test_missed_ticks_neither_kick_the_mode_nor_lose_the_model(scan):
+    """A 1.85 ms stall (37 ticks) mid-ramp: the controller advances its internal model over the
+    missed ticks with the drive held, and the reference's curvature restarts at 0 instead of the
+    impulse its second difference across the gap would give. After the gap the error is back to
+    the exact model's few nm within 3 ms, and the catch-up of the ~37 nm the reference ran ahead
+    moves the stage by a fraction of the daemon's max_jump_nm (100 nm) per tick. Told nothing of
+    the gap (t_s one tick on per call), the same law kicks the mode: three times the jumps, more
+    than twice the error left after 3 ms (measured, noise-free: 12 / 36 nm, 2.2 / 5.0 nm)."""
+
+    def figures(aware):
+        y, ref = _loop_with_a_stall(scan, 37, gap_aware=aware)
+        ran = np.flatnonzero(~np.isnan(y))
+        after = ran[ran >= 437]
+        return float(np.abs(np.diff(y[after])).max()), float(np.nanmax(np.abs(y - ref)[437 + 60:]))
+
+    jump, late = figures(True)
+    jump_blind, late_blind = figures(False)
+    assert jump < 20.0 and late < 4.0  # 4 nm: the exact model's corner error (the scan's own)
+    assert jump < 0.5 * jump_blind and late < 0.6 * late_blind
