@@ -312,7 +312,13 @@ def cmd_identify(args: argparse.Namespace) -> int:
     from piezod.model.profile import write_profile
 
     try:
-        data = read_csv(args.data)
+        if args.from_run is not None:
+            from piezod.runlog.fromrun import dataset_from_run
+
+            data = dataset_from_run(args.runs_dir, args.from_run, args.axis)
+            args.data = data.path  # the run's .rrd: what the messages and --rrd below name
+        else:
+            data = read_csv(args.data)
     except DataError as exc:
         return _fail("identify", str(exc))
     if args.particles < 2 or args.iters < 1:
@@ -523,7 +529,12 @@ def build_parser() -> argparse.ArgumentParser:
     col.add_argument("--json", action="store_true")
     col.set_defaults(func=cmd_collect)
     idf = sub.add_parser("identify", help="identify a profile from collected data (PSO + local polish)")
-    idf.add_argument("--data", required=True, metavar="FILE.csv")
+    src = idf.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", metavar="FILE.csv")
+    src.add_argument("--from-run", metavar="RUN_ID", help="a past run's recording instead of --data: its voltage "
+                     "and measured position (docs/identify.md#from-a-recorded-run)")
+    idf.add_argument("--runs-dir", default="./runs", metavar="DIR", help="the daemon's runs_dir (default ./runs)")
+    idf.add_argument("--axis", metavar="AXIS", help="the run's axis (default: any axis under --runs-dir)")
     idf.add_argument("--out", required=True, metavar="PROFILE.yaml")
     idf.add_argument("--name", help="the profile's name (default: the file's stem)")
     idf.add_argument("--n-fixed", type=float, metavar="N", help="fix the Bouc-Wen exponent n")
