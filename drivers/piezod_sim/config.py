@@ -50,15 +50,63 @@ class FaultConfig(_Strict):
     clip at ±level_nm, with ERROR/SENSOR_SATURATED while clipped. latency_spike: readings are
     extra_samples older (OK). drift: the plant's gain changes by gain_per_s [1/s] and its
     position by offset_nm_per_s [nm/s] from start_s on (OK).
+
+    parameter_step (a drifting rig, as from a temperature rise): the twin's true Bouc–Wen
+    parameters, in the normalized form (ρ [1/V], σ, n, κx [nm/V], κw [nm]), become
+    (rho_factor·ρ, sigma_factor·σ, n, kappa_x_factor·κx, kappa_w_factor·κw) at start_s — over
+    ramp_s [s] linearly if ramp_s > 0, else as a step — and return over ramp_s (or at once) at
+    start_s + duration_s. The normalized hysteresis state w = z/z0 stays continuous across the
+    change (docs/sim.md#a-drifting-rig). read() shows nothing else (OK).
     """
 
-    kind: Literal["dropout", "stuck", "saturation", "latency_spike", "drift"]
+    kind: Literal["dropout", "stuck", "saturation", "latency_spike", "drift", "parameter_step"]
     start_s: float = Field(ge=0)
     duration_s: float = Field(default=math.inf, gt=0)
     level_nm: float = Field(default=50.0, gt=0)
     extra_samples: int = Field(default=20, ge=1, lt=RING_SAMPLES // 2)
     gain_per_s: float = 0.0
     offset_nm_per_s: float = 0.0
+    rho_factor: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    sigma_factor: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    kappa_x_factor: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    kappa_w_factor: float = Field(default=1.0, gt=0, allow_inf_nan=False)
+    ramp_s: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+
+    @property
+    def factors(self) -> tuple[float, float, float, float]:
+        """(rho, sigma, kappa_x, kappa_w) factors of a parameter_step."""
+        return self.rho_factor, self.sigma_factor, self.kappa_x_factor, self.kappa_w_factor
+
+    def fraction(self, t_s: float) -> float:
+        """How far a parameter_step has moved at t_s [s]: 0 (the profile) … 1 (the moved set)."""
+        start = self.start_s
+        if t_s < start:
+            return 0.0
+        ramp = self.ramp_s
+        end = start + self.duration_s
+        if t_s < end:
+            return 1.0 if ramp == 0.0 or t_s - start >= ramp else (t_s - start) / ramp
+        if ramp == 0.0:
+            return 0.0
+        reached = 1.0 if end - start >= ramp else (end - start) / ramp
+        back = reached - (t_s - end) / ramp
+        return back if back > 0.0 else 0.0
+
+    def ramping(self, t_s: float) -> bool:
+        """Whether a parameter_step's ramp (out or back) is under way at t_s [s]."""
+        if self.ramp_s == 0.0:
+            return False
+        reached = min(self.ramp_s, self.duration_s)
+        end = self.start_s + self.duration_s
+        return self.start_s <= t_s < self.start_s + reached or end <= t_s < end + reached
+
+    def change_points_s(self) -> tuple[float, ...]:
+        """Where a parameter_step's parameters jump or a ramp starts or stops [s] (the plant is split there)."""
+        end = self.start_s + self.duration_s
+        if self.ramp_s == 0.0:
+            return (self.start_s, end)
+        reached = min(self.ramp_s, self.duration_s)
+        return (self.start_s, self.start_s + reached, end, end + reached)
 
 
 class StageConfig(_Strict):

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from piezod.driver import (
     OK,
@@ -28,8 +29,9 @@ from piezod.driver import (
     UnsupportedError,
     error,
 )
-from piezod.errors import ProfileError
+from piezod.errors import ParameterError, ProfileError
 from piezod.model import kernels
+from piezod.model.params import NormalizedParams
 from piezod.model.profile import Profile, load_profile, parse_mapping
 from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
@@ -78,9 +80,16 @@ class SimDriver(Driver):
             raise DriverConfigError(f"sim driver config: safe_voltage_v = {cfg.safe_voltage_v} outside the "
                                     f"profile's voltage range [{lo}, {hi}]")
         self.config, self.profile = cfg, prof
-        self._p = prof.params.as_array()
+        self._p = prof.params.as_array()  # the twin's true parameters now: rewritten in place by parameter_step
+        self._p_profile = self._p.copy()
         self._ky = prof.params.alpha * prof.params.k
         self._kz = (1.0 - prof.params.alpha) * prof.params.D * prof.params.k
+        self._z0_profile = self._z0 = prof.params.z0 or 1.0  # z0 of the parameters now (w = z / z0)
+        self._factors = (1.0, 1.0, 1.0, 1.0)  # (rho, sigma, kappa_x, kappa_w) factors applied now
+        self._steps: list[FaultConfig] = []  # the parameter_step faults
+        self._change_s = math.inf  # the next instant a parameter_step changes the parameters [s]
+        self._ramping = False  # a parameter_step ramp in progress: the parameters change on every call
+        self._q_profile: NormalizedParams | None = None
         self._rng = np.random.default_rng(cfg.sensor.seed)
         self._noise = np.empty(NOISE_BLOCK)
         self._rng.standard_normal(out=self._noise)
@@ -103,7 +112,9 @@ class SimDriver(Driver):
         self._lock = np.zeros(cfg.carrier_samples_per_cycle + 1, dtype=np.complex128)
         self._x_v = 0.0
         self._z = prof.z_init
-        self._faults: list[FaultConfig] = list(cfg.faults)
+        self._faults: list[FaultConfig] = []
+        for i, f in enumerate(cfg.faults):
+            self._add_fault(f, f"faults[{i}]")
         self._stuck_value = math.nan
         self._latency = cfg.sensor.latency_samples
         self._ps[plate.LATENCY] = self._latency
@@ -187,6 +198,8 @@ class SimDriver(Driver):
 
     def _apply_drive(self, voltage_v: float, t: float) -> None:
         """Hysteresis: the Bouc–Wen state follows the drive amplitude step (rate independent)."""
+        if self._steps:
+            self._retune(t)
         z = kernels.advance(self._p, self._z, voltage_v - self._x_v, 1e-8)
         if z - z == 0.0:  # finite
             self._z = z
@@ -207,6 +220,10 @@ class SimDriver(Driver):
     def _advance(self, t: float) -> None:
         """Run the plant to t [s] (no-op if already there) and refresh the output sample."""
         ps = self._ps
+        if self._steps:
+            if ps[T_PLANT] < self._change_s < t:  # the parameters change inside: run the plant there first
+                self._advance(self._change_s)
+            self._retune(t)
         if self._faults:
             self._update_force(t)
         while True:
@@ -270,14 +287,113 @@ class SimDriver(Driver):
         self._apply_drive(voltage_v, t)
         return OK
 
+    # -- a drifting rig: parameter_step ------------------------------------------------------------
+    def _retune(self, t: float) -> None:
+        """The twin's true parameters at t [s] under the parameter_step faults; when they change, the
+        hysteresis state is carried over with w = z/z0 continuous (docs/sim.md#a-drifting-rig). Steady
+        state (no change): a few float operations, nothing kept."""
+        if t < self._change_s and not self._ramping:
+            return
+        fr = fs = fx = fw = 1.0
+        nxt = math.inf
+        ramping = False
+        for f in self._steps:
+            s = f.fraction(t)
+            if s == 1.0:
+                fr, fs, fx, fw = fr * f.rho_factor, fs * f.sigma_factor, fx * f.kappa_x_factor, fw * f.kappa_w_factor
+            elif s > 0.0:
+                fr *= 1.0 + (f.rho_factor - 1.0) * s
+                fs *= 1.0 + (f.sigma_factor - 1.0) * s
+                fx *= 1.0 + (f.kappa_x_factor - 1.0) * s
+                fw *= 1.0 + (f.kappa_w_factor - 1.0) * s
+            if f.ramp_s > 0.0 and f.ramping(t):
+                ramping = True
+            for c in f.change_points_s():
+                if t < c < nxt:
+                    nxt = c
+        self._change_s, self._ramping = nxt, ramping
+        cur = self._factors
+        if fr == cur[0] and fs == cur[1] and fx == cur[2] and fw == cur[3]:
+            return
+        self._factors = (fr, fs, fx, fw)
+        p = self._p
+        if fr == 1.0 and fs == 1.0 and fx == 1.0 and fw == 1.0:
+            p[:] = self._p_profile
+            z0 = self._z0_profile
+        else:
+            q = self._q_profile
+            z0 = _paper_into(p, q.rho * fr, q.sigma * fs, q.n, q.kappa_x * fx, q.kappa_w * fw)
+        self._ky = p[0] * p[1]
+        self._kz = (1.0 - p[0]) * p[2] * p[1]
+        self._z = self._z * (z0 / self._z0)
+        self._z0 = z0
+
+    @property
+    def params(self):
+        """The twin's true Bouc–Wen parameters now (paper form; after a parameter_step the A = D = 1
+        representative of the moved set). ``profile.params`` stays the undrifted truth."""
+        from piezod.model.params import BoucWenParams
+
+        return BoucWenParams(*self._p.tolist())
+
+    @property
+    def hysteresis_nm(self) -> float:
+        """The Bouc–Wen output F = αk x + (1−α)Dk z [nm] of the drive now (noise-free, before the
+        plate's dynamics and any drift fault)."""
+        return self._ky * self._x_v + self._kz * self._z
+
+    @property
+    def hysteresis_z(self) -> float:
+        """The twin's Bouc–Wen state z now (in the paper form of ``params``)."""
+        return float(self._z)
+
     # -- faults on demand ----------------------------------------------------------------------
+    def _add_fault(self, fault: FaultConfig, where: str) -> None:
+        if fault.kind == "parameter_step":
+            if self._q_profile is None:
+                try:
+                    self._q_profile = self.profile.params.normalized()
+                except ParameterError as exc:
+                    raise DriverConfigError(f"sim driver config: {where}.kind: parameter_step needs a profile with "
+                                            f"the normalized form: {exc}") from None
+            q = self._q_profile
+            try:
+                NormalizedParams(rho=q.rho * fault.rho_factor, sigma=q.sigma * fault.sigma_factor, n=q.n,
+                                 kappa_x=q.kappa_x * fault.kappa_x_factor,
+                                 kappa_w=q.kappa_w * fault.kappa_w_factor).paper()
+            except ParameterError as exc:
+                raise DriverConfigError(f"sim driver config: {where}: the moved parameters are not valid: "
+                                        f"{exc}") from None
+            self._steps.append(fault)
+            self._change_s = min(self._change_s, *fault.change_points_s())
+        self._faults.append(fault)
+
     def inject(self, fault: FaultConfig | dict) -> None:
-        """Add a fault (same fields as ``faults:`` in the config) while running."""
-        self._faults.append(fault if isinstance(fault, FaultConfig) else FaultConfig.model_validate(fault))
+        """Add a fault (same fields as ``faults:`` in the config) while running. A parameter_step whose
+        start_s has passed takes effect at the next read or write."""
+        if not isinstance(fault, FaultConfig):
+            try:
+                fault = FaultConfig.model_validate(fault)
+            except ValidationError as exc:
+                err = exc.errors()[0]
+                loc = ".".join(str(p) for p in err["loc"]) or "fault"
+                raise DriverConfigError(f"sim driver: inject: fault.{loc}: {err['msg']}") from None
+        self._add_fault(fault, "inject: fault")
 
     def clear_faults(self) -> None:
+        """Clear every fault; a parameter_step's twin returns to its profile's parameters at once
+        (w continuous)."""
         self._faults.clear()
+        self._steps.clear()
         self._stuck_value = math.nan
+        self._change_s, self._ramping = math.inf, False
+        if self._factors != (1.0, 1.0, 1.0, 1.0):
+            self._factors = (1.0, 1.0, 1.0, 1.0)
+            self._p[:] = self._p_profile
+            self._ky = self._p[0] * self._p[1]
+            self._kz = (1.0 - self._p[0]) * self._p[2] * self._p[1]
+            self._z = self._z * (self._z0_profile / self._z0)
+            self._z0 = self._z0_profile
         self._update_force(self._ps[plate.T_PLANT])
 
     # -- calibration ---------------------------------------------------------------------------
@@ -352,6 +468,17 @@ class SimDriver(Driver):
             self.read(float(t[i]), dt)
             y[i] = self.position_nm
         return Acquisition(t_s=t, voltage_v=v.copy(), position_nm=y)
+
+
+def _paper_into(p: np.ndarray, rho: float, sigma: float, n: float, kappa_x: float, kappa_w: float) -> float:
+    """Write the A = D = 1 paper form of the normalized set into p (the kernel layout, in place) with
+    exactly NormalizedParams.paper()'s arithmetic; returns its z0 = (A/(β+γ))^(1/n)."""
+    z0 = 1.0 / (1.0 * rho)
+    bpg = 1.0 / z0**n
+    k = kappa_x + kappa_w / (1.0 * z0)
+    beta, gamma = sigma * bpg, (1.0 - sigma) * bpg
+    p[0], p[1], p[2], p[3], p[4], p[5], p[6] = kappa_x / k, k, 1.0, 1.0, beta, gamma, n
+    return (1.0 / (beta + gamma)) ** (1.0 / n)
 
 
 def open_register(path: str) -> np.ndarray:
