@@ -27,6 +27,8 @@ from piezod.bus.keys import SCHEMA
 from piezod.bus.session import open_session
 from piezod.errors import PiezodError
 
+USE_TIMEOUT_S = 30.0  # profile use restarts the loop process: the driver reopens, numba's cache loads
+
 
 class ClientError(PiezodError, RuntimeError):
     """A refused request: ``code``, ``field`` and the daemon's message."""
@@ -97,7 +99,7 @@ class Client:
         return keys.key(self.axis, leaf)
 
     # -- requests ------------------------------------------------------------------------------
-    def request(self, leaf: str, doc: dict | None = None) -> dict:
+    def request(self, leaf: str, doc: dict | None = None, timeout_s: float | None = None) -> dict:
         """Query piezod/<axis>/<leaf>; the reply's JSON object, or ClientError.
 
         Codes beyond the daemon's own (docs/protocol.md): ``no_daemon`` — no reply at all (nothing
@@ -108,13 +110,14 @@ class Client:
         key = self.key(leaf)
         payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
         t0 = time.monotonic()
-        for reply in self.session.get(key, payload=payload, timeout=self.timeout_s):
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 return self._reply_ok(key, reply.ok.payload.to_bytes())
             raise self._reply_err(key, leaf, reply.err.payload.to_bytes())
         waited = time.monotonic() - t0
-        if waited >= 0.9 * self.timeout_s:
-            raise ClientError("no_daemon", f"no answer from {key} within {self.timeout_s:g} s (client timeout): "
+        if waited >= 0.9 * timeout:
+            raise ClientError("no_daemon", f"no answer from {key} within {timeout:g} s (client timeout): "
                                            "no piezod answered")
         raise ClientError("no_daemon", f"no piezod answered on {key}: nothing serves it (is the daemon up, the "
                                        "axis right, the endpoint reachable?)")
@@ -158,6 +161,20 @@ class Client:
 
     def stop(self) -> dict:
         return self.command("stop")
+
+    def profiles(self) -> dict:
+        """The axis's profile store: {dir, active, running, profiles: [{name, active, ok, error,
+        profile, source, date, fit, mode}]}."""
+        return self.request(keys.PROFILE, {"op": "list"})
+
+    def profile_show(self, name: str) -> dict:
+        """{name, profile: the file's own mapping (bouc_wen included)}."""
+        return self.request(keys.PROFILE, {"op": "show", "name": name})
+
+    def profile_use(self, name: str, timeout_s: float = USE_TIMEOUT_S) -> dict:
+        """Make the stored profile ``name`` the axis's (idle only; the loop restarts on it, which
+        takes a few seconds: hence the longer timeout)."""
+        return self.request(keys.PROFILE, {"op": "use", "name": name}, timeout_s=max(timeout_s, self.timeout_s))
 
     def hold(self) -> dict:
         return self.command("hold")

@@ -110,10 +110,16 @@ class DaemonConfig(_Strict):
     realtime: RealtimeConfig = Field(default_factory=RealtimeConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     runs_dir: str = "./runs"
+    profiles_dir: str | None = None  # the axis's profile store; default <runs_dir>/<axis>/profiles
     rerun: RerunConfig = Field(default_factory=RerunConfig)
     ring_seconds: float = Field(default=10.0, ge=2.0, le=600)  # ≥ 4 run-logger passes: no sample lost to a pass
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
     supervision: SupervisionConfig = Field(default_factory=SupervisionConfig)
+
+
+def profiles_dir(cfg: DaemonConfig) -> Path:
+    """The axis's profile store (docs/daemon.md#the-profile-store)."""
+    return Path(cfg.profiles_dir) if cfg.profiles_dir else Path(cfg.runs_dir) / cfg.axis / "profiles"
 
 
 def load_config(path: str | Path | None) -> DaemonConfig:

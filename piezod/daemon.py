@@ -31,11 +31,12 @@ import numpy as np
 
 from piezod import __version__
 from piezod.bus.codec import RequestError
-from piezod.config import DaemonConfig
+from piezod.config import DaemonConfig, profiles_dir
 from piezod.control.trajectory import TrajectoryError, from_spec, validate
 from piezod.driver import driver_class
 from piezod.errors import PiezodError
 from piezod.model.profile import load_profile
+from piezod.model.store import ProfileStore, StoreError
 from piezod.runlog.index import RunIndex
 from piezod.runtime.engine import CAUSE_LOOP_DIED, build_controller, cause_text, loop_main
 from piezod.runtime.link import CommandRecord, Link
@@ -149,9 +150,22 @@ class LoopSamples:
 
 class Daemon:
     def __init__(self, cfg: DaemonConfig) -> None:
+        self.store = ProfileStore(profiles_dir(cfg))
+        self.store_warning: str | None = None
+        active = self.store.active()
+        if active is not None:  # the store's choice (piezoctl profile use) outlives a restart
+            try:
+                self.store.usable(active)
+                cfg = cfg.model_copy(update={"profile": str(self.store.path(active))})
+            except StoreError as exc:
+                self.store_warning = (f"the store's active profile {active!r} cannot be used ({exc.message}); "
+                                      f"running the configured {cfg.profile!r}")
+                log.error("%s", self.store_warning)
+        self.active_name = active if self.store_warning is None else None
         self.cfg = cfg
         self.dt = 1.0 / cfg.rate_hz
         self.profile = load_profile(cfg.profile)
+        self.swapping = threading.Event()  # a planned loop restart (profile use): not a death
         self.limits = trajectory_limits(self.profile, self.dt, cfg.safety.slew_v_per_s, cfg.safety.position_limits_nm)
         self.driver_cls = None
         self.notifier = Notifier()
@@ -274,7 +288,8 @@ class Daemon:
         self.wedged_seq = 0
 
     def run_properties(self) -> dict:
-        return {"profile": self.profile.name, "controller": self.controller_desc, "driver": self.cfg.driver,
+        return {"profile": self.profile.name, "profile_file": self.cfg.profile, "profile_store_name": self.active_name,
+                "controller": self.controller_desc, "driver": self.cfg.driver,
                 "driver_config": self.cfg.driver_config, "rate_hz": self.cfg.rate_hz}
 
     def drain_loop_messages(self) -> None:
@@ -300,6 +315,14 @@ class Daemon:
         last_beat, beat_at, last_poll, stall_reported = -1, time.monotonic(), time.monotonic(), False
         sup = self.cfg.supervision
         while not self.stop_event.is_set():
+            if self.swapping.is_set():  # a planned restart of the loop: alive, nothing to judge
+                self.stop_event.wait(SERVE_PERIOD_S)
+                now = time.monotonic()
+                if wd_period and now >= next_wd:
+                    self.notifier.send("WATCHDOG=1")
+                    next_wd = now + wd_period
+                last_beat, beat_at, last_poll = -1, now, now
+                continue
             if self.loop_dead:  # nothing to watch until reset starts a new loop
                 self.stop_event.wait(SERVE_PERIOD_S)
             else:
@@ -357,7 +380,7 @@ class Daemon:
     def on_loop_death(self, why: str) -> None:
         """The loop is gone: output to safe through the recovery path, fault published, run closed."""
         with self.death_lock:
-            if not self.loop_dead:
+            if not self.loop_dead and not self.swapping.is_set():
                 self._handle_death(why)
 
     def _handle_death(self, why: str) -> None:
@@ -497,7 +520,8 @@ class Daemon:
         if self.cfg.rerun.enabled:
             try:
                 self.index.started(run_id, self.cfg.axis, info.spec, traj.duration_s,
-                                   {"profile": self.profile.name, "controller": self.controller_desc})
+                                   {"profile": self.profile.name, "profile_file": self.cfg.profile,
+                                    "profile_store_name": self.active_name, "controller": self.controller_desc})
             except OSError as exc:
                 self.warn("index", f"run index not written for {run_id}: {exc}")
         return {"ok": True, "run_id": run_id, "start_at": start_at, "duration_s": traj.duration_s,
@@ -515,6 +539,81 @@ class Daemon:
         if result is not Refusal.OK:
             raise RequestError(REFUSAL_CODE[result], f"{name} refused: the daemon is {self.state_name()}")
         return {"ok": True, "command": name, "state": self.state_name()}
+
+    # -- the profile store ----------------------------------------------------------------------
+    def profile_request(self, op: str, name: str | None) -> dict:
+        """list | show NAME | use NAME (docs/daemon.md#the-profile-store)."""
+        if op == "list":
+            return {"ok": True, "dir": str(self.store.dir), "active": self.active_name, "running": self.profile.name,
+                    "profiles": [p.as_dict() for p in self.store.list()]}
+        try:
+            if op == "show":
+                return {"ok": True, "name": name, "profile": self.store.mapping(name)}
+            return self.use_profile(name)
+        except StoreError as exc:
+            raise RequestError(exc.code, exc.message, "name") from None
+
+    def use_profile(self, name: str) -> dict:
+        """Make the stored profile ``name`` the axis's: refused unless idle; the profile must load and
+        pass the check; the loop process is restarted on it (the driver reopened, the output safe
+        meanwhile); the choice is written to the store, so a restart keeps it."""
+        with self.run_lock:
+            if (busy := self.busy_reason()) is not None:
+                raise RequestError(busy.code, "profile use refused: " + busy.message.removeprefix("run refused: "))
+            profile = self.store.usable(name)
+            path = self.store.path(name)
+            new_cfg = self.cfg.model_copy(update={"profile": str(path)})
+            try:
+                desc = build_controller(new_cfg, profile, self.dt).describe()
+                limits = trajectory_limits(profile, self.dt, new_cfg.safety.slew_v_per_s,
+                                           new_cfg.safety.position_limits_nm)
+            except (PiezodError, ValueError) as exc:
+                raise RequestError("bad_profile", f"{path}: {exc}", "name") from None
+            old_cfg, old_name = self.cfg, self.profile.name
+            self._restart_loop_with(new_cfg, old_cfg)
+            self.profile, self.limits, self.controller_desc = profile, limits, desc
+            self.store.set_active(name)
+            self.active_name, self.store_warning = name, None
+        self.publish_event({"kind": "profile", "run_id": None, "from": old_name, "to": profile.name, "name": name,
+                            "text": f"profile {name} ({profile.name}) in use; the loop restarted on it"})
+        log.info("profile %s (%s) in use", name, profile.name)
+        return {"ok": True, "name": name, "profile": profile.name, "state": self.state_name()}
+
+    def _restart_loop_with(self, new_cfg: DaemonConfig, old_cfg: DaemonConfig) -> None:
+        """Stop the loop cleanly (its output to safe), start a new one on new_cfg; if that fails,
+        the old configuration again; if that fails too, the axis is in fault (the recovery path)."""
+        self.swapping.set()
+        try:
+            try:
+                self.command(CommandRecord(Command.SHUTDOWN), timeout_s=1.0)
+            except RequestError as exc:
+                log.error("profile use: the loop did not acknowledge shutdown: %s", exc.message)
+            self.proc.join(timeout=SHUTDOWN_TIMEOUT_S)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(timeout=2)
+                self.driver_cls.safe_output(self.cfg.driver_config)
+            self.drain_events()
+            self.drain_loop_messages()
+            with self.cmd_lock:
+                self.cfg = new_cfg
+                try:
+                    self.start_loop()
+                    return
+                except RuntimeError as exc:
+                    why = str(exc)
+                self.cfg = old_cfg
+                try:
+                    self.start_loop()
+                except RuntimeError as exc2:
+                    why = f"{why}; the previous profile did not start either: {exc2}"
+                    self.swapping.clear()
+                    self.on_loop_death(f"profile use: {why}")
+                    raise RequestError("failed", f"profile use: the loop did not start: {why}") from None
+            raise RequestError("failed", f"profile use: the loop did not start on the new profile ({why}); "
+                               "the previous one is back in use")
+        finally:
+            self.swapping.clear()
 
     def estop(self) -> dict:
         """Emergency stop, behind nothing: its own counter on the link, no command lock. A loop that
@@ -649,6 +748,7 @@ class Daemon:
         return {
             "axis": self.cfg.axis, "version": __version__, "state": self.state_name(st), "fault": fault_doc,
             "profile": self.profile.name, "driver": self.cfg.driver, "rate_hz": self.cfg.rate_hz,
+            "profile_store": {"dir": str(self.store.dir), "active": self.active_name, "warning": self.store_warning},
             "controller": {"kind": self.cfg.controller.kind},
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
             "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,

@@ -61,10 +61,12 @@ MAX_RUN_VALUES = 1_000_000
 START_AT_PAST_S = 60.0
 START_AT_AHEAD_S = 3600.0
 COMMANDS = ("stop", "hold", "estop", "reset", "stream")
+PROFILE_OPS = ("list", "show", "use")
+MAX_PROFILE_BYTES = 4 * 1024
 
 __all__ = ["COMMANDS", "MAX_CMD_BYTES", "MAX_RUN_BYTES", "MAX_RUN_VALUES", "MAX_SETPOINT_BYTES", "START_AT_AHEAD_S",
            "START_AT_PAST_S", "RequestError", "RunRequest", "check_size", "decode_cmd", "decode_run",
-           "decode_setpoint", "max_bytes"]
+           "decode_setpoint", "decode_profile", "max_bytes"]
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,8 @@ class RunRequest:
 
 def max_bytes(key: str) -> int:
     """The byte limit of a key's messages: ``cmd``, ``run`` or ``setpoint``."""
-    limits = {keys.CMD: MAX_CMD_BYTES, keys.RUN: MAX_RUN_BYTES, keys.SETPOINT: MAX_SETPOINT_BYTES}
+    limits = {keys.CMD: MAX_CMD_BYTES, keys.RUN: MAX_RUN_BYTES, keys.SETPOINT: MAX_SETPOINT_BYTES,
+              keys.PROFILE: MAX_PROFILE_BYTES}
     if key not in limits:
         raise RequestError("bad_request", f"no request is taken on {key!r}")
     return limits[key]
@@ -145,6 +148,28 @@ def decode_cmd(payload: Any) -> str:
         raise RequestError("unknown_command", f"unknown command {brief(name)}; known: {', '.join(COMMANDS)}",
                            "command")
     return name
+
+
+def decode_profile(payload: Any) -> tuple[str, str | None]:
+    """``{"schema": 1, "op": "list"}`` or ``{"schema": 1, "op": "show" | "use", "name": NAME}`` →
+    (op, name). NAME: a store name, 1–128 characters of A–Z a–z 0–9 . _ - starting with a letter or
+    digit (never a path). At most ``MAX_PROFILE_BYTES``. Raises RequestError."""
+    from piezod.model.store import NAME_RE
+
+    doc = _envelope(keys.PROFILE, payload, ("schema", "op", "name"), ("op",))
+    op = doc["op"]
+    if type(op) is not str or op not in PROFILE_OPS:
+        raise RequestError("bad_field", f"op: one of {', '.join(PROFILE_OPS)} is needed, got {_kind(op)} {brief(op)}",
+                           "op")
+    name = doc.get("name")
+    if op == "list":
+        if name is not None:
+            raise RequestError("bad_field", "name: not a field of a list request", "name")
+        return op, None
+    if type(name) is not str or not NAME_RE.fullmatch(name):
+        raise RequestError("bad_field", f"name: a store name (1-128 characters of A-Z a-z 0-9 . _ -, starting with a "
+                           f"letter or digit) is needed, got {_kind(name)} {brief(name)}", "name")
+    return op, name
 
 
 def decode_run(payload: Any, now_unix_s: float | None = None) -> RunRequest:

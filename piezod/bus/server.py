@@ -27,7 +27,7 @@ import zenoh
 
 from piezod.bus import keys, telemetry
 from piezod.bus.codec import RequestError, encode
-from piezod.bus.requests import decode_cmd, decode_run, decode_setpoint
+from piezod.bus.requests import decode_cmd, decode_profile, decode_run, decode_setpoint
 from piezod.bus.session import open_session
 from piezod.errors import PiezodError
 from piezod.runtime.ring import COLUMNS as RING_COLUMNS
@@ -52,6 +52,7 @@ class Control(Protocol):
     def submit_run(self, spec, start_at: float | None = None) -> dict: ...
     def simple_command(self, name: str) -> dict: ...
     def put_setpoint(self, position_nm: float) -> None: ...
+    def profile_request(self, op: str, name: str | None) -> dict: ...
     def warn(self, kind: str, text: str) -> None: ...
 
 
@@ -98,8 +99,9 @@ class BusServer:
     def start(self) -> None:
         s = self.session
         self.events_pub = s.declare_publisher(self.k(keys.EVENTS))
-        self.queryables = [s.declare_queryable(self.k(leaf)) for leaf in (keys.STATUS, keys.RUNS, keys.RUN, keys.CMD)]
-        q_status, q_runs, q_run, q_cmd = self.queryables
+        self.queryables = [s.declare_queryable(self.k(leaf))
+                           for leaf in (keys.STATUS, keys.RUNS, keys.RUN, keys.CMD, keys.PROFILE)]
+        q_status, q_runs, q_run, q_cmd, q_profile = self.queryables
         self.setpoint_sub = s.declare_subscriber(self.k(keys.SETPOINT), zenoh.handlers.RingChannel(1))
         # telemetry: reliable, and blocking rather than dropping under congestion — every sample once
         self.telemetry_pub = s.declare_publisher(
@@ -108,6 +110,7 @@ class BusServer:
         self._thread(self._serve, "zenoh-status", q_status, lambda q: self.control.status())
         self._thread(self._serve, "zenoh-runs", q_runs, lambda q: {"runs": self.control.runs_index()})
         self._thread(self._serve, "zenoh-run", q_run, self._run)
+        self._thread(self._serve, "zenoh-profile", q_profile, self._profile)
         self._thread(self._dispatch_cmd, "zenoh-cmd", q_cmd)
         self._thread(self._cmd_worker, "cmd-worker")
         self._thread(self._setpoints, "zenoh-setpoint")
@@ -137,6 +140,10 @@ class BusServer:
     def _serve(self, queryable, fn) -> None:
         for query in _drain(queryable):
             self._answer(query, fn)
+
+    def _profile(self, query) -> dict:
+        op, name = decode_profile(_payload(query))
+        return self.control.profile_request(op, name)
 
     def _run(self, query) -> dict:
         req = decode_run(_payload(query))

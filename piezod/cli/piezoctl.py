@@ -23,7 +23,7 @@ from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 
 # refusals of what the user gave (exit 2); the rest — busy, in_fault, timeout, ... — exit 1
 BAD_INPUT_CODES = ("no_daemon", "trajectory", "bad_json", "bad_field", "schema", "bad_request", "too_large",
-                   "unknown_command")
+                   "unknown_command", "no_such_profile", "bad_profile", "bad_name")
 
 
 def _print(doc, as_json: bool) -> None:
@@ -122,6 +122,31 @@ def cmd_replay(c, args) -> int:
     return EXIT_FAILED
 
 
+def cmd_profile(c, args) -> int:
+    if args.profile_op == "list":
+        doc = c.profiles()
+        if args.json:
+            _print(doc, True)
+            return EXIT_OK
+        print(f"store {doc['dir']}; running {doc['running']}" + (f" (store: {doc['active']})" if doc["active"] else
+                                                                  " (the configured profile)"))
+        for p in doc["profiles"]:
+            mark = "*" if p["active"] else " "
+            if p["ok"]:
+                fit = p.get("fit") or {}
+                rmse = f", fit {fit['rmse_nm']:.4g} nm" if isinstance(fit.get("rmse_nm"), int | float) else ""
+                mode = f", mode {p['mode']['frequency_hz']:.5g} Hz" if p.get("mode") else ""
+                print(f"{mark} {p['name']}  ({p['profile']}{rmse}{mode})")
+            else:
+                print(f"{mark} {p['name']}  UNUSABLE: {p['error']}")
+        return EXIT_OK
+    if args.profile_op == "show":
+        _print(c.profile_show(args.name), True)
+        return EXIT_OK
+    _print(c.profile_use(args.name), args.json)
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezoctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -147,6 +172,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--print", action="store_true", help="print the command instead of running it")
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     sub.add_parser("alive", help="the axes whose daemons are up")
+    pr = sub.add_parser("profile", help="the axis's profile store: list, show NAME, use NAME")
+    prs = pr.add_subparsers(dest="profile_op", required=True)
+    prs.add_parser("list", help="the stored profiles, the active one marked")
+    prs.add_parser("show", help="a stored profile, in its file's own structure").add_argument("name")
+    prs.add_parser("use", help="make a stored profile the axis's (idle only; survives a restart)").add_argument("name")
     return p
 
 
@@ -171,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                 return cmd_replay(c, args)
             elif args.command == "alive":
                 _print({"axes": c.alive()}, args.json)
+            elif args.command == "profile":
+                return cmd_profile(c, args)
     except ClientError as exc:
         print(f"piezoctl: {exc}" + (f" (field {exc.field})" if exc.field else ""), file=sys.stderr)
         return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED

@@ -108,6 +108,9 @@ class RunIndex:
                 runs[rid] = {"run_id": rid, "axis": doc.get("axis"), "trajectory": doc.get("trajectory"),
                              "start_unix": doc.get("start_unix"), "duration_s": doc.get("duration_s"),
                              "file": doc.get("file"), "outcome": "incomplete", "metrics": None, "ticks": None}
+                props = doc.get("properties") if isinstance(doc.get("properties"), dict) else {}
+                for k in ("profile", "profile_store_name"):  # the profile the run used
+                    runs[rid][k] = props.get(k)
             elif rid not in runs:
                 continue
             elif event == "ended":

@@ -38,3 +38,4 @@ rerun:
   max_total_gb: 20               # retention: the oldest recordings go above this total
   max_age_days: 90               # retention: recordings older than this go
 ring_seconds: 10
+profiles_dir: null               # the profile store (piezoctl profile): default <runs_dir>/<axis>/profiles

@@ -21,6 +21,7 @@ from piezod.bus.requests import (
     RunRequest,
     check_size,
     decode_cmd,
+    decode_profile,
     decode_run,
     decode_setpoint,
 )
@@ -33,7 +34,7 @@ def _run(payload):
     return decode_run(payload, now_unix_s=NOW)
 
 
-DECODERS = {"cmd": decode_cmd, "run": _run, "setpoint": decode_setpoint}
+DECODERS = {"cmd": decode_cmd, "run": _run, "setpoint": decode_setpoint, "profile": decode_profile}
 
 
 def answer(decoder, payload):
@@ -55,6 +56,13 @@ def assert_typed(decoder, value):
     elif decoder == "run":
         assert type(value) is RunRequest and type(value.trajectory) is dict
         assert value.start_at is None or (type(value.start_at) is float and math.isfinite(value.start_at))
+    elif decoder == "profile":
+        op, name = value
+        assert op in ("list", "show", "use")
+        if op == "list":
+            assert name is None
+        else:  # a store name, never a path
+            assert type(name) is str and 1 <= len(name) <= 128 and "/" not in name and not name.startswith(".")
     else:
         assert type(value) is float and math.isfinite(value)
 
@@ -92,7 +100,8 @@ def envelopes(draw):
     doc = {}
     if draw(st.integers(0, 3)):
         doc["schema"] = 1 if draw(st.booleans()) else draw(json_values)
-    fields = {"cmd": ["command"], "run": ["trajectory", "start_at"], "setpoint": ["position_nm"]}[key]
+    fields = {"cmd": ["command"], "run": ["trajectory", "start_at"], "setpoint": ["position_nm"],
+              "profile": ["op", "name"]}[key]
     for f in fields + ["extra"]:
         if draw(st.booleans()):
             doc[f] = draw(json_values)
@@ -126,7 +135,7 @@ def test_arbitrary_fields_in_the_right_envelope(case):
 
 @given(decoder=st.sampled_from(sorted(DECODERS)), text=deep_texts(), where=st.sampled_from(["top", "field"]))
 def test_deep_nesting_is_refused_whatever_its_shape(decoder, text, where):
-    field = {"cmd": "command", "run": "trajectory", "setpoint": "position_nm"}[decoder]
+    field = {"cmd": "command", "run": "trajectory", "setpoint": "position_nm", "profile": "name"}[decoder]
     payload = text if where == "top" else f'{{"schema": 1, "{field}": {text}}}'
     got = answer(decoder, payload.encode())
     assert_typed(decoder, got)
@@ -377,3 +386,25 @@ def test_the_trajectory_is_an_object(trajectory):
     with pytest.raises(RequestError) as err:
         _run(json.dumps({"schema": 1, "trajectory": trajectory}).encode())
     assert err.value.code == "bad_field" and err.value.field == "trajectory"
+
+
+@pytest.mark.parametrize(("doc", "want"), [
+    ({"schema": 1, "op": "list"}, ("list", None)),
+    ({"schema": 1, "op": "show", "name": "20261214T080102-001-stage"}, ("show", "20261214T080102-001-stage")),
+    ({"schema": 1, "op": "use", "name": "a"}, ("use", "a")),
+])
+def test_profile_requests(doc, want):
+    assert decode_profile(json.dumps(doc).encode()) == want
+
+
+@pytest.mark.parametrize(("doc", "field"), [
+    ({"schema": 1, "op": "use"}, "name"), ({"schema": 1, "op": "use", "name": "../x"}, "name"),
+    ({"schema": 1, "op": "use", "name": ".hidden"}, "name"), ({"schema": 1, "op": "use", "name": "a" * 129}, "name"),
+    ({"schema": 1, "op": "use", "name": "a/b"}, "name"), ({"schema": 1, "op": "show", "name": 7}, "name"),
+    ({"schema": 1, "op": "list", "name": "a"}, "name"), ({"schema": 1, "op": "delete", "name": "a"}, "op"),
+    ({"schema": 1}, "op"), ({"schema": 1, "op": "use", "name": "a", "path": "/etc"}, "path"),
+])
+def test_bad_profile_requests_name_the_field(doc, field):
+    with pytest.raises(RequestError) as exc:
+        decode_profile(json.dumps(doc).encode())
+    assert exc.value.code == "bad_field" and exc.value.field == field
