@@ -99,6 +99,13 @@ class RerunConfig(_Strict):
     max_age_days: float | None = Field(default=90.0, gt=0)  # retention: recordings older than this deleted
 
 
+class DriftConfig(_Strict):
+    """Model drift, watched per run (docs/daemon.md#model-drift): a run whose model error exceeds
+    ``factor`` times the profile's own fit RMSE raises a ``model_drift`` event."""
+
+    factor: float = Field(default=2.0, gt=1.0, le=1000.0)
+
+
 class DaemonConfig(_Strict):
     axis: str = Field(default="x", pattern=r"^[a-z0-9][a-z0-9_-]{0,31}$")
     driver: str = "sim"
@@ -115,6 +122,7 @@ class DaemonConfig(_Strict):
     ring_seconds: float = Field(default=10.0, ge=2.0, le=600)  # ≥ 4 run-logger passes: no sample lost to a pass
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
     supervision: SupervisionConfig = Field(default_factory=SupervisionConfig)
+    drift: DriftConfig = Field(default_factory=DriftConfig)
 
 
 def profiles_dir(cfg: DaemonConfig) -> Path:

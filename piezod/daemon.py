@@ -166,6 +166,7 @@ class Daemon:
         self.dt = 1.0 / cfg.rate_hz
         self.profile = load_profile(cfg.profile)
         self.swapping = threading.Event()  # a planned loop restart (profile use): not a death
+        self.model_drift: dict | None = None  # the last model_drift, until another profile is used
         self.limits = trajectory_limits(self.profile, self.dt, cfg.safety.slew_v_per_s, cfg.safety.position_limits_nm)
         self.driver_cls = None
         self.notifier = Notifier()
@@ -221,7 +222,7 @@ class Daemon:
             from piezod.runlog.logger import RunLogger
 
             self.logger = RunLogger(self.cfg, self.index, self.samples, self.runs, self.run_properties,
-                                    self.publish_event)
+                                    self.publish_event, watch=self.model_watch, on_logged=self.check_drift)
             self.event_listeners.append(self.logger.on_event)
             self.logger.start()
             # a crash's incomplete recordings get their footer in the background: READY does not wait
@@ -540,6 +541,37 @@ class Daemon:
             raise RequestError(REFUSAL_CODE[result], f"{name} refused: the daemon is {self.state_name()}")
         return {"ok": True, "command": name, "state": self.state_name()}
 
+    # -- model drift ----------------------------------------------------------------------------
+    def model_watch(self):
+        """A new run's model-error watch: FL's observer on a profile without a mode, else None."""
+        from piezod.runlog.drift import Watch
+        from piezod.runlog.logger import SETTLE_S
+
+        if self.cfg.controller.kind != "fl" or self.profile.dynamics.mode is not None:
+            return None
+        return Watch(self.profile, self.dt, SETTLE_S)
+
+    def fit_rmse_nm(self) -> float | None:
+        """The profile's own fit RMSE [nm] (its provenance), or None."""
+        fit = (self.profile.provenance or {}).get("fit") or {}
+        v = fit.get("rmse_nm")
+        return float(v) if isinstance(v, int | float) and math.isfinite(v) and v > 0 else None
+
+    def check_drift(self, run_id: str, metrics: dict) -> None:
+        """After a run: its model error against factor × the profile's fit RMSE (docs/daemon.md#model-drift)."""
+        model, fit = metrics.get("model_rms_nm"), self.fit_rmse_nm()
+        if model is None or fit is None:
+            return
+        limit = self.cfg.drift.factor * fit
+        if model > limit:
+            self.model_drift = {"run_id": run_id, "model_rms_nm": model, "fit_rmse_nm": fit, "ratio": model / fit,
+                                "limit_nm": limit, "profile": self.profile.name}
+            text = (f"run {run_id}: the model error is {model:.3g} nm rms, {model / fit:.2g} x the profile's fit "
+                    f"({fit:.3g} nm; limit {self.cfg.drift.factor:g} x): the actuator has drifted from profile "
+                    f"{self.profile.name}; recalibrate")
+            log.warning("%s", text)
+            self.publish_event({"kind": "model_drift", "run_id": run_id, **self.model_drift, "text": text})
+
     # -- the profile store ----------------------------------------------------------------------
     def profile_request(self, op: str, name: str | None) -> dict:
         """list | show NAME | use NAME (docs/daemon.md#the-profile-store)."""
@@ -573,7 +605,7 @@ class Daemon:
             self._restart_loop_with(new_cfg, old_cfg)
             self.profile, self.limits, self.controller_desc = profile, limits, desc
             self.store.set_active(name)
-            self.active_name, self.store_warning = name, None
+            self.active_name, self.store_warning, self.model_drift = name, None, None
         self.publish_event({"kind": "profile", "run_id": None, "from": old_name, "to": profile.name, "name": name,
                             "text": f"profile {name} ({profile.name}) in use; the loop restarted on it"})
         log.info("profile %s (%s) in use", name, profile.name)
@@ -749,6 +781,7 @@ class Daemon:
             "axis": self.cfg.axis, "version": __version__, "state": self.state_name(st), "fault": fault_doc,
             "profile": self.profile.name, "driver": self.cfg.driver, "rate_hz": self.cfg.rate_hz,
             "profile_store": {"dir": str(self.store.dir), "active": self.active_name, "warning": self.store_warning},
+            "model_drift": self.model_drift,
             "controller": {"kind": self.cfg.controller.kind},
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
             "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,

@@ -34,8 +34,10 @@ SETTLE_S = 0.02  # metrics leave out the first 20 ms (the initial transient)
 
 
 class _Open:
-    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float) -> None:
+    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float, watch=None) -> None:
+        """watch: the run's model-error watch (``piezod.runlog.drift.Watch``) or None."""
         self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
+        self.watch = watch
         self.ticks = 0
         self.sq = 0.0
         self.n_err = 0
@@ -50,17 +52,25 @@ class _Open:
             self.n_err += e.size
             self.max_err = max(self.max_err, float(np.max(np.abs(e))))
         self.peak_v = max(self.peak_v, float(np.max(np.abs(cols["voltage_v"]))))
+        if self.watch is not None:
+            self.watch.add(cols["t_s"], cols["voltage_v"], cols["z"], cols["position_nm"], cols["setpoint_nm"])
 
     def metrics(self) -> dict:
-        return {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
-                "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v,
-                "metrics_from_s": SETTLE_S}
+        doc = {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
+               "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v,
+               "metrics_from_s": SETTLE_S}
+        if self.watch is not None:
+            doc["model_rms_nm"] = self.watch.rms_nm
+        return doc
 
 
 class RunLogger(threading.Thread):
-    def __init__(self, cfg, index: RunIndex, source, runs: RunRegistry, properties, publish) -> None:
+    def __init__(self, cfg, index: RunIndex, source, runs: RunRegistry, properties, publish, watch=None,
+                 on_logged=None) -> None:
         """cfg: the daemon's config (axis, rerun, rate); source: the sample source; runs: the run
-        registry; properties(): the recording properties common to every run; publish(doc): events."""
+        registry; properties(): the recording properties common to every run; publish(doc): events;
+        watch(): a new run's model-error watch (``piezod.runlog.drift.Watch``) or None;
+        on_logged(run_id, metrics): a run's figures are final."""
         super().__init__(name="run-logger", daemon=True)
         self.cfg = cfg.rerun
         self.axis = cfg.axis
@@ -69,6 +79,8 @@ class RunLogger(threading.Thread):
         self.runs = runs
         self.properties = properties
         self.publish = publish
+        self.watch = watch or (lambda: None)
+        self.on_logged = on_logged
         self.open: dict[int, _Open] = {}
         self.events: queue.Queue = queue.Queue()
         self.stopping = threading.Event()
@@ -192,7 +204,7 @@ class RunLogger(threading.Thread):
         rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.axis, props, t0,
                           live_url=self.cfg.live_url)
         rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
-        o = _Open(num, rec, info.run_id, t0)
+        o = _Open(num, rec, info.run_id, t0, self.watch())
         self.open[num] = o
         return o
 
@@ -236,6 +248,11 @@ class RunLogger(threading.Thread):
         except OSError as exc:
             log.error("run index not written for %s: %s", o.run_id, exc)
         self.runs.logged(num, metrics, o.ticks)
+        if self.on_logged is not None:
+            try:
+                self.on_logged(o.run_id, metrics)
+            except Exception:  # noqa: BLE001 - a consumer of the figures must never stop the recording
+                log.exception("on_logged(%s)", o.run_id)
         self._retain()
 
     def stop(self) -> None:

@@ -39,3 +39,5 @@ rerun:
   max_age_days: 90               # retention: recordings older than this go
 ring_seconds: 10
 profiles_dir: null               # the profile store (piezoctl profile): default <runs_dir>/<axis>/profiles
+drift:
+  factor: 2                      # model_drift when a run's model error exceeds this x the profile's fit RMSE

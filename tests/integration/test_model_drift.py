@@ -1,0 +1,81 @@
+"""Model drift, watched: a daemon on the drifting sim (the twin's κw steps +20 % at 5 s of loop
+time, as from a temperature rise) runs a trapezoid before and after; the run after the step raises
+``model_drift`` with its figures, status shows it, and using a profile of the drifted device
+clears it and brings the model error back to the sensor's noise."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import pytest
+
+from piezod.client import Client
+from piezod.model.params import NormalizedParams
+from piezod.model.profile import load_profile, write_profile
+
+STEP_S = 5.0
+FIT_NM = 0.334  # what piezocal identify leaves on the sim twin: the MSN-400 emulator's 1/3 nm noise
+SIGMA = 1.0 / 3.0
+
+
+def with_fit(profile, name):
+    return dataclasses.replace(profile, name=name, provenance={"fit": {"rmse_nm": FIT_NM}})
+
+
+def drifted(profile):
+    q = profile.params.normalized()
+    moved = NormalizedParams(rho=q.rho, sigma=q.sigma, n=q.n, kappa_x=q.kappa_x, kappa_w=1.2 * q.kappa_w)
+    return dataclasses.replace(profile, params=moved.paper())
+
+
+def metrics_of(c, run_id, timeout_s=20.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        entry = next((e for e in c.runs() if e["run_id"] == run_id), None)
+        if entry is not None and entry["metrics"] is not None:
+            return entry["metrics"]
+        time.sleep(0.05)
+    raise AssertionError(f"no metrics for {run_id} within {timeout_s} s")
+
+
+def past_the_step(d, timeout_s=60.0):
+    """Wait until the loop's clock (ticks / rate, a lower bound) is past the step."""
+    deadline = time.monotonic() + timeout_s
+    while d.status()["loop"]["ticks"] / 10_000 < STEP_S + 0.2:
+        assert time.monotonic() < deadline, "the loop did not reach the step"
+        time.sleep(0.05)
+
+
+def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_factory, tmp_path):
+    twin = load_profile("sim-twin")
+    store = tmp_path / "store"
+    store.mkdir()
+    write_profile(tmp_path / "twin.yaml", with_fit(twin, "twin"))
+    write_profile(store / "twin-warm.yaml", with_fit(drifted(twin), "twin-warm"))
+    d = daemon_factory({"profile": str(tmp_path / "twin.yaml"), "profiles_dir": str(store),
+                        "driver_config": {"faults": [{"kind": "parameter_step", "start_s": STEP_S,
+                                                      "kappa_w_factor": 1.2}]}})
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        before = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+        assert before.finished
+        t_end = before.end_event["t_s"]
+        assert t_end < STEP_S, f"the first run ended at {t_end:.2f} s of loop time, after the step"
+        m = metrics_of(c, before.run["run_id"])
+        assert m["model_rms_nm"] < 1.5 * SIGMA  # the exact profile: the sensor's noise
+        assert d.status()["model_drift"] is None
+        past_the_step(d)
+        after = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+        ev = d.wait_event(lambda e: e["kind"] == "model_drift", 30)
+        assert ev["run_id"] == after.run["run_id"] and ev["ratio"] > 5 and ev["fit_rmse_nm"] == pytest.approx(FIT_NM)
+        assert "recalibrate" in ev["text"]
+        st = d.status()["model_drift"]
+        assert st["run_id"] == after.run["run_id"] and st["model_rms_nm"] > 5 * FIT_NM
+        c.profile_use("twin-warm")
+        assert d.status()["model_drift"] is None and d.status()["profile"] == "twin-warm"
+        past_the_step(d)  # the new loop reopened the sim: its clock, and so the step, start again
+        again = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+        m3 = metrics_of(c, again.run["run_id"])
+        assert m3["model_rms_nm"] < 1.5 * SIGMA
+        assert d.status()["model_drift"] is None
+    assert d.terminate(timeout_s=10.0) == 0
