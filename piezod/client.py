@@ -162,6 +162,16 @@ class Client:
     def stop(self) -> dict:
         return self.command("stop")
 
+    def calibrate(self, range_v: tuple[float, float] | None = None, cycles: int | None = None,
+                  points: int | None = None, rate_hz: float | None = None, seed: int | None = None) -> dict:
+        """Start a calibration (idle only): the accepted run, with ``calibration: collecting``; then
+        events ``calibration`` (phase, iteration, iters, best_rmse_nm) and one of
+        ``calibration_done`` (name: the stored profile), ``calibration_rejected``,
+        ``calibration_failed``, ``calibration_cancelled``."""
+        doc = {k: v for k, v in (("range_v", None if range_v is None else list(range_v)), ("cycles", cycles),
+                                 ("points", points), ("rate_hz", rate_hz), ("seed", seed)) if v is not None}
+        return self.request(keys.CALIBRATE, doc)
+
     def profiles(self) -> dict:
         """The axis's profile store: {dir, active, running, profiles: [{name, active, ok, error,
         profile, source, date, fit, mode}]}."""

@@ -167,6 +167,10 @@ class Daemon:
         self.profile = load_profile(cfg.profile)
         self.swapping = threading.Event()  # a planned loop restart (profile use): not a death
         self.model_drift: dict | None = None  # the last model_drift, until another profile is used
+        self.calibration: dict | None = None  # the calibration in progress (status), or None
+        self.cal_lock = threading.Lock()
+        self.cal_logged: dict[str, threading.Event] = {}  # run_id → set when its recording is final
+        self.cal_worker = None
         self.limits = trajectory_limits(self.profile, self.dt, cfg.safety.slew_v_per_s, cfg.safety.position_limits_nm)
         self.driver_cls = None
         self.notifier = Notifier()
@@ -222,7 +226,7 @@ class Daemon:
             from piezod.runlog.logger import RunLogger
 
             self.logger = RunLogger(self.cfg, self.index, self.samples, self.runs, self.run_properties,
-                                    self.publish_event, watch=self.model_watch, on_logged=self.check_drift)
+                                    self.publish_event, watch=self.model_watch, on_logged=self.on_run_logged)
             self.event_listeners.append(self.logger.on_event)
             self.logger.start()
             # a crash's incomplete recordings get their footer in the background: READY does not wait
@@ -502,31 +506,36 @@ class Daemon:
                 ref = validate(traj, self.limits)  # the very samples the loop follows
             except TrajectoryError as exc:
                 raise RequestError("trajectory", str(exc), f"trajectory.{exc.field}") from None
-            n_ticks = ref.size - 1
-            self.run_num += 1
-            num = self.run_num
-            run_id = f"{self.cfg.axis}-{time.strftime('%Y%m%dT%H%M%S')}-{num:04d}"
-            info = RunInfo(run_id=run_id, num=num, spec=traj.spec(), duration_s=traj.duration_s, ticks=n_ticks)
-            self.runs.add(info)
-            half = self.link.daemon.write_reference(ref)
-            try:
-                result = self.command(CommandRecord(Command.RUN, num, half, ref.size,
-                                                    math.nan if start_at is None else float(start_at)))
-            except RequestError:
-                self.runs.remove(num)
-                raise
-            if result is not Refusal.OK:
-                self.runs.remove(num)
-                raise RequestError(REFUSAL_CODE[result], f"run refused: the daemon is {self.state_name()}")
+            return self._submit(ref, traj.spec(), traj.duration_s, start_at)
+
+    def _submit(self, ref: np.ndarray, spec: dict, duration_s: float, start_at: float | None,
+                playback: bool = False) -> dict:
+        """Hand a checked reference to the loop as a run (run_lock held)."""
+        n_ticks = ref.size - 1
+        self.run_num += 1
+        num = self.run_num
+        run_id = f"{self.cfg.axis}-{time.strftime('%Y%m%dT%H%M%S')}-{num:04d}"
+        info = RunInfo(run_id=run_id, num=num, spec=spec, duration_s=duration_s, ticks=n_ticks)
+        self.runs.add(info)
+        half = self.link.daemon.write_reference(ref)
+        try:
+            result = self.command(CommandRecord(Command.RUN, num, half, ref.size,
+                                                math.nan if start_at is None else float(start_at), playback))
+        except RequestError:
+            self.runs.remove(num)
+            raise
+        if result is not Refusal.OK:
+            self.runs.remove(num)
+            raise RequestError(REFUSAL_CODE[result], f"run refused: the daemon is {self.state_name()}")
         if self.cfg.rerun.enabled:
             try:
-                self.index.started(run_id, self.cfg.axis, info.spec, traj.duration_s,
+                self.index.started(run_id, self.cfg.axis, info.spec, duration_s,
                                    {"profile": self.profile.name, "profile_file": self.cfg.profile,
                                     "profile_store_name": self.active_name, "controller": self.controller_desc})
             except OSError as exc:
                 self.warn("index", f"run index not written for {run_id}: {exc}")
-        return {"ok": True, "run_id": run_id, "start_at": start_at, "duration_s": traj.duration_s,
-                "ticks": n_ticks, "trajectory": traj.spec(),
+        return {"ok": True, "run_id": run_id, "start_at": start_at, "duration_s": duration_s,
+                "ticks": n_ticks, "trajectory": spec,
                 "file": str(self.index.rrd_path(run_id)) if self.cfg.rerun.enabled else None}
 
     def simple_command(self, name: str) -> dict:
@@ -536,6 +545,8 @@ class Daemon:
             return self.estop()
         if name == "reset" and self.loop_dead:
             return self.restart_loop()
+        if name == "stop" and self.cancel_calibration():
+            return {"ok": True, "command": name, "state": self.state_name(), "calibration": "cancelled"}
         result = self.command(CommandRecord(COMMANDS[name]))
         if result is not Refusal.OK:
             raise RequestError(REFUSAL_CODE[result], f"{name} refused: the daemon is {self.state_name()}")
@@ -557,6 +568,13 @@ class Daemon:
         v = fit.get("rmse_nm")
         return float(v) if isinstance(v, int | float) and math.isfinite(v) and v > 0 else None
 
+    def on_run_logged(self, run_id: str, metrics: dict) -> None:
+        """A run's recording and figures are final (the run logger's thread)."""
+        ev = self.cal_logged.get(run_id)
+        if ev is not None:
+            ev.set()
+        self.check_drift(run_id, metrics)
+
     def check_drift(self, run_id: str, metrics: dict) -> None:
         """After a run: its model error against factor × the profile's fit RMSE (docs/daemon.md#model-drift)."""
         model, fit = metrics.get("model_rms_nm"), self.fit_rmse_nm()
@@ -571,6 +589,141 @@ class Daemon:
                     f"{self.profile.name}; recalibrate")
             log.warning("%s", text)
             self.publish_event({"kind": "model_drift", "run_id": run_id, **self.model_drift, "text": text})
+
+    # -- calibration ----------------------------------------------------------------------------
+    def calibrate(self, req) -> dict:
+        """Play the identification excitation open loop as a run, then identify it in a worker
+        process (piezod.runlog.calibration); progress and the result as events. Idle only."""
+        from piezod.identify.data import excitation
+
+        if not self.cfg.rerun.enabled:
+            raise RequestError("not_applicable", "calibrate needs rerun.enabled: the data is read back from the "
+                               "run's recording")
+        with self.cal_lock:
+            if self.calibration is not None:
+                raise RequestError("busy", f"calibrate refused: calibration {self.calibration['run_id']} is "
+                                   f"{self.calibration['phase']}")
+        d = self.link.daemon
+        v_lo, v_hi = d.get("volt_lo_v"), d.get("volt_hi_v")
+        lo, hi = req.range_v if req.range_v is not None else (v_lo, v_hi)
+        if not (v_lo <= lo < hi <= v_hi):
+            raise RequestError("bad_field", f"range_v [{lo:g}, {hi:g}] V is outside the axis's output range "
+                               f"[{v_lo:g}, {v_hi:g}] V (the driver's and the profile's)", "range_v")
+        hold = round(self.cfg.rate_hz / req.rate_hz)
+        if not (hold >= 1 and abs(hold * req.rate_hz - self.cfg.rate_hz) <= 1e-6 * self.cfg.rate_hz):
+            raise RequestError("bad_field", f"rate_hz {req.rate_hz:g}: needs the loop rate {self.cfg.rate_hz:g} Hz "
+                               "divided by a whole number (each sample is held for whole ticks)", "rate_hz")
+        wave = excitation(lo, hi, req.cycles, req.points)
+        ref = np.concatenate([wave[:1], np.repeat(wave, hold)])
+        if ref.size - 1 > 3600 * self.cfg.rate_hz:
+            raise RequestError("bad_field", f"{ref.size - 1} ticks: a calibration longer than an hour", "points")
+        spec = {"kind": "calibration", "range_v": [lo, hi], "cycles": req.cycles, "points": req.points,
+                "rate_hz": req.rate_hz, "seed": req.seed}
+        with self.run_lock:
+            if (busy := self.busy_reason()) is not None:
+                raise RequestError(busy.code, "calibrate refused: " + busy.message.removeprefix("run refused: "))
+            with self.cal_lock:
+                accepted = self._submit(ref, spec, (ref.size - 1) / self.cfg.rate_hz, None, playback=True)
+                run_id = accepted["run_id"]
+                self.cal_logged[run_id] = threading.Event()
+                self.calibration = {"run_id": run_id, "phase": "collecting", "iteration": 0, "iters": 40,
+                                    "best_rmse_nm": None}
+        settings = {"piezoctl": "calibrate", "range_v": [lo, hi], "cycles": req.cycles, "points": req.points,
+                    "rate_hz": req.rate_hz, "seed": req.seed, "iters": 40, "driver": self.cfg.driver,
+                    "driver_config": self.cfg.driver_config}
+        threading.Thread(target=self._calibration, args=(run_id, hold, settings), name="calibration",
+                         daemon=True).start()
+        self.publish_event({"kind": "calibration", "run_id": run_id, "phase": "collecting",
+                            "text": f"calibration {run_id}: collecting ({accepted['duration_s']:.3g} s)"})
+        return {**accepted, "calibration": "collecting"}
+
+    def _cal_event(self, run_id: str, kind: str, /, **doc) -> None:
+        self.publish_event({"kind": kind, "run_id": run_id, **doc})
+
+    def _calibration(self, run_id: str, hold: int, settings: dict) -> None:
+        from piezod.runlog.calibration import identify_run
+
+        try:
+            ev = self.cal_logged[run_id]
+            while not ev.wait(0.2):
+                if self.stop_event.is_set():
+                    return
+            info = next((r for r in self.runs.all() if r.run_id == run_id), None)
+            if info is None or info.state != "finished":
+                why = info.outcome if info is not None else "the run is gone"
+                self._cal_event(run_id, "calibration_cancelled", text=f"calibration {run_id}: the excitation did "
+                                f"not finish ({why}); nothing identified")
+                return
+            with self.cal_lock:
+                if self.calibration is None:  # cancelled meanwhile
+                    return
+                self.calibration["phase"] = "identifying"
+                ctx = mp.get_context("spawn")
+                conn, child = ctx.Pipe(duplex=False)
+                self.cal_worker = ctx.Process(
+                    target=identify_run, args=(self.cfg.runs_dir, self.cfg.axis, run_id, hold, settings,
+                                               str(self.store.dir), child),
+                    name=f"piezod-calibrate-{self.cfg.axis}", daemon=True)
+                self.cal_worker.start()
+                child.close()
+            self._cal_event(run_id, "calibration", phase="identifying",
+                            text=f"calibration {run_id}: identifying (PSO + polish) in a worker process")
+            result = None
+            while result is None:
+                try:
+                    if not conn.poll(0.2):
+                        if not self.cal_worker.is_alive() and not conn.poll():
+                            break
+                        continue
+                    msg = conn.recv()
+                except (EOFError, OSError):
+                    break
+                if msg[0] == "progress":
+                    _, i, iters, best = msg
+                    with self.cal_lock:
+                        if self.calibration is not None:
+                            self.calibration.update(iteration=i, iters=iters, best_rmse_nm=best)
+                    self._cal_event(run_id, "calibration", phase="identifying", iteration=i, iters=iters,
+                                    best_rmse_nm=best)
+                else:
+                    result = msg
+            self.cal_worker.join(timeout=5)
+            if result is None:
+                cancelled = self.calibration is None
+                kind = "calibration_cancelled" if cancelled else "calibration_failed"
+                text = "cancelled by stop" if cancelled else f"the worker ended without a result (exit code " \
+                                                               f"{self.cal_worker.exitcode})"
+                self._cal_event(run_id, kind, text=f"calibration {run_id}: {text}")
+            elif result[0] == "done":
+                doc = result[1]
+                self._cal_event(run_id, "calibration_done", **doc, text=f"calibration {run_id}: profile "
+                                f"{doc['name']} stored (fit {doc['fit']['rmse_nm']:.4g} nm, class {doc['class']}); "
+                                f"piezoctl profile use {doc['name']}")
+            elif result[0] == "rejected":
+                doc = result[1]
+                self._cal_event(run_id, "calibration_rejected", **doc, text=f"calibration {run_id}: the profile "
+                                f"failed the check ({doc['reason']}); kept for inspection in {doc['kept']}, "
+                                "not offered")
+            else:
+                self._cal_event(run_id, "calibration_failed", text=f"calibration {run_id}: {result[1]}")
+        except Exception as exc:  # noqa: BLE001 - a calibration's defect must not touch the axis
+            log.exception("calibration %s", run_id)
+            self._cal_event(run_id, "calibration_failed", text=f"calibration {run_id}: {type(exc).__name__}: {exc}")
+        finally:
+            with self.cal_lock:
+                if self.calibration is not None and self.calibration["run_id"] == run_id:
+                    self.calibration = None
+                self.cal_logged.pop(run_id, None)
+                self.cal_worker = None
+
+    def cancel_calibration(self) -> bool:
+        """stop during a calibration's identification: the worker is terminated. True if one was."""
+        with self.cal_lock:
+            if self.calibration is None or self.calibration["phase"] != "identifying" or self.cal_worker is None:
+                return False
+            self.calibration = None
+            self.cal_worker.terminate()
+            return True
 
     # -- the profile store ----------------------------------------------------------------------
     def profile_request(self, op: str, name: str | None) -> dict:
@@ -782,6 +935,7 @@ class Daemon:
             "profile": self.profile.name, "driver": self.cfg.driver, "rate_hz": self.cfg.rate_hz,
             "profile_store": {"dir": str(self.store.dir), "active": self.active_name, "warning": self.store_warning},
             "model_drift": self.model_drift,
+            "calibration": None if self.calibration is None else dict(self.calibration),
             "controller": {"kind": self.cfg.controller.kind},
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
             "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,

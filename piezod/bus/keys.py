@@ -10,5 +10,5 @@ def key(axis: str, leaf: str) -> str:
     return f"piezod/{axis}/{leaf}"
 
 
-STATUS, ALIVE, RUN, CMD, SETPOINT, TELEMETRY, EVENTS, RUNS, PROFILE = (
-    "status", "alive", "run", "cmd", "setpoint", "telemetry", "events", "runs", "profile")
+STATUS, ALIVE, RUN, CMD, SETPOINT, TELEMETRY, EVENTS, RUNS, PROFILE, CALIBRATE = (
+    "status", "alive", "run", "cmd", "setpoint", "telemetry", "events", "runs", "profile", "calibrate")

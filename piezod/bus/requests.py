@@ -66,7 +66,7 @@ MAX_PROFILE_BYTES = 4 * 1024
 
 __all__ = ["COMMANDS", "MAX_CMD_BYTES", "MAX_RUN_BYTES", "MAX_RUN_VALUES", "MAX_SETPOINT_BYTES", "START_AT_AHEAD_S",
            "START_AT_PAST_S", "RequestError", "RunRequest", "check_size", "decode_cmd", "decode_run",
-           "decode_setpoint", "decode_profile", "max_bytes"]
+           "decode_setpoint", "decode_profile", "decode_calibrate", "CalibrateRequest", "max_bytes"]
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ class RunRequest:
 def max_bytes(key: str) -> int:
     """The byte limit of a key's messages: ``cmd``, ``run`` or ``setpoint``."""
     limits = {keys.CMD: MAX_CMD_BYTES, keys.RUN: MAX_RUN_BYTES, keys.SETPOINT: MAX_SETPOINT_BYTES,
-              keys.PROFILE: MAX_PROFILE_BYTES}
+              keys.PROFILE: MAX_PROFILE_BYTES, keys.CALIBRATE: MAX_PROFILE_BYTES}
     if key not in limits:
         raise RequestError("bad_request", f"no request is taken on {key!r}")
     return limits[key]
@@ -148,6 +148,48 @@ def decode_cmd(payload: Any) -> str:
         raise RequestError("unknown_command", f"unknown command {brief(name)}; known: {', '.join(COMMANDS)}",
                            "command")
     return name
+
+
+@dataclass(frozen=True)
+class CalibrateRequest:
+    """A decoded calibrate request (docs/protocol.md): range_v [V] (None: the axis's), cycles,
+    points per full-range sweep, rate_hz [Hz] (each sample held 1/rate_hz), seed (the swarm's)."""
+
+    range_v: tuple[float, float] | None = None
+    cycles: int = 2
+    points: int = 1000
+    rate_hz: float = 1000.0
+    seed: int = 0
+
+
+def _int(name: str, v: Any, lo: int, hi: int) -> int:
+    if type(v) is not int or not lo <= v <= hi:
+        raise RequestError("bad_field", f"{name}: an integer in [{lo}, {hi}] is needed, got {_kind(v)} {brief(v)}",
+                           name)
+    return v
+
+
+def decode_calibrate(payload: Any) -> CalibrateRequest:
+    """``{"schema": 1, "range_v": [LO, HI], "cycles": N, "points": P, "rate_hz": R, "seed": S}``, every
+    field but schema optional → CalibrateRequest. range_v: two finite numbers LO < HI; cycles 1–100;
+    points 50–100000; rate_hz finite > 0 (the daemon checks it against its loop rate); seed
+    0–2**31. At most ``MAX_PROFILE_BYTES``. Raises RequestError (``bad_field`` naming the field)."""
+    doc = _envelope(keys.CALIBRATE, payload, ("schema", "range_v", "cycles", "points", "rate_hz", "seed"), ())
+    rng = doc.get("range_v")
+    if rng is not None:
+        if type(rng) is not list or len(rng) != 2:
+            raise RequestError("bad_field", f"range_v: [LO, HI] in volts is needed, got {_kind(rng)} {brief(rng)}",
+                               "range_v")
+        lo, hi = _number("range_v", rng[0]), _number("range_v", rng[1])
+        if not lo < hi:
+            raise RequestError("bad_field", f"range_v: needs LO < HI, got [{lo:g}, {hi:g}]", "range_v")
+        rng = (lo, hi)
+    rate = _number("rate_hz", doc["rate_hz"]) if "rate_hz" in doc else 1000.0
+    if not rate > 0:
+        raise RequestError("bad_field", f"rate_hz: needs rate_hz > 0, got {rate:g}", "rate_hz")
+    return CalibrateRequest(range_v=rng, cycles=_int("cycles", doc.get("cycles", 2), 1, 100),
+                            points=_int("points", doc.get("points", 1000), 50, 100_000), rate_hz=rate,
+                            seed=_int("seed", doc.get("seed", 0), 0, 2**31))
 
 
 def decode_profile(payload: Any) -> tuple[str, str | None]:

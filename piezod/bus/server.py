@@ -27,7 +27,7 @@ import zenoh
 
 from piezod.bus import keys, telemetry
 from piezod.bus.codec import RequestError, encode
-from piezod.bus.requests import decode_cmd, decode_profile, decode_run, decode_setpoint
+from piezod.bus.requests import decode_calibrate, decode_cmd, decode_profile, decode_run, decode_setpoint
 from piezod.bus.session import open_session
 from piezod.errors import PiezodError
 from piezod.runtime.ring import COLUMNS as RING_COLUMNS
@@ -53,6 +53,7 @@ class Control(Protocol):
     def simple_command(self, name: str) -> dict: ...
     def put_setpoint(self, position_nm: float) -> None: ...
     def profile_request(self, op: str, name: str | None) -> dict: ...
+    def calibrate(self, req) -> dict: ...
     def warn(self, kind: str, text: str) -> None: ...
 
 
@@ -100,8 +101,8 @@ class BusServer:
         s = self.session
         self.events_pub = s.declare_publisher(self.k(keys.EVENTS))
         self.queryables = [s.declare_queryable(self.k(leaf))
-                           for leaf in (keys.STATUS, keys.RUNS, keys.RUN, keys.CMD, keys.PROFILE)]
-        q_status, q_runs, q_run, q_cmd, q_profile = self.queryables
+                           for leaf in (keys.STATUS, keys.RUNS, keys.RUN, keys.CMD, keys.PROFILE, keys.CALIBRATE)]
+        q_status, q_runs, q_run, q_cmd, q_profile, q_calibrate = self.queryables
         self.setpoint_sub = s.declare_subscriber(self.k(keys.SETPOINT), zenoh.handlers.RingChannel(1))
         # telemetry: reliable, and blocking rather than dropping under congestion — every sample once
         self.telemetry_pub = s.declare_publisher(
@@ -111,6 +112,8 @@ class BusServer:
         self._thread(self._serve, "zenoh-runs", q_runs, lambda q: {"runs": self.control.runs_index()})
         self._thread(self._serve, "zenoh-run", q_run, self._run)
         self._thread(self._serve, "zenoh-profile", q_profile, self._profile)
+        self._thread(self._serve, "zenoh-calibrate", q_calibrate,
+                     lambda q: self.control.calibrate(decode_calibrate(_payload(q))))
         self._thread(self._dispatch_cmd, "zenoh-cmd", q_cmd)
         self._thread(self._cmd_worker, "cmd-worker")
         self._thread(self._setpoints, "zenoh-setpoint")

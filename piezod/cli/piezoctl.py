@@ -122,6 +122,56 @@ def cmd_replay(c, args) -> int:
     return EXIT_FAILED
 
 
+CAL_END = ("calibration_done", "calibration_rejected", "calibration_failed", "calibration_cancelled")
+
+
+def cmd_calibrate(c, args) -> int:
+    """Start a calibration and follow it to its end: a progress bar (tqdm) of the collect, then of
+    the swarm's iterations with the best RMSE; exit 0 with a stored profile, 1 when it was rejected,
+    failed or cancelled."""
+    import queue
+
+    from tqdm import tqdm
+
+    range_v = None
+    if args.range:
+        lo, hi = (float(v) for v in args.range.split(":"))
+        range_v = (lo, hi)
+    events: queue.Queue = queue.Queue()
+    sub = c.on_events(events.put)
+    try:
+        acc = c.calibrate(range_v, args.cycles, args.points, args.rate, args.seed)
+        run_id = acc["run_id"]
+        if not args.json:
+            print(f"calibration {run_id}: collecting {acc['duration_s']:.3g} s of excitation, open loop",
+                  file=sys.stderr)
+        bar = None
+        while True:
+            try:
+                ev = events.get(timeout=max(60.0, 3 * acc["duration_s"]))
+            except queue.Empty:
+                print(f"piezoctl: no calibration event for {run_id} for a long time; see status", file=sys.stderr)
+                return EXIT_FAILED
+            if ev.get("run_id") != run_id:
+                continue
+            if ev["kind"] == "calibration" and ev.get("iteration") and not args.json:
+                if bar is None:
+                    bar = tqdm(total=ev["iters"], desc="identifying", unit="it", file=sys.stderr)
+                bar.n = ev["iteration"]
+                bar.set_postfix_str(f"best {ev['best_rmse_nm']:.4g} nm")
+                bar.refresh()
+            if ev["kind"] in CAL_END:
+                if bar is not None:
+                    bar.close()
+                _print(ev, args.json) if args.json else print(ev["text"])
+                return EXIT_OK if ev["kind"] == "calibration_done" else EXIT_FAILED
+    finally:
+        try:
+            sub.undeclare()
+        except Exception:  # noqa: BLE001 - the session may already be closing
+            pass
+
+
 def cmd_profile(c, args) -> int:
     if args.profile_op == "list":
         doc = c.profiles()
@@ -172,6 +222,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--print", action="store_true", help="print the command instead of running it")
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     sub.add_parser("alive", help="the axes whose daemons are up")
+    cal = sub.add_parser("calibrate", help="identify a profile through the daemon: excitation, PSO, check, store")
+    cal.add_argument("--range", metavar="LO:HI", help="voltage range [V] (default: the axis's output range)")
+    cal.add_argument("--cycles", type=int, help="full-range cycles before the minor loops (default 2)")
+    cal.add_argument("--points", type=int, help="samples per full-range sweep (default 1000)")
+    cal.add_argument("--rate", type=float, metavar="HZ", help="sample rate of the excitation (default 1000)")
+    cal.add_argument("--seed", type=int, help="the swarm's seed (default 0)")
     pr = sub.add_parser("profile", help="the axis's profile store: list, show NAME, use NAME")
     prs = pr.add_subparsers(dest="profile_op", required=True)
     prs.add_parser("list", help="the stored profiles, the active one marked")
@@ -203,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
                 _print({"axes": c.alive()}, args.json)
             elif args.command == "profile":
                 return cmd_profile(c, args)
+            elif args.command == "calibrate":
+                return cmd_calibrate(c, args)
     except ClientError as exc:
         print(f"piezoctl: {exc}" + (f" (field {exc.field})" if exc.field else ""), file=sys.stderr)
         return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED

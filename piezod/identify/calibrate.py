@@ -96,7 +96,7 @@ def quiet_noise_floor_nm(y_nm: np.ndarray) -> float:
 
 def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float | None = None,
                      particles: int = 30, iters: int = 40, seed: int = 0, verbose: bool = False,
-                     model: str = "static") -> Identification:
+                     model: str = "static", progress=None) -> Identification:
     """Identify a Bouc–Wen parameter set from ``data`` (x: voltage_v [V], y: displacement_nm [nm]).
 
     model: "static" (seed eq. 1, rate independent) or "dynamic" (hysteresis then one mechanical
@@ -132,7 +132,7 @@ def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float
         q = params.normalized()
         report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
     elif space == "normalized":
-        res = identify(x, y, n_fixed, particles, iters, seed, verbose=verbose)
+        res = identify(x, y, n_fixed, particles, iters, seed, verbose=verbose, progress=progress)
         q = res.polished.params
         params = q.paper()
         rmse = res.polished.rmse_nm

@@ -170,7 +170,19 @@ def _pyswarms_logging():
             os.environ[LOG_CFG] = before
 
 
-def _pso(cost, dims: int, particles: int, iters: int, seed: int, verbose: bool):
+def _pso(cost, dims: int, particles: int, iters: int, seed: int, verbose: bool, progress=None):
+    """progress(iteration, best_cost): called after every iteration's cost (the swarm's best so far)."""
+    if progress is not None:
+        inner, state = cost, {"i": 0, "best": math.inf}
+
+        def cost(u):  # noqa: F811 - the same cost, reporting each iteration
+            c = inner(u)
+            state["i"] += 1
+            finite = c[np.isfinite(c)]
+            if finite.size:
+                state["best"] = min(state["best"], float(finite.min()))
+            progress(state["i"], state["best"])
+            return c
     np.random.seed(seed)  # noqa: NPY002 - pyswarms draws from the global generator and has no seed argument
     lb, ub = np.zeros(dims), np.ones(dims)
     with _pyswarms_logging():  # pyswarms builds Reporters on import too
@@ -183,9 +195,11 @@ def _pso(cost, dims: int, particles: int, iters: int, seed: int, verbose: bool):
 
 
 def identify(x_v, y_nm, n_fixed: float | None = None, particles: int = 30, iters: int = 60, seed: int = 0,
-             verbose: bool = False, polish: bool = True) -> IdentifyResult:
+             verbose: bool = False, polish: bool = True, progress=None) -> IdentifyResult:
+    """progress(iteration, best_rmse_nm): after each swarm iteration."""
     prob = Problem(x_v, y_nm, n_fixed)
-    best_cost, best_u, hist = _pso(prob.cost, prob.dims, particles, iters, seed, verbose)
+    report = None if progress is None else (lambda i, sse: progress(i, math.sqrt(sse / prob.y.size)))
+    best_cost, best_u, hist = _pso(prob.cost, prob.dims, particles, iters, seed, verbose, report)
     pso_fit = prob.fit_from(prob.decode(best_u)[0])
     result = IdentifyResult(pso=pso_fit, polished=pso_fit, space="normalized",
                             history=[math.sqrt(c / prob.y.size) for c in hist])

@@ -91,6 +91,7 @@ class _Armed:
     run: int
     ref: np.ndarray
     start_tick: int
+    playback: bool = False
 
 
 class Engine:
@@ -132,6 +133,8 @@ class Engine:
         self._parent = os.getppid()
         self.t0_unix = getattr(clock, "t0_unix", None) or time.time()  # the clock's t = 0 when given one
         link.set("pid", os.getpid())
+        link.set("volt_lo_v", self.limits.voltage_min_v)
+        link.set("volt_hi_v", self.limits.voltage_max_v)
         self._publish()
 
     # -- events --------------------------------------------------------------------------------
@@ -180,7 +183,12 @@ class Engine:
                 self.emit(Event.RUN_FINISHED, frm, d.situation.state, cause, self.run_num)
                 self._no_run()
             elif a is Action.HOLD_SETPOINT:
-                core.hold(core.setpoint_nm, restart_grace=False)
+                sp = core.setpoint_nm  # NaN after a voltage playback (calibration): hold where it is
+                if sp != sp:
+                    y = core.last_reading_nm
+                    core.hold(y if y == y else 0.0, restart_grace=True)
+                else:
+                    core.hold(sp, restart_grace=False)
             elif a is Action.HOLD_HERE:
                 y = core.last_reading_nm
                 core.hold(y if y == y else core.setpoint_nm, restart_grace=True)
@@ -215,7 +223,7 @@ class Engine:
         self.run_num = a.run
         # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
         start_tick = min(a.start_tick, self.k)
-        self.core.track(a.ref, k0=start_tick)
+        self.core.track(a.ref, k0=start_tick, playback=a.playback)
         self.core.run_code = a.run
         self.emit(Event.RUN_STARTED, self.sit.state, State.RUNNING, CAUSE_ARMED_START, a.run,
                   t=start_tick * self.dt, unix=self.unix_of_tick(start_tick))
@@ -240,7 +248,7 @@ class Engine:
                 # the first tick whose deadline, on the wall clock as it reads now, is at or after start_at
                 k_at = self.k + (rec.start_at - self.unix_of_tick(self.k)) / self.dt
                 start_tick = max(start_tick, math.ceil(k_at - 1e-9))
-            self.armed = _Armed(rec.run, self.link.reference(rec.ref_half, rec.ref_n), start_tick)
+            self.armed = _Armed(rec.run, self.link.reference(rec.ref_half, rec.ref_n), start_tick, rec.playback)
         return self.decide(ev, CAUSE_COMMAND_BASE + int(rec.kind),
                            Fault.ESTOP if ev is Ev.ESTOP else Fault.NONE).refusal
 

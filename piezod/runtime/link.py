@@ -54,6 +54,8 @@ from piezod.runtime.states import Command, Refusal
 FIELDS = (
     ("ready", "L"),  # 0 starting, 1 looping, -1 failed to start
     ("pid", "L"),  # the loop process's pid
+    ("volt_lo_v", "L"),  # the output's allowed range [V]: the driver's and the profile's, intersected
+    ("volt_hi_v", "L"),
     ("t0_unix", "L"),  # unix time of the clock's t = 0 [s]
     ("heartbeat", "L"),  # ticks executed (also when nothing else changes)
     ("status_seq", "L"),  # seqlock over the status fields below
@@ -81,6 +83,7 @@ FIELDS = (
     ("cmd_ref_half", "D"),  # RUN: which half of the reference arena
     ("cmd_ref_n", "D"),  # RUN: how many samples
     ("cmd_start_at", "D"),  # RUN: the common start time [unix s] (NaN: the next tick)
+    ("cmd_playback", "D"),  # RUN: 1 when the reference is a voltage path played open loop (calibration)
     ("sp_seq", "D"),  # setpoints posted (the loop applies the newest; older ones are gone)
     ("sp_nm", "D"),  # the newest setpoint [nm]
     ("estop_seq", "D"),  # emergency stops requested
@@ -127,6 +130,7 @@ class CommandRecord:
     ref_half: int = 0
     ref_n: int = 0
     start_at: float = float("nan")
+    playback: bool = False  # RUN: the reference holds voltages [V], applied open loop (calibration)
 
 
 @dataclass(frozen=True)
@@ -254,7 +258,7 @@ class LoopSide:
             return None
         h, i = self.h, INDEX
         return CommandRecord(Command(int(h[i["cmd_kind"]])), int(h[i["cmd_run"]]), int(h[i["cmd_ref_half"]]),
-                             int(h[i["cmd_ref_n"]]), h[i["cmd_start_at"]])
+                             int(h[i["cmd_ref_n"]]), h[i["cmd_start_at"]], h[i["cmd_playback"]] == 1.0)
 
     def ack_command(self, result: Refusal) -> None:
         self.h[INDEX["ack_result"]] = int(result)
@@ -371,6 +375,7 @@ class DaemonSide:
         h[i["cmd_ref_half"]] = rec.ref_half
         h[i["cmd_ref_n"]] = rec.ref_n
         h[i["cmd_start_at"]] = rec.start_at
+        h[i["cmd_playback"]] = 1.0 if rec.playback else 0.0
         self._cmd_seq += 1
         self.token.release()
         h[i["cmd_seq"]] = self._cmd_seq

@@ -90,9 +90,15 @@ class LoopCore:
         self.track(setpoints_nm)
 
     # -- modes, set between ticks --------------------------------------------------------------
-    def track(self, setpoints_nm: np.ndarray, k0: int | None = None) -> None:
+    def track(self, setpoints_nm: np.ndarray, k0: int | None = None, playback: bool = False) -> None:
         """Follow setpoints_nm from clock tick k0 (default: the next tick): sample i belongs to tick
-        k0 + i, so a skipped (missed) tick skips its sample and the trajectory keeps to the clock."""
+        k0 + i, so a skipped (missed) tick skips its sample and the trajectory keeps to the clock.
+
+        playback: the array is a voltage path [V] applied open loop (the calibration excitation):
+        tick i writes sample i + 1 (slew and voltage limits and every sensor check still apply; the
+        controller still sees every tick, its observer following the applied voltage; no tracking
+        error is judged and the recorded setpoint is NaN)."""
+        self._playback = playback
         self.ref = np.ascontiguousarray(setpoints_nm, dtype=np.float64)
         self.ref_i = 0
         self._k0 = k0
@@ -131,6 +137,8 @@ class LoopCore:
 
     @property
     def setpoint_nm(self) -> float:
+        if self.mode == TRACK and self._playback:
+            return math.nan  # a voltage path has no position reference
         return float(self.ref[min(self.ref_i, self.ref.size - 1)])
 
     @property
@@ -194,7 +202,12 @@ class LoopCore:
         else:
             i = self.ref_i
         ym = ref[i]
-        if mode != SAFE:
+        if mode == TRACK and self._playback:
+            self.controller.update(t, dt, y, y, y, x)  # its observer follows the applied voltage
+            u = ((ref[i + 1] if i + 1 < ref.size else ym) - x) / dt
+            self.ref_i = i + 1 if i + 1 < ref.size else ref.size - 1
+            ym = math.nan  # a voltage path has no position reference
+        elif mode != SAFE:
             u = self.controller.update(t, dt, y, ym, ref[i + 1] if i + 1 < ref.size else ym, x)
             self.ref_i = i + self._step if i + self._step < ref.size else ref.size - 1
             self._tracked += 1

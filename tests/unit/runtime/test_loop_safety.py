@@ -4,6 +4,7 @@ and within the slew limit (property test, seeded)."""
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -71,3 +72,26 @@ def test_a_nan_request_holds_the_voltage():
         core.commit()
     assert d.written == [1.1, 1.1, 1.1]
     assert core.ring.columns()["clamped"].tolist() == [0, 0, 0]
+
+
+@given(path=st.lists(st.floats(-30.0, 30.0), min_size=2, max_size=40), slew=st.floats(1.0, 1e6))
+def test_a_playback_writes_the_path_within_the_limits_whatever_the_controller_asks(path, slew):
+    """A calibration's voltage path is played open loop: each tick writes the next sample, clamped
+    to the voltage range and the slew limit like anything else; the controller's own request is
+    ignored (it still sees every tick); the recorded setpoint is NaN."""
+    d = started(RecordingDriver(voltage_range_v=(-50.0, 50.0), max_tick_rate_hz=1e5))
+    limits = SafetyLimits(voltage_min_v=-10.0, voltage_max_v=10.0, slew_v_per_s=slew)
+    ctrl = ScriptedController([1e9, -1e9, math.nan])
+    core = LoopCore(d, ctrl, np.zeros(2), DT, limits, SampleRing(len(path)), x0_v=0.0)
+    ref = np.array(path)
+    core.track(ref, k0=0, playback=True)
+    x = 0.0
+    for k in range(len(path) - 1):
+        core.tick(k, k * DT)
+        core.commit()
+        want = min(10.0, max(-10.0, min(x + slew * DT, max(x - slew * DT, ref[k + 1]))))
+        assert d.written[-1] == pytest.approx(want, rel=1e-12, abs=1e-12)
+        x = d.written[-1]
+    assert ctrl.i == len(path) - 1  # the controller saw every tick
+    assert np.all(np.isnan(core.ring.columns()["setpoint_nm"][: len(path) - 1]))
+    assert math.isnan(core.setpoint_nm)
