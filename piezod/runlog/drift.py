@@ -23,6 +23,16 @@ the exact profile, against its 0.33 nm noise). A drift of the hysteresis shows o
 much as anywhere. ``Watch`` keeps the recursion's state across the logger's batches (scipy
 ``lfilter`` with carried initial conditions), off the loop path. A profile with a mechanical mode
 is not watched (its prediction needs the mode's state as well).
+
+**The hysteresis width the data show**, against the profile's: the readings and the predictions
+are binned by the applied voltage (``WIDTH_BINS`` over the profile's range) on the rising and on
+the falling branch (the sign of the last voltage change); the width is the largest difference of
+the two branches' means over the bins both visited, for the readings and for the predictions
+alike — a drift of κw shows as a wider or narrower loop than the profile's. These are the ramps'
+widths: on the sim plate's trapezoid the exact profile shows 22.0 nm against its prediction's
+24.6 nm (the first-order envelope overstates the plate's dynamic widening), and κw +20 % moves
+the ratio of the two by a fifth (tests/unit/runlog/test_drift.py): compare a run's ratio with
+an earlier run's on the same trajectory rather than with 1.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from scipy.signal import lfilter
 
 QUIET_TICKS = 10
 QUIET_NM = 0.5
+WIDTH_BINS = 32
 
 
 class Watch:
@@ -61,6 +72,9 @@ class Watch:
         self.dt_s = dt_s
         self.hist_t = np.empty(0)  # the last QUIET_TICKS ticks' times and references
         self.hist_ref = np.empty(0)
+        self.v_lo, self.v_hi = profile.voltage_range_v
+        self.bins = np.zeros((2, 3, WIDTH_BINS))  # [rising, falling] × [count, Σ reading, Σ prediction]
+        self.v_prev2 = math.nan  # x_{k−2} for the first tick of a batch
 
     def add(self, t_s: np.ndarray, voltage_v: np.ndarray, z: np.ndarray, position_nm: np.ndarray,
             setpoint_nm: np.ndarray) -> None:
@@ -110,7 +124,33 @@ class Watch:
         err = y[keep] - pred[keep]
         self.sq += float(np.sum(err * err))
         self.n += int(err.size)
+        # the loop's branches: binned by x_{k−1}, the direction of x_{k−1} − x_{k−2}
+        xv = prev_v[-k:]
+        before = np.concatenate([[self.v_prev2], prev_v[:-1]])[-k:]
+        self.v_prev2 = float(prev_v[-1])
+        step = xv - before
+        b = np.floor((xv - self.v_lo) / (self.v_hi - self.v_lo) * WIDTH_BINS)
+        use = (t_s[-k:] - self.t0 >= self.settle_s) & np.isfinite(y) & np.isfinite(pred) & (step != 0) \
+            & np.isfinite(b) & (b >= 0) & (b < WIDTH_BINS)
+        for branch, sel in ((0, use & (step > 0)), (1, use & (step < 0))):
+            idx = b[sel].astype(np.int64)
+            np.add.at(self.bins[branch, 0], idx, 1.0)
+            np.add.at(self.bins[branch, 1], idx, y[sel])
+            np.add.at(self.bins[branch, 2], idx, pred[sel])
 
     @property
     def rms_nm(self) -> float | None:
         return math.sqrt(self.sq / self.n) if self.n else None
+
+    def widths_nm(self) -> tuple[float | None, float | None]:
+        """(the readings' loop width, the profile's prediction's) [nm], None without both branches."""
+        n_up, n_dn = self.bins[0, 0], self.bins[1, 0]
+        both = (n_up >= 3) & (n_dn >= 3)
+        if not both.any():
+            return None, None
+        out = []
+        for col in (1, 2):
+            up = self.bins[0, col, both] / n_up[both]
+            dn = self.bins[1, col, both] / n_dn[both]
+            out.append(float(np.max(np.abs(dn - up))))
+        return out[0], out[1]

@@ -61,6 +61,7 @@ class _Open:
                "metrics_from_s": SETTLE_S}
         if self.watch is not None:
             doc["model_rms_nm"] = self.watch.rms_nm
+            doc["hysteresis_width_nm"], doc["hysteresis_width_model_nm"] = self.watch.widths_nm()
         return doc
 
 

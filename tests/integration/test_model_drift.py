@@ -1,11 +1,14 @@
-"""Model drift, watched: a daemon on the drifting sim (the twin's κw steps +20 % at 5 s of loop
-time, as from a temperature rise) runs a trapezoid before and after; the run after the step raises
-``model_drift`` with its figures, status shows it, and using a profile of the drifted device
-clears it and brings the model error back to the sensor's noise."""
+"""Model drift, watched, and the axis recalibrated: a daemon on the drifting sim (the twin's κw
+steps +20 % at 5 s of loop time, as from a temperature rise) runs a trapezoid before and after;
+the run after the step raises ``model_drift`` with its figures and status shows it; a calibration
+through the daemon identifies the drifted device, ``profile use`` clears the drift, the model
+error is back at the sensor's noise and the trapezoid's FL RMS within 10 % of the drifted
+device's exact profile's."""
 
 from __future__ import annotations
 
 import dataclasses
+import queue
 import time
 
 import pytest
@@ -13,6 +16,8 @@ import pytest
 from piezod.client import Client
 from piezod.model.params import NormalizedParams
 from piezod.model.profile import load_profile, write_profile
+
+from .test_calibrate import settled_rms
 
 STEP_S = 5.0
 FIT_NM = 0.334  # what piezocal identify leaves on the sim twin: the MSN-400 emulator's 1/3 nm noise
@@ -71,11 +76,25 @@ def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_facto
         assert "recalibrate" in ev["text"]
         st = d.status()["model_drift"]
         assert st["run_id"] == after.run["run_id"] and st["model_rms_nm"] > 5 * FIT_NM
-        c.profile_use("twin-warm")
-        assert d.status()["model_drift"] is None and d.status()["profile"] == "twin-warm"
-        past_the_step(d)  # the new loop reopened the sim: its clock, and so the step, start again
-        again = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
-        m3 = metrics_of(c, again.run["run_id"])
-        assert m3["model_rms_nm"] < 1.5 * SIGMA
+        # recalibrate on the drifted rig, through the daemon, and use what it identified
+        events: queue.Queue = queue.Queue()
+        c.on_events(events.put)
+        acc = c.calibrate(seed=1)
+        while True:
+            ev = events.get(timeout=120)
+            if ev.get("run_id") == acc["run_id"] and ev["kind"].startswith("calibration_"):
+                break
+        assert ev["kind"] == "calibration_done", ev
+        k_w = load_profile("sim-twin").params.normalized().kappa_w
+        assert ev["normalized"]["kappa_w"] == pytest.approx(1.2 * k_w, rel=0.01)  # it sees the drifted device
+        c.profile_use(ev["name"])
         assert d.status()["model_drift"] is None
+        past_the_step(d)  # the new loop reopened the sim: its clock, and so the step, start again
+        calibrated = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+        m3 = metrics_of(c, calibrated.run["run_id"])
+        assert m3["model_rms_nm"] < 1.5 * SIGMA and d.status()["model_drift"] is None
+        c.profile_use("twin-warm")  # the drifted device's exact profile: the reference figure
+        past_the_step(d)
+        exact = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+    assert settled_rms(calibrated) == pytest.approx(settled_rms(exact), rel=0.10)
     assert d.terminate(timeout_s=10.0) == 0

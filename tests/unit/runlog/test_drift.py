@@ -68,3 +68,13 @@ def test_nothing_counts_before_the_settling_time_nor_without_readings():
     nan = np.full(run["t_s"].size, np.nan)
     w2.add(run["t_s"], run["voltage_v"], run["z"], nan, run["setpoint_nm"])
     assert w2.rms_nm is None
+
+
+def test_the_loop_width_the_data_show_against_the_profiles():
+    """The widths on the trapezoid's ramps, readings against predictions. With the exact profile
+    they differ by the envelope's first-order approximation of the plate on fast ramps (measured:
+    22.0 nm against 24.6 nm); κw +20 % moves the readings' width against the prediction's by a fifth."""
+    w_data, w_model = figure(run_on(TWIN, 0.0)).widths_nm()
+    assert w_data > 5.0 and w_model == pytest.approx(w_data, rel=0.15)
+    d_data, d_model = figure(run_on(kw_moved(20.0), 0.0)).widths_nm()
+    assert (d_data / d_model) / (w_data / w_model) == pytest.approx(1.2, abs=0.08)
