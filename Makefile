@@ -51,6 +51,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_faults.py
+	$(BIN)/python tools/bench/bench_calibrate.py
 	$(BIN)/python tools/benchmarks/bouc_wen.py
 
 faults: $(STAMP)
