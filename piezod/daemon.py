@@ -545,8 +545,10 @@ class Daemon:
             return self.estop()
         if name == "reset" and self.loop_dead:
             return self.restart_loop()
-        if name == "stop" and self.cancel_calibration():
-            return {"ok": True, "command": name, "state": self.state_name(), "calibration": "cancelled"}
+        if name == "stop" and self.cancel_calibration():  # and the stop still goes to the loop
+            result = self.command(CommandRecord(COMMANDS[name]))
+            return {"ok": True, "command": name, "state": self.state_name(), "calibration": "cancelled",
+                    "loop": "stopped" if result is Refusal.OK else "nothing to stop"}
         result = self.command(CommandRecord(COMMANDS[name]))
         if result is not Refusal.OK:
             raise RequestError(REFUSAL_CODE[result], f"{name} refused: the daemon is {self.state_name()}")
@@ -628,9 +630,13 @@ class Daemon:
                 self.cal_logged[run_id] = threading.Event()
                 self.calibration = {"run_id": run_id, "phase": "collecting", "iteration": 0, "iters": 40,
                                     "best_rmse_nm": None}
+        # the rig's lag and latency are not in an open-loop excitation read at each sample's end:
+        # the identified profile keeps those of the profile in use (a sweep or the driver found them)
+        dyn = self.profile.dynamics
         settings = {"piezoctl": "calibrate", "range_v": [lo, hi], "cycles": req.cycles, "points": req.points,
                     "rate_hz": req.rate_hz, "seed": req.seed, "iters": 40, "driver": self.cfg.driver,
-                    "driver_config": self.cfg.driver_config}
+                    "driver_config": self.cfg.driver_config, "lag_s": dyn.lag_s, "delay_s": dyn.delay_s,
+                    "from_profile": self.profile.name}
         threading.Thread(target=self._calibration, args=(run_id, hold, settings), name="calibration",
                          daemon=True).start()
         self.publish_event({"kind": "calibration", "run_id": run_id, "phase": "collecting",
@@ -638,7 +644,7 @@ class Daemon:
         return {**accepted, "calibration": "collecting"}
 
     def _cal_event(self, run_id: str, kind: str, /, **doc) -> None:
-        self.publish_event({"kind": kind, "run_id": run_id, **doc})
+        self.publish_event({"kind": kind, "run_id": run_id, "unix_s": time.time(), **doc})
 
     def _calibration(self, run_id: str, hold: int, settings: dict) -> None:
         from piezod.runlog.calibration import identify_run
@@ -662,7 +668,7 @@ class Daemon:
                 conn, child = ctx.Pipe(duplex=False)
                 self.cal_worker = ctx.Process(
                     target=identify_run, args=(self.cfg.runs_dir, self.cfg.axis, run_id, hold, settings,
-                                               str(self.store.dir), child),
+                                               str(self.store.dir), child, self.cfg.realtime.cpu),
                     name=f"piezod-calibrate-{self.cfg.axis}", daemon=True)
                 self.cal_worker.start()
                 child.close()

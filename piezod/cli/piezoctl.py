@@ -126,9 +126,9 @@ CAL_END = ("calibration_done", "calibration_rejected", "calibration_failed", "ca
 
 
 def cmd_calibrate(c, args) -> int:
-    """Start a calibration and follow it to its end: a progress bar (tqdm) of the collect, then of
-    the swarm's iterations with the best RMSE; exit 0 with a stored profile, 1 when it was rejected,
-    failed or cancelled."""
+    """Start a calibration and follow it to its end: a line for the collect, then a progress bar
+    (tqdm) of the swarm's iterations with the best RMSE; exit 0 with a stored profile, 1 when it was
+    rejected, failed or cancelled."""
     import queue
 
     from tqdm import tqdm
@@ -154,9 +154,10 @@ def cmd_calibrate(c, args) -> int:
                 return EXIT_FAILED
             if ev.get("run_id") != run_id:
                 continue
-            if ev["kind"] == "calibration" and ev.get("iteration") and not args.json:
-                if bar is None:
-                    bar = tqdm(total=ev["iters"], desc="identifying", unit="it", file=sys.stderr)
+            if ev["kind"] == "calibration" and ev.get("phase") == "identifying" and bar is None and not args.json:
+                bar = tqdm(total=40, desc="identifying", unit="it", file=sys.stderr)
+            if ev["kind"] == "calibration" and ev.get("iteration") and bar is not None:
+                bar.total = ev["iters"]
                 bar.n = ev["iteration"]
                 bar.set_postfix_str(f"best {ev['best_rmse_nm']:.4g} nm")
                 bar.refresh()

@@ -23,6 +23,7 @@ of ``("done", doc)`` or ``("rejected", doc)`` or ``("failed", message)``.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -38,9 +39,23 @@ def settled(data, hold: int):
                                settings={**data.settings, "samples": int(keep.size), "hold_ticks": hold})
 
 
-def identify_run(runs_dir: str, axis: str, run_id: str, hold: int, settings: dict, store_dir: str, conn) -> None:
-    """The worker process's body (module docstring); sends its result on conn and returns."""
+def identify_run(runs_dir: str, axis: str, run_id: str, hold: int, settings: dict, store_dir: str, conn,
+                 avoid_cpu: int | None = None) -> None:
+    """The worker process's body (module docstring); sends its result on conn and returns. It runs
+    at the lowest CPU priority (nice 19), on one numba thread, and off the loop's CPU when the loop
+    is pinned (``avoid_cpu``): on a 2-core lab PC the loop process must keep its core."""
     try:
+        os.nice(19)
+        if avoid_cpu is not None:
+            cpus = os.sched_getaffinity(0) - {avoid_cpu}
+            if cpus:
+                os.sched_setaffinity(0, cpus)
+    except OSError:
+        pass
+    try:
+        import numba
+
+        numba.set_num_threads(1)
         conn.send(_identify(runs_dir, axis, run_id, hold, settings, store_dir, conn))
     except Exception as exc:  # noqa: BLE001 - whatever went wrong is the calibration's answer
         conn.send(("failed", f"{type(exc).__name__}: {exc}"))
@@ -64,7 +79,7 @@ def _identify(runs_dir, axis, run_id, hold, settings, store_dir, conn):
     iters = int(settings.get("iters", 40))
     ident = identify_dataset(data, iters=iters, seed=int(settings.get("seed", 0)),
                              progress=lambda i, best: conn.send(("progress", i, iters, best)))
-    profile = identified_profile(data, ident, f"{axis}-{run_id}", str(csv))
+    profile = identified_profile(data, ident, run_id, str(csv))
     profile = dataclasses.replace(profile, description=f"identified from calibration run {run_id}",
                                   source=f"piezoctl calibrate: run {run_id} ({data.path}, "
                                          f"sha256 {data.sha256[:16]}...)")
@@ -75,7 +90,7 @@ def _identify(runs_dir, axis, run_id, hold, settings, store_dir, conn):
     store = ProfileStore(store_dir)
     header = f"# identified by piezoctl calibrate from run {run_id}; see provenance\n"
     if check.ok and ident.fit_ok:
-        doc["name"] = store.add(profile, run_id, header=header)
+        doc["name"] = store.add(profile, "calibrated", header=header)
         return ("done", doc)
     rejected = Path(store_dir) / "rejected"
     rejected.mkdir(parents=True, exist_ok=True)

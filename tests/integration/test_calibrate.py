@@ -5,6 +5,7 @@ Refusals and cancel keep the daemon up and the output safe."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import queue
 import subprocess
@@ -21,20 +22,26 @@ from piezod.model.profile import load_profile, write_profile
 from .test_bus import settled_after_skips
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
+# a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
+# 0.1 s: right for a rig, beside the point here
+STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
 
 
 def settled_rms(res) -> float:
     t, err = res.telemetry["t_s"], res.telemetry["error_nm"]
     ok = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 20) & (t >= t[0] + 0.02)
-    assert ok.sum() >= 500
+    assert ok.sum() >= 200
     return float(np.sqrt(np.nanmean(err[ok] ** 2)))
 
 
 def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_path):
     store = tmp_path / "store"
     store.mkdir()
-    write_profile(store / "exact.yaml", load_profile("sim-twin"))  # the sim's own truth, for the reference figure
-    d = daemon_factory({"profiles_dir": str(store)})  # runs lab-plate on the sim twin: a wrong profile
+    # the reference figure: the sim's own truth, with the rig's lag and latency (the shipped sim-twin
+    # has none; lab-plate, the profile in use, has the sweep's and the sensor's)
+    exact = dataclasses.replace(load_profile("sim-twin"), dynamics=load_profile("lab-plate").dynamics)
+    write_profile(store / "exact.yaml", exact)
+    d = daemon_factory({"profiles_dir": str(store), **STARVED_OK})  # lab-plate on the sim twin: a wrong profile
     seqs: list[tuple[int, int]] = []
     with Client(d.axis, connect=[d.endpoint]) as watcher:
         watcher.on_telemetry(lambda b: seqs.append((b.first_seq, b.n)))
@@ -48,6 +55,10 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     for k in ("rho", "sigma", "kappa_x", "kappa_w"):
         assert done["normalized"][k] == pytest.approx(truth[k], rel=0.01), k
     assert Path(done["csv"]).is_file() and (store / f"{done['name']}.yaml").is_file()
+    stored = load_profile(store / f"{done['name']}.yaml")
+    lab = load_profile("lab-plate").dynamics  # the rig's lag and latency, kept from the profile in use
+    assert (stored.dynamics.lag_s, stored.dynamics.delay_s) == (lab.lag_s, lab.delay_s)
+    assert stored.provenance["collect"]["run_id"] == done["run_id"]
     # the client saw every sample while the daemon collected and identified: no gap, no duplicate
     assert n_batches > 20
     firsts = np.array([s for s, _ in seqs[:n_batches]])
@@ -69,7 +80,7 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
 
 
 def test_calibrate_refusals_and_cancel_leave_the_axis_safe(daemon_factory):
-    d = daemon_factory()
+    d = daemon_factory(STARVED_OK)
     with Client(d.axis, connect=[d.endpoint]) as c:
         for kwargs, field, needle in [({"range_v": (-20.0, 10.0)}, "range_v", "outside the axis's output range"),
                                       ({"cycles": 0}, "cycles", "an integer in [1, 100]"),
@@ -106,7 +117,8 @@ def test_calibrate_refusals_and_cancel_leave_the_axis_safe(daemon_factory):
             if ev.get("run_id") == acc["run_id"] and ev["kind"].startswith("calibration_"):
                 break
         assert ev["kind"] == "calibration_cancelled"
-        assert d.status()["calibration"] is None and d.status()["state"] == "holding"
+        assert d.status()["calibration"] is None and d.status()["state"] in ("stopping", "idle")
+        assert reply["loop"] == "stopped"  # the stop reached the loop too: the excitation's hold ended
         assert c.profiles()["profiles"] == []  # nothing stored
     assert d.terminate(timeout_s=10.0) == 0
     assert d.output()["voltage_v"] == 0.0

@@ -20,6 +20,9 @@ from piezod.model.profile import load_profile, write_profile
 from .test_calibrate import settled_rms
 
 STEP_S = 5.0
+# a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
+# 0.1 s: right for a rig, beside the point here — these tests are about drift and calibration
+STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
 FIT_NM = 0.334  # what piezocal identify leaves on the sim twin: the MSN-400 emulator's 1/3 nm noise
 SIGMA = 1.0 / 3.0
 
@@ -58,7 +61,7 @@ def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_facto
     store.mkdir()
     write_profile(tmp_path / "twin.yaml", with_fit(twin, "twin"))
     write_profile(store / "twin-warm.yaml", with_fit(drifted(twin), "twin-warm"))
-    d = daemon_factory({"profile": str(tmp_path / "twin.yaml"), "profiles_dir": str(store),
+    d = daemon_factory({"profile": str(tmp_path / "twin.yaml"), "profiles_dir": str(store), **STARVED_OK,
                         "driver_config": {"faults": [{"kind": "parameter_step", "start_s": STEP_S,
                                                       "kappa_w_factor": 1.2}]}})
     with Client(d.axis, connect=[d.endpoint]) as c:
@@ -70,6 +73,7 @@ def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_facto
         assert m["model_rms_nm"] < 1.5 * SIGMA  # the exact profile: the sensor's noise
         assert d.status()["model_drift"] is None
         past_the_step(d)
+        assert d.status()["fault"] is None, d.status()["fault"]
         after = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
         ev = d.wait_event(lambda e: e["kind"] == "model_drift", 30)
         assert ev["run_id"] == after.run["run_id"] and ev["ratio"] > 5 and ev["fit_rmse_nm"] == pytest.approx(FIT_NM)
