@@ -52,6 +52,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_faults.py
 	$(BIN)/python tools/bench/bench_calibrate.py
+	$(BIN)/python tools/bench/bench_calibrate.py --realtime
 	$(BIN)/python tools/benchmarks/bouc_wen.py
 
 faults: $(STAMP)

@@ -4,8 +4,8 @@ The default config runs profile lab-plate on the sim, whose truth is sim-twin. E
 calibrations (default excitation: about 9 700 samples at 1 kHz, each held for 10 loop ticks):
 
 (a) wall time from the calibrate request to calibration_done, split into collect (request to the
-    ``phase: identifying`` event) and identify (that event to calibration_done) — the events carry
-    no timestamp, so their arrival times at this client (monotonic) are used; also the worker's
+    ``phase: identifying`` event) and identify (that event to calibration_done) — their arrival
+    times at this client (monotonic) are used; also the worker's
     own ``wall_s``. Goal: < 30 s.
 (b) telemetry during it: a client subscribed the whole time; the largest gap between the arrivals
     of consecutive batches [ms], and any sequence gap or duplicate (goal: none).
@@ -107,6 +107,8 @@ def one_calibration(d, seed: int, nice: int | None) -> dict:
                 break
         missed_ident1 = c.status()["loop"]["missed"]
         t_m1 = time.monotonic()
+        if t_ident is None:
+            raise RuntimeError(f"{done['kind']}: {done.get('text')}; status fault {c.status()['fault']}")
         ident_s = t_end - t_ident
         # the baseline: the axis holding, as during the identification, for as long
         time.sleep(ident_s)
@@ -136,21 +138,35 @@ def main() -> int:
                     help="renice the calibration worker to N once it starts (a diagnostic: does it help the loop?)")
     ap.add_argument("--numba-threads", type=int, metavar="N",
                     help="NUMBA_NUM_THREADS=N for the daemon (its worker inherits it; a diagnostic)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="the loop as on a lab PC: SCHED_FIFO 80 on CPU 1, memory locked (root)")
     args = ap.parse_args()
     from piezod.model.profile import load_profile
 
     RunningDaemon = _running_daemon()
-    d = RunningDaemon(env=None if args.numba_threads is None else {"NUMBA_NUM_THREADS": str(args.numba_threads)})
+    cfg = {"realtime": {"priority": 80, "cpu": 1, "lock_memory": True}} if args.realtime else None
+    d = RunningDaemon(cfg, env=None if args.numba_threads is None else {"NUMBA_NUM_THREADS": str(args.numba_threads)})
     try:
         st = d.status()
         nice = "" if args.nice_worker is None else f"; the worker reniced to {args.nice_worker}"
         if args.numba_threads is not None:
             nice += f"; NUMBA_NUM_THREADS={args.numba_threads}"
+        if args.realtime:
+            nice += "; the loop SCHED_FIFO 80 on CPU 1"
         print(f"bench_calibrate: piezod on {d.endpoint}, driver {st['driver']}, profile {st['profile']}, "
               f"loop {st['rate_hz']:g} Hz; {args.n} calibration(s), default excitation, seeds 0..{args.n - 1}{nice}")
         res = []
         for i in range(args.n):
-            r = one_calibration(d, seed=i, nice=args.nice_worker)
+            try:
+                r = one_calibration(d, seed=i, nice=args.nice_worker)
+            except RuntimeError as exc:
+                print(f"  #{i}: ended without an identification: {exc}")
+                if d.status()["state"] == "fault":
+                    from piezod.client import Client
+
+                    with Client(d.axis, connect=[d.endpoint]) as c:
+                        c.reset()
+                continue
             res.append(r)
             print(f"  #{i}: {r['kind']} in {r['total_s']:.2f} s (collect {r['collect_s']:.2f}, identify "
                   f"{r['ident_s']:.2f}); {r['batches']} batches, max gap {r['max_gap_ms']:.1f} ms, seq gaps/dups "
