@@ -1,5 +1,5 @@
 """Model drift, watched, and the axis recalibrated: a daemon on the drifting sim (the twin's κw
-steps +20 % at 5 s of loop time, as from a temperature rise) runs a trapezoid before and after;
+steps +20 % at 8 s of loop time, as from a temperature rise) runs a trapezoid before and after;
 the run after the step raises ``model_drift`` with its figures and status shows it; a calibration
 through the daemon identifies the drifted device, ``profile use`` clears the drift, the model
 error is back at the sensor's noise and the trapezoid's FL RMS within 10 % of the drifted
@@ -19,7 +19,7 @@ from piezod.model.profile import load_profile, write_profile
 
 from .test_calibrate import settled_rms
 
-STEP_S = 5.0
+STEP_S = 8.0  # of loop time: the first run ends well before it, even on a busy machine
 # a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
 # 0.1 s: right for a rig, beside the point here — these tests are about drift and calibration
 STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
