@@ -4,3 +4,21 @@ check or verdict failed, 2 bad input."""
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+
+RANGE_FLAGS = ("--range",)
+
+
+def join_ranges(argv: list[str]) -> list[str]:
+    """``--range -10:10`` as ``--range=-10:10``: argparse takes a value that starts with a dash for
+    an option of its own ("expected one argument"), and a voltage range usually does."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a in RANGE_FLAGS and i + 1 < len(argv) and argv[i + 1].startswith("-") and ":" in argv[i + 1]:
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from piezod import __version__
-from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
 from piezod.driver import Driver, DriverConfigError, DriverNotFoundError, UnsupportedError, create_driver
 from piezod.errors import ProfileError
 from piezod.model.check import ProfileCheck, check_profile
@@ -567,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `piezocal check … | head` ends quietly
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(join_ranges(sys.argv[1:] if argv is None else argv))
     return args.func(args)
 
 

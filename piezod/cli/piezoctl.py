@@ -19,7 +19,7 @@ import sys
 import time
 
 from piezod import __version__
-from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
+from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
 
 # refusals of what the user gave (exit 2); the rest — busy, in_fault, timeout, ... — exit 1
 BAD_INPUT_CODES = ("no_daemon", "trajectory", "bad_json", "bad_field", "schema", "bad_request", "too_large",
@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(join_ranges(sys.argv[1:] if argv is None else argv))
     from piezod.client import Client, ClientError
 
     try:
