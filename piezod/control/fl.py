@@ -47,6 +47,7 @@ from piezod.control.fl_mode import (
     MS_Z,
     ModeCompensation,
     fl_mode_step,
+    invert_hysteresis,
 )
 from piezod.errors import PiezodError
 from piezod.model import kernels
@@ -58,7 +59,6 @@ C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, N_C = range(9)
 S_Z, S_XOBS, S_ENV, S_HEAD, S_D, N_S = range(6)
 
 DEFAULT_LAMBDA_DT = 0.5
-NEWTON_STEPS = 4
 
 
 class ControllerConfigError(PiezodError, ValueError):
@@ -109,21 +109,7 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
     e = now_r + d - ym
     env_des = ym_next - d + (1.0 - c[C_LAMDT]) * e
     f_des = (env_des - b * env) / (1.0 - b)
-    dx = 0.0
-    rem = f_des - F
-    zt = z
-    for _ in range(NEWTON_STEPS):
-        if abs(rem) <= 1e-9 * (1.0 + abs(f_des)):
-            break
-        direction = 1.0 if (dx if dx != 0.0 else rem) > 0.0 else -1.0
-        g = ky + kz * kernels.slope(p, zt, direction)
-        if g < c[C_GFLOOR]:
-            g = c[C_GFLOOR]
-        dx += rem / g
-        zt = kernels.advance(p, z, dx, rtol)
-        if zt != zt:
-            zt = z
-        rem = f_des - (ky * (x_applied + dx) + kz * zt)
+    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[C_GFLOOR], rtol)
     s[S_ENV] = env
     s[S_HEAD] = head + 1
     return dx

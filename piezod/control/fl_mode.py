@@ -66,6 +66,30 @@ DEFAULT_LAMBDA_OVER_OMEGA = 0.5  # λ = ω_n/2: |𝓛(jω_n)| = 1/5 (docs/contro
 DEFAULT_MODE_DAMPING_RATIO = 0.7  # the internal model's mode, damped about the reference
 
 
+@nb.njit(cache=True, inline="always")
+def invert_hysteresis(p, z, x_applied, f_des, ky, kz, gfloor, rtol):
+    """The voltage increment Δx [V] with F(x + Δx) = f_des [nm], F = κx·x + κz·z(x) the model's
+    hysteresis output from (x_applied, z): Newton steps on the model's branch, g = ∂F/∂x (seed
+    eq. 6's correct g, branch sgn(Δx)) floored at ``gfloor``, each step evaluated with the exact
+    model (shared by ``fl_step`` and ``fl_mode_step``)."""
+    dx = 0.0
+    rem = f_des - (ky * x_applied + kz * z)
+    zt = z
+    for _ in range(NEWTON_STEPS):
+        if abs(rem) <= 1e-9 * (1.0 + abs(f_des)):
+            break
+        direction = 1.0 if (dx if dx != 0.0 else rem) > 0.0 else -1.0
+        g = ky + kz * kernels.slope(p, zt, direction)
+        if g < gfloor:
+            g = gfloor
+        dx += rem / g
+        zt = kernels.advance(p, z, dx, rtol)
+        if zt != zt:
+            zt = z
+        rem = f_des - (ky * (x_applied + dx) + kz * zt)
+    return dx
+
+
 def filter_matrices(lam_per_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Φ_f (2, 2), Γ_f (2,) of the mismatch filter d̈_f = λ²(d − d_f) − 2λḋ_f, state (d_f, ḋ_f),
     exact for d held over dt_s [s]."""
@@ -186,21 +210,7 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
     rate_now = rate + (c[M_NOWFRAC] - 0.5) * dt * acc_k - vf_new
     f_des -= c[M_K0] * (n0 - pos_now) + c[M_K1] * (n1 - rate_now / c[M_W])
     s[MS_FLAST] = f_des
-    dx = 0.0
-    rem = f_des - F
-    zt = z
-    for _ in range(NEWTON_STEPS):
-        if abs(rem) <= 1e-9 * (1.0 + abs(f_des)):
-            break
-        direction = 1.0 if (dx if dx != 0.0 else rem) > 0.0 else -1.0
-        g = ky + kz * kernels.slope(p, zt, direction)
-        if g < c[M_GFLOOR]:
-            g = c[M_GFLOOR]
-        dx += rem / g
-        zt = kernels.advance(p, z, dx, rtol)
-        if zt != zt:
-            zt = z
-        rem = f_des - (ky * (x_applied + dx) + kz * zt)
+    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[M_GFLOOR], rtol)
     s[MS_HEAD] = head + 1
     return dx
 
