@@ -38,7 +38,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from piezod.errors import PiezodError
-from piezod.identify.pso import WEAK_REL_SE, _pso, warmup_index
+from piezod.identify.pso import WEAK_REL_SE, Fit, _pso, warmup_index
 from piezod.model.dynamic import StageMode, discretize, zoh_filter_batch
 from piezod.model.params import NormalizedParams
 from piezod.model.simulate import DEFAULT_RTOL, simulate_batch
@@ -80,15 +80,10 @@ def sample_period_s(t_s: np.ndarray, where: str = "data") -> float:
 
 
 @dataclass
-class DynamicFit:
-    params: NormalizedParams
-    mode: StageMode
-    sse: float
-    n_samples: int
+class DynamicFit(Fit):
+    """A static fit (``piezod.identify.pso.Fit``: params, sse, n_samples, rmse_nm) and its mode."""
 
-    @property
-    def rmse_nm(self) -> float:
-        return math.sqrt(self.sse / self.n_samples)
+    mode: StageMode
 
 
 @dataclass
