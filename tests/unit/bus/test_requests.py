@@ -18,8 +18,10 @@ from piezod.bus import codec, requests
 from piezod.bus.codec import RequestError, decode_request, structure
 from piezod.bus.requests import (
     COMMANDS,
+    CalibrateRequest,
     RunRequest,
     check_size,
+    decode_calibrate,
     decode_cmd,
     decode_profile,
     decode_run,
@@ -34,7 +36,8 @@ def _run(payload):
     return decode_run(payload, now_unix_s=NOW)
 
 
-DECODERS = {"cmd": decode_cmd, "run": _run, "setpoint": decode_setpoint, "profile": decode_profile}
+DECODERS = {"cmd": decode_cmd, "run": _run, "setpoint": decode_setpoint, "profile": decode_profile,
+            "calibrate": decode_calibrate}
 
 
 def answer(decoder, payload):
@@ -56,6 +59,11 @@ def assert_typed(decoder, value):
     elif decoder == "run":
         assert type(value) is RunRequest and type(value.trajectory) is dict
         assert value.start_at is None or (type(value.start_at) is float and math.isfinite(value.start_at))
+    elif decoder == "calibrate":
+        assert type(value) is CalibrateRequest
+        assert value.range_v is None or (value.range_v[0] < value.range_v[1] and all(map(math.isfinite, value.range_v)))
+        assert 1 <= value.cycles <= 100 and 50 <= value.points <= 100_000 and 0 <= value.seed <= 2**31
+        assert math.isfinite(value.rate_hz) and value.rate_hz > 0
     elif decoder == "profile":
         op, name = value
         assert op in ("list", "show", "use")
@@ -101,7 +109,7 @@ def envelopes(draw):
     if draw(st.integers(0, 3)):
         doc["schema"] = 1 if draw(st.booleans()) else draw(json_values)
     fields = {"cmd": ["command"], "run": ["trajectory", "start_at"], "setpoint": ["position_nm"],
-              "profile": ["op", "name"]}[key]
+              "profile": ["op", "name"], "calibrate": ["range_v", "cycles", "points", "rate_hz", "seed"]}[key]
     for f in fields + ["extra"]:
         if draw(st.booleans()):
             doc[f] = draw(json_values)
@@ -135,7 +143,8 @@ def test_arbitrary_fields_in_the_right_envelope(case):
 
 @given(decoder=st.sampled_from(sorted(DECODERS)), text=deep_texts(), where=st.sampled_from(["top", "field"]))
 def test_deep_nesting_is_refused_whatever_its_shape(decoder, text, where):
-    field = {"cmd": "command", "run": "trajectory", "setpoint": "position_nm", "profile": "name"}[decoder]
+    field = {"cmd": "command", "run": "trajectory", "setpoint": "position_nm", "profile": "name",
+             "calibrate": "range_v"}[decoder]
     payload = text if where == "top" else f'{{"schema": 1, "{field}": {text}}}'
     got = answer(decoder, payload.encode())
     assert_typed(decoder, got)
