@@ -208,6 +208,18 @@ class Driver(abc.ABC):
         self._recover(self.capabilities.safe_voltage_v)
         self.last_error = ""
 
+    def bind_stage(self, axis: str, peers: Mapping[str, Driver]) -> None:  # noqa: B027 - a default that does nothing
+        """Join a stage: this driver is axis ``axis`` and ``peers`` is every axis of the stage by
+        name (this driver included), in the loop's tick order. Called once by the loop process
+        after every axis's driver is opened and started, before the first tick; the peers then
+        read (in that order) and write in lockstep on the same (t, dt).
+
+        The default does nothing: real hardware needs nothing, its axes couple physically. A
+        driver that couples its axes in software (the sim's ``coupling``) resolves its peers here,
+        once, so that a tick does no look-up, and raises ``DriverConfigError`` when its config
+        names a peer that is not in ``peers`` (the message names it and lists the stage's axes).
+        """
+
     @classmethod
     def safe_output(cls, config: Mapping[str, Any] | None = None) -> float:
         """The recovery path after the process that held the device died: a fresh instance opens

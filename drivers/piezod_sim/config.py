@@ -3,20 +3,26 @@
 Every field has a default, so ``SimDriver().open({})`` is the seed's rig: the twin profile
 ``sim-twin``, excitation at the 215 kHz base mode, three plate modes, and an MSN-400 emulator with
 1 nm accuracy. ``stage: {frequency_hz, damping_ratio}`` swaps the resonant plate for a DC-driven
-stage with one mechanical mode (docs/sim.md#a-stage-with-a-mechanical-mode). Errors name the field
-and the constraint.
+stage with one mechanical mode (docs/sim.md#a-stage-with-a-mechanical-mode). ``coupling: {peer: fraction}``
+adds a fraction of other axes' displacement to this one's (docs/sim.md#cross-coupling-between-axes).
+Errors name the field and the constraint.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError, field_validator, model_validator
 
 from piezod.driver import config_error
 
 RING_SAMPLES = 512
+AXIS_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"  # the daemon's axis names (piezod.config.NAME_PATTERN)
+MAX_COUPLING = 0.5  # |fraction| of a peer's displacement: a parasitic coupling, not a second drive
+
+AxisName = Annotated[str, StringConstraints(pattern=AXIS_NAME_PATTERN)]
+CouplingFraction = Annotated[float, Field(ge=-MAX_COUPLING, le=MAX_COUPLING, allow_inf_nan=False)]
 
 
 class _Strict(BaseModel):
@@ -148,6 +154,12 @@ class SimConfig(_Strict):
     mode of unit static gain driven directly by the hysteresis output F [nm], held between writes;
     the sensor reads its displacement. No carrier: excitation_hz is None, no sweep, and
     ``modes``, ``excitation_hz`` and ``fidelity`` must keep their defaults (envelope).
+
+    ``coupling`` (default empty): ``{peer_axis: fraction}``, the parasitic cross-coupling of a
+    multi-axis stage: fraction × the peer's own noise-free displacement [nm] appears in this axis's
+    displacement, through this axis's sensor. Resolved against the stage's axes by
+    ``SimDriver.bind_stage``; a driver never bound (one axis alone, ``safe_output``) ignores it.
+    Fractions finite, |fraction| ≤ 0.5; names are axis names (docs/sim.md#cross-coupling-between-axes).
     """
 
     profile: str | dict = "sim-twin"  # a name, a path, or an inline profile mapping
@@ -161,6 +173,7 @@ class SimConfig(_Strict):
     max_tick_rate_hz: float | None = Field(default=None, gt=0)
     state_file: str | None = None  # the output register, mapped: see driver.open_register (tests, demos)
     stage: StageConfig | None = None  # a DC-driven stage with one mode instead of the resonant plate
+    coupling: dict[AxisName, CouplingFraction] = Field(default_factory=dict)  # {peer axis: fraction}: cross-coupling
 
     @model_validator(mode="after")
     def _faults_fit_ring(self) -> SimConfig:

@@ -5,13 +5,15 @@ response over 0–500 kHz, envelope dynamics) measured by an emulated MSN-400 vi
 resolution, sample rate, latency, range), with faults on demand. It advances only on the (t, dt)
 it is given — never on the wall clock — so a lockstep loop runs it as fast as the CPU allows.
 With ``stage`` set it is instead a DC-driven stage: the hysteresis output drives one mechanical
-mode directly (no carrier, no sweep). See plate.py for the physics and config.py for every setting.
+mode directly (no carrier, no sweep). On a multi-axis stage, ``coupling`` adds a fraction of the other
+axes' displacement to this one's (``bind_stage``, docs/sim.md#cross-coupling-between-axes). See plate.py
+for the physics and config.py for every setting.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -23,7 +25,9 @@ from piezod.driver import (
     Capabilities,
     Driver,
     DriverConfigError,
+    LifecycleError,
     Reason,
+    State,
     SweepResult,
     TickResult,
     UnsupportedError,
@@ -35,7 +39,17 @@ from piezod.model.params import NormalizedParams
 from piezod.model.profile import Profile, load_profile, parse_mapping
 from piezod_sim import plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
-from piezod_sim.plate import LATENCY, NEED_NOISE, NOISE_POS, OUT_T, OUT_TRUE, OUT_X, T_PLANT
+from piezod_sim.plate import (
+    COUPLED_NM,
+    LATENCY,
+    NEED_NOISE,
+    NOISE_POS,
+    OUT_OWN,
+    OUT_T,
+    OUT_TRUE,
+    OUT_X,
+    T_PLANT,
+)
 
 REG_VOLTAGE_V, REG_TIME_S, REG_POSITION_NM, REG_SIZE = 0, 1, 2, 4
 NOISE_BLOCK = 1 << 11  # refilled in ~20 µs: small enough not to stall a tick
@@ -45,7 +59,11 @@ SWEEP_AVERAGE_SAMPLES = 32
 
 class SimDriver(Driver):
     """The simulated rig. After open(): ``profile`` is the twin's truth, ``voltage_v`` the drive
-    amplitude being applied, ``true_position_nm`` the noise-free measurement of the last read."""
+    amplitude being applied, ``true_position_nm`` the noise-free measurement of the last read (what
+    a perfect sensor with this one's latency would read: the axis's displacement including what it
+    receives through ``coupling``), ``own_position_nm`` this axis's own noise-free displacement at
+    its newest sensor sample as of the last read (no latency, without the coupled-in part): what
+    the other axes of a stage couple from."""
 
     name = "sim"
 
@@ -55,6 +73,8 @@ class SimDriver(Driver):
         self.profile: Profile | None = None
         self.voltage_v = 0.0
         self.true_position_nm = math.nan
+        self.own_position_nm = math.nan
+        self._coupling: tuple[tuple[SimDriver, float], ...] = ()  # (peer, fraction), resolved by bind_stage
         self._excitation_hz = math.nan
         self._register: np.ndarray | None = None
 
@@ -80,6 +100,7 @@ class SimDriver(Driver):
             raise DriverConfigError(f"sim driver config: safe_voltage_v = {cfg.safe_voltage_v} outside the "
                                     f"profile's voltage range [{lo}, {hi}]")
         self.config, self.profile = cfg, prof
+        self._coupling = ()  # a fresh open is not bound to a stage (ps[COUPLED_NM] starts at 0)
         self._p = prof.params.as_array()  # the twin's true parameters now: rewritten in place by parameter_step
         self._p_profile = self._p.copy()
         self._ky = prof.params.alpha * prof.params.k
@@ -129,6 +150,7 @@ class SimDriver(Driver):
         if stage:  # at rest at the safe voltage's static displacement: Ȧ = pA + rF = 0
             self._C[plate.C_A] = -self._C[plate.C_RES] * self._ps[plate.F_NM] / self._C[plate.C_SLOPE]
         self._take_first_sample()
+        self.own_position_nm = self._ps[OUT_OWN]  # what the peers see before this axis's first read
         return Capabilities(
             voltage_range_v=(lo, hi),
             max_tick_rate_hz=cfg.max_tick_rate_hz or cfg.sensor.rate_hz,
@@ -155,6 +177,48 @@ class SimDriver(Driver):
         """Clear the injected faults and drive the safe output."""
         self.clear_faults()
         self._stop(safe_voltage_v)
+
+    # -- a multi-axis stage: cross-coupling ----------------------------------------------------------
+    def bind_stage(self, axis: str, peers: Mapping[str, Driver]) -> None:
+        """Resolve ``coupling`` against the stage: this driver is axis ``axis``, ``peers`` every axis
+        by name (itself included). Each peer named in ``coupling`` must be in ``peers``, be another
+        open SimDriver, and not be this axis; otherwise ``DriverConfigError`` (the message names the
+        peer and lists the stage's axes). Binding again replaces the binding; ``open`` forgets it.
+
+        From then on every read adds Σ fraction · peer.own_position_nm — each peer's own displacement
+        as of its most recent read — to the displacement this axis's sensor samples
+        (docs/sim.md#cross-coupling-between-axes). Without ``coupling`` this does nothing."""
+        if self.state is State.CLOSED:
+            raise LifecycleError(f"{self.name}: bind_stage() needs an open driver, driver is closed")
+        axes = ", ".join(peers) or "none"
+        resolved = []
+        for name, fraction in self.config.coupling.items():
+            where = f"sim driver config: coupling.{name}"
+            if name == axis:
+                raise DriverConfigError(f"{where}: axis {axis!r} cannot couple to itself (stage axes: {axes})")
+            if name not in peers:
+                raise DriverConfigError(f"{where}: axis {axis!r} couples to {name!r}, which is not an axis of the "
+                                        f"stage (stage axes: {axes})")
+            peer = peers[name]
+            if peer is self:
+                raise DriverConfigError(f"{where}: {name!r} is this driver (axis {axis!r}): an axis cannot couple "
+                                        f"to itself (stage axes: {axes})")
+            if not isinstance(peer, SimDriver):
+                raise DriverConfigError(f"{where}: axis {name!r} is driven by {type(peer).__name__} (driver "
+                                        f"{peer.name!r}), not the sim: only a sim axis has a true displacement to "
+                                        f"couple from (stage axes: {axes})")
+            if peer.state is State.CLOSED:
+                raise LifecycleError(f"{self.name}: bind_stage(): peer axis {name!r} is closed")
+            resolved.append((peer, float(fraction)))
+        self._coupling = tuple(resolved)
+        if not resolved:
+            self._ps[COUPLED_NM] = 0.0
+
+    @property
+    def coupled_nm(self) -> float:
+        """The coupled-in displacement [nm] this axis's sensor samples now: Σ fraction · peer's own
+        displacement, as set at the last read (0 when not coupled)."""
+        return float(self._ps[COUPLED_NM])
 
     # -- the plant -----------------------------------------------------------------------------
     def set_excitation(self, frequency_hz: float) -> None:
@@ -254,10 +318,17 @@ class SimDriver(Driver):
                 if f.start_s <= t < f.start_s + f.duration_s and f.kind == "latency_spike":
                     latency += f.extra_samples
             ps[LATENCY] = latency
+        coupling = self._coupling
+        if coupling:  # the peers' own displacement as of their most recent read, held until the next read
+            c = 0.0
+            for peer, fraction in coupling:
+                c += fraction * peer.own_position_nm
+            ps[COUPLED_NM] = c
         self._advance(t)
         result = OK
         y = ps[OUT_X]
         self.true_position_nm = ps[OUT_TRUE]
+        self.own_position_nm = ps[OUT_OWN]
         self.measured_at_s = ps[OUT_T]
         rng = self._range_nm
         if faults:

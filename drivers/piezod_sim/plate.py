@@ -35,6 +35,12 @@ Both write MSN-400 samples at the sensor rate into one ring: noisy in-phase, noi
 sample time, and the noise-free in-phase value (for tests). Noise is N(0, σ²) per quadrature,
 drawn from a buffer the driver fills from a seeded numpy Generator; values are quantized to the
 sensor's resolution.
+
+Cross-coupling from the other axes of a stage (docs/sim.md#cross-coupling-between-axes): ps[COUPLED_NM]
+[nm], set by the driver at each read and held in between, is added to every in-phase sample before
+noise and quantization (so the latency, noise, resolution and range apply to it); the ring's
+noise-free value includes it. ps[OUT_OWN] is the axis's own noise-free in-phase value at its newest
+sample, without the coupled-in part and without latency: what the other axes couple from.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ from scipy.linalg import expm
 
 # ps: the scalar state shared by both kernels (float64 array)
 T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
-    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, N_PS = range(19)
+    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, N_PS = range(21)
 # ring rows
 R_X, R_Y, R_T, R_TRUE = range(4)
 
@@ -112,6 +118,10 @@ def _record(ps, ring, noise, t_s, meas_re, meas_im):
     j = head % ring.shape[1]
     pos = int(ps[NOISE_POS])
     x = meas_re + ps[OFFSET_NM]
+    ps[OUT_OWN] = x
+    coupled = ps[COUPLED_NM]
+    if coupled != 0.0:  # skipped, not added as 0.0: without coupling the samples are bit for bit as before
+        x = x + coupled
     xn = x + ps[NOISE_RMS] * noise[pos]
     yn = meas_im + ps[NOISE_RMS] * noise[pos + 1]
     res = ps[RESOLUTION]
@@ -176,6 +186,8 @@ def envelope_advance(C, ps, ring, noise, t_to):
     sigma = ps[NOISE_RMS]
     res = ps[RESOLUTION]
     offset = ps[OFFSET_NM]
+    coupled = ps[COUPLED_NM]
+    own = ps[OUT_OWN]
     n_noise = noise.shape[0]
     status = 0
     while True:
@@ -203,6 +215,9 @@ def envelope_advance(C, ps, ring, noise, t_to):
                 acc += C[C_A, i]
         m = rot * acc
         x = m.real + offset
+        own = x
+        if coupled != 0.0:
+            x = x + coupled
         xn = x + sigma * noise[pos]
         yn = m.imag + sigma * noise[pos + 1]
         if res > 0.0:
@@ -219,6 +234,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     ps[NEXT_K] = k
     ps[HEAD] = head
     ps[NOISE_POS] = pos
+    ps[OUT_OWN] = own
     if status == 0 and t_to > t:
         _env_step(C, t_to - t, h_std, F)
         t = t_to
