@@ -8,10 +8,11 @@ controller, Zenoh in peer mode on tcp/127.0.0.1:7447 with multicast scouting off
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from piezod.errors import PiezodError
 from piezod.yamlfile import parse_yaml
@@ -106,8 +107,25 @@ class DriftConfig(_Strict):
     factor: float = Field(default=2.0, gt=1.0, le=1000.0)
 
 
+NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
+MAX_AXES = 8
+
+
+class AxisConfig(_Strict):
+    """One axis of a stage (docs/daemon.md#stages): what it does not set, it takes from the top
+    level of the daemon's configuration."""
+
+    driver: str | None = None
+    driver_config: dict[str, Any] | None = None
+    profile: str | None = None
+    controller: ControllerConfig | None = None
+    safety: SafetyConfig | None = None
+
+
 class DaemonConfig(_Strict):
-    axis: str = Field(default="x", pattern=r"^[a-z0-9][a-z0-9_-]{0,31}$")
+    axis: str = Field(default="x", pattern=NAME_PATTERN)  # the daemon's name: its keys, runs and lock
+    stage: str | None = Field(default=None, pattern=NAME_PATTERN)  # a stage's name (sets axis)
+    axes: dict[str, AxisConfig] | None = None  # a stage of several axes, ticked together (None: one axis)
     driver: str = "sim"
     driver_config: dict[str, Any] = Field(default_factory=dict)
     profile: str = "lab-plate"
@@ -123,6 +141,53 @@ class DaemonConfig(_Strict):
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
     supervision: SupervisionConfig = Field(default_factory=SupervisionConfig)
     drift: DriftConfig = Field(default_factory=DriftConfig)
+
+    @field_validator("axes")
+    @classmethod
+    def _axes(cls, v):
+        if v is None:
+            return v
+        if not 1 <= len(v) <= MAX_AXES:
+            raise ValueError(f"a stage has 1 to {MAX_AXES} axes, got {len(v)}")
+        for name in v:
+            if not isinstance(name, str) or re.fullmatch(NAME_PATTERN, name) is None:
+                raise ValueError(f"axis name {name!r} must match {NAME_PATTERN} (lower case, digits, - and _)")
+        return v
+
+    @model_validator(mode="after")
+    def _stage_name(self):
+        if self.stage is not None:
+            if "axis" in self.model_fields_set and self.axis != self.stage:
+                raise ValueError(f"stage {self.stage!r} and axis {self.axis!r}: name the daemon once (stage: for "
+                                 "a stage, axis: for a single axis)")
+            self.axis = self.stage
+        return self
+
+
+def stage_name(cfg: DaemonConfig) -> str:
+    """The name the daemon answers to (keys piezod/<name>/…, runs_dir/<name>/, run ids)."""
+    return cfg.axis
+
+
+def axis_names(cfg: DaemonConfig) -> list[str]:
+    """The stage's axes in order; a single-axis configuration is a stage of one named ``axis``."""
+    return list(cfg.axes) if cfg.axes else [cfg.axis]
+
+
+def axis_configs(cfg: DaemonConfig) -> list[tuple[str, DaemonConfig]]:
+    """(name, the axis's effective configuration) for every axis of the stage, in order: the
+    top-level driver, driver_config, profile, controller and safety where the axis sets none."""
+    if not cfg.axes:
+        return [(cfg.axis, cfg)]
+    out = []
+    for name, a in cfg.axes.items():
+        update = {"axes": None, "stage": None}
+        for f in ("driver", "driver_config", "profile", "controller", "safety"):
+            v = getattr(a, f)
+            if v is not None:
+                update[f] = v
+        out.append((name, cfg.model_copy(update=update)))
+    return out
 
 
 def profiles_dir(cfg: DaemonConfig) -> Path:

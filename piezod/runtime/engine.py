@@ -1,16 +1,19 @@
 """The engine: drives the supervisor (piezod/runtime/supervisor.py) around the loop core.
 
-One ``Engine`` owns a started driver, a controller, a clock and the loop's side of the link
-(piezod/runtime/link.py); all four are given to it, so tests build one in-process with a test
-driver and a stepped clock and call ``tick_once`` (tests/unit/runtime/test_supervisor.py). In
-the daemon it runs in the loop process (``loop_main``), which builds them from the config and the
-driver registry.
+One ``Engine`` owns a stage: for each axis a started driver, a controller and a loop core; a
+clock and the loop's side of the link (piezod/runtime/link.py). All are given to it, so tests
+build one in-process with test drivers and a stepped clock and call ``tick_once``
+(tests/unit/runtime/test_supervisor.py). In the daemon it runs in the loop process
+(``loop_main``), which builds them from the config and the driver registry. A single axis is a
+stage of one.
 
 Each tick (docs/architecture.md, "A tick"): wait for the clock → an emergency stop first →
-a gap longer than ``safety.max_gap_s`` is a STALL → the armed run's start tick → the loop core's
-tick (read, checks, control, clamp, write, record) → what the core saw (a trip, the run's end,
-a streamed setpoint, the output at safe) → a posted command → commit the sample, publish the
-status. Nothing here waits on the network, the disk, a lock or another thread.
+a gap longer than ``safety.max_gap_s`` is a STALL → the armed run's start tick → every axis
+senses (read, sensor and tracking checks) → a fault on any axis brings every axis to safe, in
+this tick → every axis acts (control, clamp, write, record) → what the cores saw (a trip, the
+run's end, streamed setpoints, the output at safe) → a posted command → commit the tick (every
+axis's row at once), publish the status. Nothing here waits on the network, the disk, a lock or
+another thread.
 """
 
 from __future__ import annotations
@@ -25,15 +28,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezod.config import DaemonConfig
+from piezod.config import DaemonConfig, axis_configs
 from piezod.control import make_controller
 from piezod.driver import Driver, create_driver
+from piezod.errors import PiezodError
 from piezod.model.loops import major_loop
 from piezod.model.profile import load_profile
 from piezod.runtime import rt
 from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock, wall_minus_perf_s
 from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
-from piezod.runtime.loop import LoopCore, SafetyLimits
+from piezod.runtime.loop import SAFE, LoopCore, SafetyLimits
 from piezod.runtime.states import Command, Event, Fault, Refusal, State
 from piezod.runtime.supervisor import Action, Decision, Ev, Situation, step
 
@@ -50,6 +54,10 @@ CAUSE_TEXT = {CAUSE_RUN_DONE: "trajectory finished", CAUSE_AT_SAFE: "output at t
               CAUSE_STALL: "loop stalled", CAUSE_LOOP_DIED: "loop process died"}
 
 SHUTDOWN_RAMP_S = 0.5
+
+
+class AxisSetupError(PiezodError, RuntimeError):
+    """One axis of a stage could not be set up (its profile, driver or controller); names the axis."""
 
 
 def cause_text(cause: int) -> str:
@@ -89,33 +97,57 @@ def build_controller(cfg: DaemonConfig, profile, dt_s: float):
 @dataclass
 class _Armed:
     run: int
-    ref: np.ndarray
+    refs: list  # one reference per axis, in axis order
     start_tick: int
     playback: bool = False
 
 
-class Engine:
-    """The state machine's executor around a LoopCore. driver: opened and started."""
+def _per_axis(v) -> list:
+    return list(v) if isinstance(v, list | tuple) else [v]
 
-    def __init__(self, cfg: DaemonConfig, link: LoopSide, driver: Driver, controller, profile, clock=None,
+
+class Engine:
+    """The state machine's executor around the stage's loop cores. driver, controller, profile:
+    one each for a single axis, or lists in the stage's axis order (drivers opened and started)."""
+
+    def __init__(self, cfg: DaemonConfig, link: LoopSide, driver, controller, profile, clock=None,
                  notes=None) -> None:
         """clock: the loop's clock, or None to give it to ``run`` (a real-time clock is made after
         the set-up here, so that the set-up's time is not counted as missed ticks)."""
         self.cfg = cfg
         self.link = link
-        self.driver = driver
-        self.controller = controller
+        self.drivers: list[Driver] = _per_axis(driver)
+        self.controllers = _per_axis(controller)
+        profiles = _per_axis(profile)
+        named = axis_configs(cfg)
+        if not len(self.drivers) == len(self.controllers) == len(profiles) == len(named) == link.n_axes:
+            raise ValueError(f"a stage of {len(named)} axes ({', '.join(n for n, _ in named)}) needs as many drivers, "
+                             f"controllers, profiles and link axes, got {len(self.drivers)}, {len(self.controllers)}, "
+                             f"{len(profiles)}, {link.n_axes}")
+        self.axis_names = [n for n, _ in named]
+        self.driver = self.drivers[0]
+        self.controller = self.controllers[0]
         self.clock = clock
         self.notes = notes  # where the driver's own error text goes at a fault (a callable), or None
         self.dt = 1.0 / cfg.rate_hz
-        self.limits = safety_limits(cfg, profile, driver.capabilities)
-        x0 = driver.voltage_v if math.isfinite(driver.voltage_v) else self.limits.safe_voltage_v
-        # compile the controller's kernels now, not on the first tick of the first run
-        controller.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
-        controller.reset(x0, math.nan, self.dt)
+        self.axis_limits = [safety_limits(acfg, prof, drv.capabilities)
+                            for (_, acfg), prof, drv in zip(named, profiles, self.drivers, strict=True)]
+        self.limits = self.axis_limits[0]
         link.ring.block[:] = 0.0  # touch every page now: no page fault on the loop path later
-        self.core = LoopCore(driver, controller, np.zeros(2), self.dt, self.limits, link.ring, x0_v=x0)
-        self.core.safe()
+        self.cores: list[LoopCore] = []
+        for a, (drv, ctl, lim) in enumerate(zip(self.drivers, self.controllers, self.axis_limits, strict=True)):
+            x0 = drv.voltage_v if math.isfinite(drv.voltage_v) else lim.safe_voltage_v
+            # compile the controller's kernels now, not on the first tick of the first run
+            ctl.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
+            ctl.reset(x0, math.nan, self.dt)
+            self.cores.append(LoopCore(drv, ctl, np.zeros(2), self.dt, lim, link.ring, x0_v=x0, axis=a))
+        peers = dict(zip(self.axis_names, self.drivers, strict=True))
+        for name, drv in peers.items():
+            drv.bind_stage(name, peers)  # the sim's cross-coupling; hardware needs nothing
+        self.core = self.cores[0]
+        for c in self.cores:
+            c.safe()
+        self.fault_axis = 0  # the faulted axis's index + 1 (0: the stage as a whole, or none)
         self.sit = Situation()
         self.run_num = 0  # the run in progress (0: none)
         self.armed: _Armed | None = None
@@ -139,8 +171,8 @@ class Engine:
 
     # -- events --------------------------------------------------------------------------------
     def emit(self, kind: Event, frm=0, to=0, cause=0, run=0, fault=0, t: float | None = None, unix: float = 0.0,
-             arg: float = 0.0) -> None:
-        self.link.emit(self.t if t is None else t, kind, frm, to, cause, run, fault, unix, arg)
+             arg: float = 0.0, axis: int = 0) -> None:
+        self.link.emit(self.t if t is None else t, kind, frm, to, cause, run, fault, unix, arg, axis)
 
     def unix_of_tick(self, k: int) -> float:
         """The wall-clock time of tick k's deadline, on the mapping measured now (the host's wall clock
@@ -151,57 +183,66 @@ class Engine:
         return t0_perf + k * self.dt + wall_minus_perf_s()
 
     # -- the supervisor's decisions, carried out -------------------------------------------------
-    def decide(self, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0) -> Decision:
+    def decide(self, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0, axis: int = 0) -> Decision:
+        """axis: where the fault is (index + 1; 0: the stage as a whole). Every action applies to
+        every axis of the stage: it is one mechanism."""
         d = step(self.sit, ev)
         if not d.taken:
             return d
         if Action.RECOVER in d.actions:
-            try:
-                self.driver.recover()
-            except Exception as exc:  # noqa: BLE001 - the device's own error: refuse the reset, say why
-                self._note(f"driver: recover failed: {type(exc).__name__}: {exc}")
-                return Decision(self.sit, (), Refusal.FAILED)
-            if math.isfinite(self.driver.voltage_v):
-                self.core.x_v = self.driver.voltage_v  # recover() drove the safe output itself
+            for drv, c in zip(self.drivers, self.cores, strict=True):
+                try:
+                    drv.recover()
+                except Exception as exc:  # noqa: BLE001 - the device's own error: refuse the reset, say why
+                    self._note(f"driver: recover failed: {type(exc).__name__}: {exc}")
+                    return Decision(self.sit, (), Refusal.FAILED)
+                if math.isfinite(drv.voltage_v):
+                    c.x_v = drv.voltage_v  # recover() drove the safe output itself
         frm = self.sit.state
-        core = self.core
+        cores = self.cores
         run = self.run_num
         for a in d.actions:
             if a is Action.ARM:
                 pass  # the caller set self.armed
             elif a is Action.CANCEL:
                 if self.armed is not None:
-                    self.emit(Event.RUN_ENDED, frm, frm, cause, self.armed.run, fault)
+                    self.emit(Event.RUN_ENDED, frm, frm, cause, self.armed.run, fault, axis=axis)
                 self.armed = None
             elif a is Action.START:
                 self._start_armed()
                 run = self.run_num
             elif a is Action.END:
-                self.emit(Event.RUN_ENDED, frm, frm, cause, self.run_num, fault)
+                self.emit(Event.RUN_ENDED, frm, frm, cause, self.run_num, fault, axis=axis)
                 self._no_run()
             elif a is Action.FINISH:
                 self.emit(Event.RUN_FINISHED, frm, d.situation.state, cause, self.run_num)
                 self._no_run()
             elif a is Action.HOLD_SETPOINT:
-                sp = core.setpoint_nm  # NaN after a voltage playback (calibration): hold where it is
-                if sp != sp:
-                    y = core.last_reading_nm
-                    core.hold(y if y == y else 0.0, restart_grace=True)
-                else:
-                    core.hold(sp, restart_grace=False)
+                for core in cores:
+                    sp = core.setpoint_nm  # NaN after a voltage playback (calibration): hold where it is
+                    if sp != sp:
+                        y = core.last_reading_nm
+                        core.hold(y if y == y else 0.0, restart_grace=True)
+                    else:
+                        core.hold(sp, restart_grace=False)
             elif a is Action.HOLD_HERE:
-                y = core.last_reading_nm
-                core.hold(y if y == y else core.setpoint_nm, restart_grace=True)
+                for core in cores:
+                    y = core.last_reading_nm
+                    core.hold(y if y == y else core.setpoint_nm, restart_grace=True)
                 self.link.skip_setpoints()
                 self.sp_tick = self.k
             elif a is Action.SAFE_RAMP:
-                core.safe()
+                for core in cores:
+                    core.safe()
                 self.await_safe = True
             elif a is Action.SAFE_NOW:
-                core.safe(immediate=True)
+                for core in cores:
+                    core.safe(immediate=True)
                 self.await_safe = True
             elif a is Action.CLEAR:
-                core.clear_fault()
+                for core in cores:
+                    core.clear_fault()
+                self.fault_axis = 0
             elif a is Action.WARN:
                 self.emit(Event.STALL, frm, frm, cause, run, fault, arg=arg)
             elif a is Action.EXIT:
@@ -210,11 +251,18 @@ class Engine:
         if ev is Ev.SHUTDOWN and self.exit_by is None:
             self.exit_by = self.k + int(SHUTDOWN_RAMP_S / self.dt)
         if to is State.FAULT and fault is not Fault.NONE:
-            core.trip(fault)
+            if axis:
+                cores[axis - 1].trip(fault)
+            else:
+                for core in cores:
+                    core.trip(fault)
+            self.fault_axis = axis
         self.sit = d.situation
-        core.state_code = int(to)
+        for core in cores:
+            core.state_code = int(to)
         if to is not frm or (to is State.FAULT and fault is not Fault.NONE and ev is not Ev.TRIP):
-            self.emit(Event.STATE, frm, to, cause, run, fault if to is State.FAULT else 0, arg=arg)
+            self.emit(Event.STATE, frm, to, cause, run, fault if to is State.FAULT else 0, arg=arg,
+                      axis=axis if to is State.FAULT else 0)
         return d
 
     def _start_armed(self) -> None:
@@ -223,14 +271,16 @@ class Engine:
         self.run_num = a.run
         # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
         start_tick = min(a.start_tick, self.k)
-        self.core.track(a.ref, k0=start_tick, playback=a.playback)
-        self.core.run_code = a.run
+        for core, ref in zip(self.cores, a.refs, strict=True):
+            core.track(ref, k0=start_tick, playback=a.playback)
+            core.run_code = a.run
         self.emit(Event.RUN_STARTED, self.sit.state, State.RUNNING, CAUSE_ARMED_START, a.run,
                   t=start_tick * self.dt, unix=self.unix_of_tick(start_tick))
 
     def _no_run(self) -> None:
         self.run_num = 0
-        self.core.run_code = 0
+        for core in self.cores:
+            core.run_code = 0
 
     def _note(self, text: str) -> None:
         if self.notes is not None:
@@ -244,18 +294,19 @@ class Engine:
                                                                            State.STOPPING):
                 return step(self.sit, ev).refusal
             start_tick = self.k + 1  # commands are read after a tick: the run starts on the next one
-            if rec.start_at == rec.start_at:  # a common start time (several axes)
+            if rec.start_at == rec.start_at:  # a common start time (several stages)
                 # the first tick whose deadline, on the wall clock as it reads now, is at or after start_at
                 k_at = self.k + (rec.start_at - self.unix_of_tick(self.k)) / self.dt
                 start_tick = max(start_tick, math.ceil(k_at - 1e-9))
-            self.armed = _Armed(rec.run, self.link.reference(rec.ref_half, rec.ref_n), start_tick, rec.playback)
+            refs = [self.link.reference(rec.ref_half, rec.ref_n, a) for a in range(len(self.cores))]
+            self.armed = _Armed(rec.run, refs, start_tick, rec.playback)
         return self.decide(ev, CAUSE_COMMAND_BASE + int(rec.kind),
                            Fault.ESTOP if ev is Ev.ESTOP else Fault.NONE).refusal
 
     # -- one tick ------------------------------------------------------------------------------
     def tick_once(self) -> None:
         link = self.link
-        core = self.core
+        cores = self.cores
         clock = self.clock
         t = clock.wait()
         start = time.perf_counter()
@@ -275,7 +326,17 @@ class Engine:
         late_us = clock.lateness_s * 1e6
         if late_us > self.late_max_us:
             self.late_max_us = late_us
-        core.tick(k, t, late_us)
+        tripped = False
+        for core in cores:
+            core.sense(k, t)
+            if core.fault:
+                tripped = True
+        if tripped:  # the stage is one mechanism: every axis to safe in this very tick
+            for core in cores:
+                if core.mode != SAFE:
+                    core.safe()
+        for core in cores:
+            core.act(k, t, late_us)
         self._after_tick()
         if link.command_posted():
             rec = link.take_command()
@@ -284,46 +345,65 @@ class Engine:
                 self._publish()  # the status first: whoever sees the acknowledgement sees its effect
                 link.ack_command(verdict)
         self.executed += 1
-        core.commit((time.perf_counter() - start) * 1e6)
+        compute_us = (time.perf_counter() - start) * 1e6
+        for core in cores:
+            core.commit(compute_us, publish=False)
+        link.ring.seq += 1  # the tick, every axis of it, published at once
         self._publish()
         if self.executed & 4095 == 0 and os.getppid() != self._parent and not self.sit.exiting:
             self.decide(Ev.SHUTDOWN, CAUSE_COMMAND_BASE + Command.SHUTDOWN)  # the daemon died: output to safe
 
     def _after_tick(self) -> None:
-        core = self.core
+        cores = self.cores
         st = self.sit.state
-        if core.fault != Fault.NONE and st is not State.FAULT:
-            text = self.driver.last_error
-            if text and core.fault == Fault.DRIVER_FAULT:  # the device's own words, once, at the fault
-                self._note(f"driver: {text}")
-            self.decide(Ev.TRIP, CAUSE_FAULT, core.fault)
+        if st is not State.FAULT:
+            for a, core in enumerate(cores):
+                if core.fault != Fault.NONE:
+                    text = core.driver.last_error
+                    if text and core.fault == Fault.DRIVER_FAULT:  # the device's own words, once, at the fault
+                        self._note(f"driver ({self.axis_names[a]}): {text}" if len(cores) > 1 else f"driver: {text}")
+                    self.decide(Ev.TRIP, CAUSE_FAULT, core.fault, axis=a + 1)
+                    break
+        if self.sit.state is State.FAULT:
+            pass
         elif st is State.RUNNING:
-            if core.track_done:
+            if cores[0].track_done:  # every axis's reference has the same length
                 self.decide(Ev.RUN_DONE, CAUSE_RUN_DONE)
         elif st is State.STREAMING:
             sp = self.link.new_setpoint()
             if sp is not None:
                 self.sp_tick = self.k
-                core.set_hold(sp)
+                cores[0].set_hold(sp)
+                for a in range(1, len(cores)):
+                    cores[a].set_hold(self.link.setpoint(a))
             elif self.k - self.sp_tick > self.stream_timeout_ticks:
                 self.decide(Ev.TRIP, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
-        if core.at_safe:
+        if all(core.at_safe for core in cores):
             if self.sit.state is State.STOPPING or self.sit.exiting:
                 self.decide(Ev.AT_SAFE, CAUSE_AT_SAFE)
             if self.await_safe:
                 self.await_safe = False
-                self.emit(Event.OUTPUT_SAFE, self.sit.state, self.sit.state, 0, 0, core.fault, arg=core.x_v)
+                self.emit(Event.OUTPUT_SAFE, self.sit.state, self.sit.state, 0, 0, self._fault(), arg=cores[0].x_v)
         if self.exit_by is not None and self.k >= self.exit_by:
             self.exit = True
+
+    def _fault(self) -> int:
+        """The stage's fault: the faulted axis's, else the first axis's with one (all share a stage fault)."""
+        if self.fault_axis:
+            return int(self.cores[self.fault_axis - 1].fault)
+        for core in self.cores:
+            if core.fault:
+                return int(core.fault)
+        return 0
 
     def _publish(self) -> None:
         core = self.core
         ref = core.ref
-        self.link.publish(int(self.sit.state), int(core.fault), self.run_num, core.ref_i if self.run_num else 0,
+        self.link.publish(int(self.sit.state), self._fault(), self.run_num, core.ref_i if self.run_num else 0,
                           ref.size - 1 if self.run_num else 0, self.armed.run if self.armed is not None else 0,
                           core.x_v, self.driver.position_nm, core.setpoint_nm, self.t,
                           self.clock.missed if self.clock is not None else 0,
-                          self.late_max_us, self.executed, core.ring.seq)
+                          self.late_max_us, self.executed, core.ring.seq, self.fault_axis, self.cores)
 
     def run(self, clock=None) -> None:
         if clock is not None:
@@ -336,11 +416,25 @@ class Engine:
 
     def close(self) -> None:
         try:
-            self.driver.close()  # stop() drives the safe output
+            _close_all(self.drivers)  # stop() drives the safe output
         finally:
-            self.core.x_v = self.driver.voltage_v if math.isfinite(self.driver.voltage_v) else self.core.x_v
+            for core in self.cores:
+                v = core.driver.voltage_v
+                core.x_v = v if math.isfinite(v) else core.x_v
             self._publish()
             self.link.set("exited", 1.0)
+
+
+def _close_all(drivers) -> None:
+    """Close every driver (each stop() drives its safe output), even when one of them fails."""
+    first = None
+    for drv in drivers:
+        try:
+            drv.close()
+        except Exception as exc:  # noqa: BLE001 - the others must still be closed
+            first = first or exc
+    if first is not None:
+        raise first
 
 
 def make_clock(cfg: DaemonConfig, driver):
@@ -363,6 +457,7 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     link, blocks = attach(names, token)
     engine = None
+    drivers = []
 
     def note(text: str) -> None:
         try:
@@ -374,18 +469,27 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
         cfg = DaemonConfig.model_validate(cfg_data)
         for w in rt.apply(cfg.realtime.priority, cfg.realtime.cpu, cfg.realtime.lock_memory):
             note(w)
-        profile = load_profile(cfg.profile)
-        driver = create_driver(cfg.driver)
-        driver.open(cfg.driver_config)
-        driver.start()
-        controller = build_controller(cfg, profile, 1.0 / cfg.rate_hz)
+        profiles, controllers = [], []
+        for name, acfg in axis_configs(cfg):
+            try:
+                profile = load_profile(acfg.profile)
+                driver = create_driver(acfg.driver)
+                drivers.append(driver)
+                driver.open(acfg.driver_config)
+                driver.start()
+            except Exception as exc:
+                if cfg.axes:
+                    raise AxisSetupError(f"axis {name}: {type(exc).__name__}: {exc}") from exc
+                raise
+            profiles.append(profile)
+            controllers.append(build_controller(acfg, profile, 1.0 / cfg.rate_hz))
         os.set_blocking(conn.fileno(), False)
-        engine = Engine(cfg, link, driver, controller, profile, notes=note)
+        engine = Engine(cfg, link, drivers, controllers, profiles, notes=note)
         # the loop makes no reference cycles: keep the collector from pausing it
         gc.collect()
         gc.freeze()
         gc.disable()
-        engine.run(make_clock(cfg, driver))
+        engine.run(make_clock(cfg, drivers[0]))
     except BaseException as exc:  # noqa: BLE001 - report why the loop died, then let the daemon see it
         link.set("ready", -1.0)
         try:
@@ -396,6 +500,11 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     finally:
         if engine is not None:
             engine.close()
+        elif drivers:
+            try:
+                _close_all(drivers)
+            except Exception:  # noqa: BLE001 - the set-up's error is the one reported
+                pass
         link.set("exited", 1.0)
         del engine, link
         blocks.close()

@@ -2,14 +2,15 @@
 
 Two processes share four blocks (docs/architecture.md, "The loop link"):
 
-* ``header``: named float64 fields (``FIELDS``), each with ONE writer — the loop (``L``) or the
-  daemon (``D``). Nothing else in piezod touches a slot; the roles below are the API.
-* ``samples``: the per-tick ring (``piezod.runtime.ring``), written by the loop, published by
-  ``sample_seq``.
+* ``header``: named float64 fields (``FIELDS``), then ``AXIS_FIELDS`` once per axis of the stage,
+  each with ONE writer — the loop (``L``) or the daemon (``D``). Nothing else in piezod touches a
+  slot; the roles below are the API.
+* ``samples``: the per-tick ring (``piezod.runtime.ring``), one row per axis per tick, written by
+  the loop, published by ``sample_seq`` once every axis of the tick is written.
 * ``events``: a ring of fixed event records [seq, t_s, kind, from, to, cause, run, fault, unix_s,
-  arg], written by the loop, published by ``event_seq``.
-* ``refs``: the reference arena, two halves of ``MAX_REF_SAMPLES`` float64 each, written by the
-  daemon. Both processes map the whole arena when the loop starts (sparse: tmpfs gives a page
+  arg, axis], written by the loop, published by ``event_seq``.
+* ``refs``: the reference arena, for each axis two halves of ``MAX_REF_SAMPLES`` float64, written
+  by the daemon. Both processes map the whole arena when the loop starts (sparse: tmpfs gives a page
   only when it is written), so a run costs the loop no mmap: the daemon writes the trajectory
   into the half the last run did not use and the command names the half and the length.
 
@@ -77,6 +78,7 @@ FIELDS = (
     ("ack_result", "L"),  # its piezod.runtime.states.Refusal
     ("estop_ack", "L"),  # the last estop_seq acted on
     ("exited", "L"),  # 1 once the loop has closed the driver
+    ("fault_axis", "L"),  # which axis the fault is on: its index + 1 (0: the stage as a whole, or none)
     ("cmd_seq", "D"),  # command records posted
     ("cmd_kind", "D"),  # piezod.runtime.states.Command
     ("cmd_run", "D"),  # RUN: the run number
@@ -85,15 +87,24 @@ FIELDS = (
     ("cmd_start_at", "D"),  # RUN: the common start time [unix s] (NaN: the next tick)
     ("cmd_playback", "D"),  # RUN: 1 when the reference is a voltage path played open loop (calibration)
     ("sp_seq", "D"),  # setpoints posted (the loop applies the newest; older ones are gone)
-    ("sp_nm", "D"),  # the newest setpoint [nm]
     ("estop_seq", "D"),  # emergency stops requested
 )
 INDEX = {name: i for i, (name, _) in enumerate(FIELDS)}
 WRITER = dict(FIELDS)
 N_FIELDS = len(FIELDS)
+# per axis, after FIELDS: axis a's field j at N_FIELDS + a * N_AXIS_FIELDS + j (the scalar
+# voltage_v, position_nm, setpoint_nm above are axis 0's, kept for single-axis readers)
+AXIS_FIELDS = (
+    ("voltage_v", "L"),  # the output last applied [V]
+    ("position_nm", "L"),  # the last reading [nm]
+    ("setpoint_nm", "L"),  # the tick's reference [nm]
+    ("sp_nm", "D"),  # the newest streamed setpoint [nm]
+)
+N_AXIS_FIELDS = len(AXIS_FIELDS)
+AXIS_INDEX = {name: j for j, (name, _) in enumerate(AXIS_FIELDS)}
 STATUS_FIELDS = ("state", "fault", "run", "run_i", "run_n", "armed", "voltage_v", "position_nm", "setpoint_nm",
-                 "t_s", "missed", "late_max_us", "heartbeat")
-EVENT_FIELDS = 10
+                 "t_s", "missed", "late_max_us", "heartbeat", "fault_axis")
+EVENT_FIELDS = 11
 EVENT_CAPACITY = 4096
 MAX_REF_SAMPLES = 50_000_001  # piezod.control.trajectory.MAX_SAMPLES + the extra sample for the last rate
 _X86 = {"x86_64", "amd64", "i386", "i686", "x86"}
@@ -121,6 +132,7 @@ class LinkNames:
     events: str
     refs: str
     capacity: int
+    n_axes: int = 1
 
 
 @dataclass(frozen=True)
@@ -150,6 +162,8 @@ class Status:
     missed: int
     late_max_us: float
     heartbeat: int
+    fault_axis: int = 0  # the faulted axis's index + 1 (0: the stage as a whole, or no fault)
+    axes: tuple[tuple[float, float, float], ...] = ()  # per axis: (voltage_v, position_nm, setpoint_nm)
 
 
 class _Blocks:
@@ -157,11 +171,13 @@ class _Blocks:
     for an in-process engine (tests, lockstep)."""
 
     def __init__(self, capacity: int, names: LinkNames | None = None, create: bool = False,
-                 ref_samples: int = MAX_REF_SAMPLES) -> None:
+                 ref_samples: int = MAX_REF_SAMPLES, n_axes: int = 1) -> None:
         self.capacity = int(capacity)
         self.ref_samples = int(ref_samples)
-        sizes = (max(N_FIELDS, 1) * 8, self.capacity * N_COLUMNS * 8, EVENT_CAPACITY * EVENT_FIELDS * 8,
-                 2 * self.ref_samples * 8)
+        self.n_axes = int(names.n_axes if names is not None else n_axes)
+        self.n_header = N_FIELDS + self.n_axes * N_AXIS_FIELDS
+        sizes = (self.n_header * 8, self.capacity * self.n_axes * N_COLUMNS * 8, EVENT_CAPACITY * EVENT_FIELDS * 8,
+                 self.n_axes * 2 * self.ref_samples * 8)
         self._shms: list[shared_memory.SharedMemory] = []
         self._maps: list[mmap.mmap] = []
         self.owner = create
@@ -181,22 +197,22 @@ class _Blocks:
                 os.close(fd)
             bufs.append(self._maps[-1])
         self.h = memoryview(bufs[0]).cast("B").cast("d")
-        self.header = np.ndarray((N_FIELDS,), dtype=np.float64, buffer=bufs[0])
-        self.ring = SampleRing(self.capacity, buffer=bufs[1])
+        self.header = np.ndarray((self.n_header,), dtype=np.float64, buffer=bufs[0])
+        self.ring = SampleRing(self.capacity, buffer=bufs[1], n_axes=self.n_axes)
         self.events = np.ndarray((EVENT_CAPACITY, EVENT_FIELDS), dtype=np.float64, buffer=bufs[2])
-        self.refs = np.ndarray((2, self.ref_samples), dtype=np.float64, buffer=bufs[3])
+        self.refs = np.ndarray((self.n_axes, 2, self.ref_samples), dtype=np.float64, buffer=bufs[3])
         if create or names is None:
             self.header[:] = 0.0
 
     @property
     def names(self) -> LinkNames:
         h, s, e, r = (x.name for x in self._shms)
-        return LinkNames(h, s, e, r, self.capacity)
+        return LinkNames(h, s, e, r, self.capacity, self.n_axes)
 
     def close(self) -> None:
         self.h.release()
         self.ring.flat.release()
-        self.ring.block = None  # the roles share this ring object: no view of the buffer may remain
+        self.ring.block = self.ring.ticks = None  # the roles share this ring: no view of the buffer may remain
         del self.header, self.events, self.refs, self.ring
         for m in self._maps:
             try:
@@ -232,7 +248,10 @@ class LoopSide:
         self._i_cmd, self._i_sp, self._i_estop = i["cmd_seq"], i["sp_seq"], i["estop_seq"]
         self._i_hb, self._i_ss, self._i_sample = i["heartbeat"], i["status_seq"], i["sample_seq"]
         self._i = tuple(i[n] for n in ("state", "fault", "run", "run_i", "run_n", "armed", "voltage_v",
-                                       "position_nm", "setpoint_nm", "t_s", "missed", "late_max_us"))
+                                       "position_nm", "setpoint_nm", "t_s", "missed", "late_max_us", "fault_axis"))
+        self.n_axes = blocks.n_axes
+        self._axis0 = N_FIELDS
+        self._i_sp_axis = tuple(N_FIELDS + a * N_AXIS_FIELDS + AXIS_INDEX["sp_nm"] for a in range(self.n_axes))
 
     def set(self, name: str, value: float) -> None:
         """Set-up and exit fields (ready, pid, t0_unix, exited): not on the tick path."""
@@ -264,25 +283,31 @@ class LoopSide:
         self.h[INDEX["ack_result"]] = int(result)
         self.h[INDEX["ack_seq"]] = self._cmd_seen
 
-    def reference(self, half: int, n: int) -> np.ndarray:
-        """The run's reference: a view of the arena the daemon filled before posting (no mmap)."""
-        return self.b.refs[half, :n]
+    def reference(self, half: int, n: int, axis: int = 0) -> np.ndarray:
+        """An axis's reference of the run: a view of the arena the daemon filled before posting (no mmap)."""
+        return self.b.refs[axis, half, :n]
 
     def new_setpoint(self) -> float | None:
-        """The newest streamed setpoint [nm] if one came since the last call, else None."""
+        """Axis 0's newest streamed setpoint [nm] if setpoints came since the last call, else None
+        (then ``setpoint(a)`` has every axis's newest)."""
         seq = self.h[self._i_sp]
         if seq == self._sp_seen:
             return None
         self._sp_seen = seq
-        return self.h[INDEX["sp_nm"]]
+        return self.h[self._i_sp_axis[0]]
+
+    def setpoint(self, axis: int) -> float:
+        """Axis ``axis``'s newest streamed setpoint [nm]."""
+        return self.h[self._i_sp_axis[axis]]
 
     def skip_setpoints(self) -> None:
         """Forget setpoints posted before now (a stream starts from the next one)."""
         self._sp_seen = self.h[self._i_sp]
 
     def publish(self, state, fault, run, run_i, run_n, armed, voltage_v, position_nm, setpoint_nm, t_s, missed,
-                late_max_us, heartbeat, sample_seq) -> None:
-        """One tick's status under the seqlock, then the sample count and the heartbeat."""
+                late_max_us, heartbeat, sample_seq, fault_axis=0, cores=()) -> None:
+        """One tick's status under the seqlock, then the sample count and the heartbeat. cores: the
+        stage's loop cores in axis order (each axis's x_v, driver.position_nm, setpoint_nm)."""
         h = self.h
         ss = self._i_ss
         h[ss] = h[ss] + 1.0  # odd: writing
@@ -299,12 +324,19 @@ class LoopSide:
         h[i[9]] = t_s
         h[i[10]] = missed
         h[i[11]] = late_max_us
+        h[i[12]] = fault_axis
+        j = self._axis0
+        for c in cores:
+            h[j] = c.x_v
+            h[j + 1] = c.driver.position_nm
+            h[j + 2] = c.setpoint_nm
+            j += N_AXIS_FIELDS
         h[self._i_hb] = heartbeat
         h[ss] = h[ss] + 1.0  # even: done
         h[self._i_sample] = sample_seq
 
     def emit(self, t_s: float, kind: int, frm: int = 0, to: int = 0, cause: int = 0, run: int = 0, fault: int = 0,
-             unix_s: float = 0.0, arg: float = 0.0) -> None:
+             unix_s: float = 0.0, arg: float = 0.0, axis: int = 0) -> None:
         """Append an event record and publish it."""
         ev = self.b.events
         row = self._event_seq % EVENT_CAPACITY
@@ -319,6 +351,7 @@ class LoopSide:
         ev[row, 7] = fault
         ev[row, 8] = unix_s
         ev[row, 9] = arg
+        ev[row, 10] = axis
         self.h[INDEX["event_seq"]] = self._event_seq
 
 
@@ -336,6 +369,7 @@ class DaemonSide:
         self._estop_seq = 0
         self._next_half = 0
         self._event_seen = 0
+        self.n_axes = blocks.n_axes
 
     def get(self, name: str) -> float:
         return self.h[INDEX[name]]
@@ -343,7 +377,8 @@ class DaemonSide:
     def status(self) -> Status:
         """A consistent snapshot of the status fields (seqlock read; retries while the loop writes)."""
         h, ss = self.h, INDEX["status_seq"]
-        idx = [INDEX[n] for n in STATUS_FIELDS]
+        idx = [INDEX[n] for n in STATUS_FIELDS] + [N_FIELDS + a * N_AXIS_FIELDS + j for a in range(self.n_axes)
+                                                   for j in range(3)]
         for _ in range(10_000):
             s1 = h[ss]
             if s1 % 2 == 0:
@@ -352,19 +387,22 @@ class DaemonSide:
                     break
         else:  # the loop died mid-write: what is there is the best there is
             vals = [h[i] for i in idx]
-        v = dict(zip(STATUS_FIELDS, vals, strict=True))
+        v = dict(zip(STATUS_FIELDS, vals[:len(STATUS_FIELDS)], strict=True))
+        per = vals[len(STATUS_FIELDS):]
+        axes = tuple(tuple(per[a * 3:a * 3 + 3]) for a in range(self.n_axes))
         return Status(int(v["state"]), int(v["fault"]), int(v["run"]), int(v["run_i"]), int(v["run_n"]),
                       int(v["armed"]), v["voltage_v"], v["position_nm"], v["setpoint_nm"], v["t_s"], int(v["missed"]),
-                      v["late_max_us"], int(v["heartbeat"]))
+                      v["late_max_us"], int(v["heartbeat"]), int(v["fault_axis"]), axes)
 
     # -- commands (the caller serializes them; the daemon holds its command lock) --------------
-    def write_reference(self, ref_nm: np.ndarray) -> int:
-        """Copy a run's reference into the free half of the arena; returns the half."""
+    def write_reference(self, ref_nm: np.ndarray, axis: int = 0) -> int:
+        """Copy an axis's reference of a run into the free half of its arena; returns the half (the
+        same for every axis until the run is posted)."""
         n = ref_nm.size
         if n > self.b.ref_samples:
             raise LinkError(f"a reference of {n} samples exceeds the arena's {self.b.ref_samples}")
         half = self._next_half
-        self.b.refs[half, :n] = ref_nm
+        self.b.refs[axis, half, :n] = ref_nm
         return half
 
     def post(self, rec: CommandRecord) -> int:
@@ -412,18 +450,26 @@ class DaemonSide:
     def estop_acked(self, n: int) -> bool:
         return self.h[INDEX["estop_ack"]] >= n
 
-    def put_setpoint(self, position_nm: float) -> None:
-        """Post the newest setpoint (the loop coalesces: it applies the newest it sees)."""
-        self.h[INDEX["sp_nm"]] = position_nm
+    def put_setpoint(self, position_nm) -> None:
+        """Post the newest setpoint [nm]: a float (axis 0) or one value per axis (None: that axis
+        keeps its last). The loop coalesces: it applies the newest it sees."""
+        values = [position_nm] if isinstance(position_nm, int | float) else list(position_nm)
+        for a, v in enumerate(values):
+            if v is not None:
+                self.h[N_FIELDS + a * N_AXIS_FIELDS + AXIS_INDEX["sp_nm"]] = v
         self.h[INDEX["sp_seq"]] = self.h[INDEX["sp_seq"]] + 1.0
 
     # -- samples and events ------------------------------------------------------------------
     def sample_seq(self) -> int:
         return int(self.h[INDEX["sample_seq"]])
 
-    def rows(self, start: int, end: int) -> np.ndarray:
-        """Copies of ring samples [start, end) (shape (end − start, N_COLUMNS))."""
-        return self.ring.block[np.arange(start, end) % self.capacity]
+    def rows(self, start: int, end: int, axis: int = 0) -> np.ndarray:
+        """Copies of one axis's ring samples of ticks [start, end) (shape (end − start, N_COLUMNS))."""
+        return self.ring.ticks[np.arange(start, end) % self.capacity, axis]
+
+    def ticks(self, start: int, end: int) -> np.ndarray:
+        """Copies of every axis's samples of ticks [start, end) (shape (end − start, n_axes, N_COLUMNS))."""
+        return self.ring.ticks[np.arange(start, end) % self.capacity]
 
     @property
     def t0_unix(self) -> float:
@@ -446,13 +492,13 @@ class Link:
     """Creates the blocks and the token, hands out the two roles."""
 
     def __init__(self, capacity: int, ctx=None, in_process: bool = False,
-                 ref_samples: int = MAX_REF_SAMPLES) -> None:
+                 ref_samples: int = MAX_REF_SAMPLES, n_axes: int = 1) -> None:
         import multiprocessing as mp
 
         check_platform()
         ctx = ctx or mp.get_context("spawn")
         self.token = ctx.Semaphore(0)
-        self.blocks = _Blocks(capacity, create=not in_process, ref_samples=ref_samples)
+        self.blocks = _Blocks(capacity, create=not in_process, ref_samples=ref_samples, n_axes=n_axes)
         self.daemon = DaemonSide(self.blocks, self.token)
         self._loop = LoopSide(self.blocks, self.token) if in_process else None
 

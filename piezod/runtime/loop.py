@@ -60,8 +60,11 @@ class LoopCore:
     """Binds a started driver, a controller, the reference and the safety limits."""
 
     def __init__(self, driver: Driver, controller: Controller, setpoints_nm: np.ndarray, dt_s: float,
-                 limits: SafetyLimits, ring: SampleRing, x0_v: float = 0.0) -> None:
+                 limits: SafetyLimits, ring: SampleRing, x0_v: float = 0.0, axis: int = 0) -> None:
+        """axis: this axis's index in the stage (its row in each tick of the ring)."""
         self.driver = driver
+        self.axis = int(axis)
+        self._n_axes = ring.n_axes
         self.controller = controller
         self.dt_s = float(dt_s)
         self.limits = limits
@@ -86,6 +89,7 @@ class LoopCore:
         self._stale = 0
         self._err_run = 0
         self._y_last = math.nan
+        self._y, self._i_tick, self._status = math.nan, 0, 0  # what sense() leaves for act()
         self._hold = np.zeros(2)
         self.track(setpoints_nm)
 
@@ -163,6 +167,13 @@ class LoopCore:
 
     def tick(self, k: int, t: float, lateness_us: float = 0.0) -> None:
         """Run tick k at time t [s]; the row is written but not committed (see ``commit``)."""
+        self.sense(k, t)
+        self.act(k, t, lateness_us)
+
+    def sense(self, k: int, t: float) -> None:
+        """The tick's first half: read, the sensor checks, the tick's reference and the tracking
+        check. A stage senses every axis before any acts, so that a fault on one axis brings all
+        of them to safe in the same tick (``piezod.runtime.engine``)."""
         dt = self.dt_s
         drv = self.driver
         res = drv.read(t, dt)
@@ -190,7 +201,6 @@ class LoopCore:
             if y < self._pmin or y > self._pmax:
                 self._set_fault(Fault.SENSOR_OUT_OF_RANGE)
             self._y_last = y
-        x = self.x_v
         mode = self.mode
         ref = self.ref
         if mode == TRACK:
@@ -202,6 +212,28 @@ class LoopCore:
         else:
             i = self.ref_i
         ym = ref[i]
+        if mode != SAFE and not (mode == TRACK and self._playback):
+            self._tracked += 1
+            if y == y and abs(y - ym) > self._max_err and self._tracked > self.limits.grace_ticks:
+                self._err_run += 1
+                if self._err_run > self.limits.max_error_ticks:
+                    self._set_fault(Fault.TRACKING_ERROR)
+            else:
+                self._err_run = 0
+        self._y = y
+        self._i_tick = i
+        self._status = status
+
+    def act(self, k: int, t: float, lateness_us: float = 0.0) -> None:
+        """The tick's second half: the controller, the safety clamp, the write, the ring row."""
+        dt = self.dt_s
+        drv = self.driver
+        y = self._y
+        i = self._i_tick
+        x = self.x_v
+        mode = self.mode
+        ref = self.ref
+        ym = ref[i]
         if mode == TRACK and self._playback:
             self.controller.update(t, dt, y, y, y, x)  # its observer follows the applied voltage
             u = ((ref[i + 1] if i + 1 < ref.size else ym) - x) / dt
@@ -210,14 +242,6 @@ class LoopCore:
         elif mode != SAFE:
             u = self.controller.update(t, dt, y, ym, ref[i + 1] if i + 1 < ref.size else ym, x)
             self.ref_i = i + self._step if i + self._step < ref.size else ref.size - 1
-            self._tracked += 1
-            if y == y and abs(y - ym) > self._max_err and self._tracked > self.limits.grace_ticks:
-                self._err_run += 1
-                if self._err_run > self.limits.max_error_ticks:
-                    self._set_fault(Fault.TRACKING_ERROR)
-                    u = (self._safe - x) / dt
-            else:
-                self._err_run = 0
         else:
             # the controller still sees every tick (its observer follows the applied voltage);
             # the output ramps to the safe voltage whatever it asks
@@ -243,7 +267,7 @@ class LoopCore:
             self.x_v = cmd
         r = self.ring
         f = r.flat
-        j = (r.seq % r.capacity) * N_COLUMNS  # column order: piezod.runtime.ring.COLUMNS
+        j = ((r.seq % r.capacity) * self._n_axes + self.axis) * N_COLUMNS  # columns: piezod.runtime.ring.COLUMNS
         f[j] = k
         f[j + 1] = t
         f[j + 2] = drv.measured_at_s
@@ -252,15 +276,17 @@ class LoopCore:
         f[j + 5] = self.x_v
         f[j + 6] = u
         f[j + 7] = self.controller.z
-        f[j + 8] = status
+        f[j + 8] = self._status
         f[j + 9] = clamped
         f[j + 10] = lateness_us
         f[j + 12] = self.state_code
         f[j + 13] = self.run_code
         self.ticks += 1
 
-    def commit(self, compute_us: float = 0.0) -> None:
-        """Finish the row written by ``tick`` (its compute time) and publish it (seq + 1)."""
+    def commit(self, compute_us: float = 0.0, publish: bool = True) -> None:
+        """Finish the row written by ``tick`` (its compute time) and, unless a stage publishes the
+        tick itself once every axis has its row, publish it (seq + 1)."""
         r = self.ring
-        r.flat[(r.seq % r.capacity) * N_COLUMNS + 11] = compute_us
-        r.seq += 1
+        r.flat[((r.seq % r.capacity) * self._n_axes + self.axis) * N_COLUMNS + 11] = compute_us
+        if publish:
+            r.seq += 1

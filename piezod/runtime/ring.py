@@ -29,27 +29,32 @@ _INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8, "state
 
 
 class SampleRing:
-    """capacity samples; ``seq`` counts every push since creation. The loop writes sample ``seq``
-    at ``flat[(seq % capacity) * N_COLUMNS + column]`` and then increments ``seq``."""
+    """capacity ticks of n_axes samples each; ``seq`` counts every tick pushed since creation. The
+    loop writes axis a's sample of tick ``seq`` at ``flat[((seq % capacity) * n_axes + a) * N_COLUMNS
+    + column]`` for every axis, then increments ``seq`` once: a tick is published with all its axes
+    or not at all."""
 
-    def __init__(self, capacity: int, buffer=None) -> None:
+    def __init__(self, capacity: int, buffer=None, n_axes: int = 1) -> None:
         """buffer: memory to place the block in (shared memory between processes), or None."""
         self.capacity = int(capacity)
+        self.n_axes = int(n_axes)
         self.seq = 0
+        shape = (self.capacity * self.n_axes, N_COLUMNS)
         if buffer is None:
-            self.block = np.zeros((self.capacity, N_COLUMNS))
+            self.block = np.zeros(shape)
         else:
-            self.block = np.ndarray((self.capacity, N_COLUMNS), dtype=np.float64, buffer=buffer)
+            self.block = np.ndarray(shape, dtype=np.float64, buffer=buffer)
+        self.ticks = self.block.reshape(self.capacity, self.n_axes, N_COLUMNS)  # a view: [tick row, axis, column]
         self.flat = memoryview(self.block).cast("B").cast("d")
 
-    def column(self, name: str) -> np.ndarray:
-        """The raw column (a view, in ring order)."""
-        return self.block[:, _INDEX[name]]
+    def column(self, name: str, axis: int = 0) -> np.ndarray:
+        """The raw column of one axis (a view, in ring order)."""
+        return self.ticks[:, axis, _INDEX[name]]
 
-    def columns(self, start_seq: int | None = None) -> dict[str, np.ndarray]:
-        """Copies of the samples from start_seq (default: the oldest kept) to the newest."""
+    def columns(self, start_seq: int | None = None, axis: int = 0) -> dict[str, np.ndarray]:
+        """Copies of one axis's samples from start_seq (default: the oldest kept) to the newest."""
         end = self.seq
         first = max(end - self.capacity, 0)
         start = first if start_seq is None else max(start_seq, first)
-        rows = self.block[np.arange(start, end) % self.capacity]
+        rows = self.ticks[np.arange(start, end) % self.capacity, axis]
         return {name: rows[:, i].astype(_INTEGER.get(name, np.float64)) for i, name in enumerate(COLUMNS)}

@@ -24,6 +24,8 @@ class RunInfo:
     fault: str | None = None  # the fault code when a fault ended it
     metrics: dict | None = None
     logged_ticks: int | None = None
+    start_at: float | None = None  # the common start time asked for [unix s], or None
+    start: dict | None = None  # how the start went: started_unix, start_at, skew_s, clock (docs/daemon.md#across-hosts)
 
     @property
     def outcome(self) -> str:
@@ -67,6 +69,9 @@ class RunRegistry:
             info = replace(info, state="ended", ended=cause, fault=fault)
             self._runs[num] = info
             return info
+
+    def set_start(self, num: int, start: dict) -> RunInfo | None:
+        return self._update(num, start=start)
 
     def logged(self, num: int, metrics: dict, ticks: int) -> RunInfo | None:
         return self._update(num, metrics=metrics, logged_ticks=ticks)

@@ -40,7 +40,7 @@ def fine_switching():
 
 
 def publish_all(loop, c: float) -> None:
-    loop.publish(c, c, c, c, c, c, c, c, c, c, c, c, c, c)
+    loop.publish(c, c, c, c, c, c, c, c, c, c, c, c, c, c, fault_axis=c)
 
 
 def test_the_seqlock_never_gives_a_torn_status(link, fine_switching):
