@@ -6,6 +6,10 @@ this is its reference user, as is piezoctl).
         print(c.status()["state"])
         result = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.1})
         print(result.telemetry["error_nm"].std())
+
+    with Client("xy") as c:                     # a stage: its name, then each axis's columns
+        result = c.run_and_wait({"kind": "raster", "lines": 10})
+        print(result.axes["y"]["error_nm"].std())
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from piezod.bus.keys import SCHEMA
 from piezod.bus.session import open_session
 from piezod.errors import PiezodError
 
+STAGE_NAMES = ("raster", "spiral", "lissajous")  # 2-D kinds a client names; the daemon has their defaults
 USE_TIMEOUT_S = 30.0  # profile use restarts the loop process: the driver reopens, numba's cache loads
 
 
@@ -48,9 +53,10 @@ class RunResult:
 
     run: dict
     end_event: dict
-    telemetry: dict[str, np.ndarray]
+    telemetry: dict[str, np.ndarray]  # the first axis's columns (a single axis: its only one)
     seq: np.ndarray
     events: list[dict] = field(default_factory=list)
+    axes: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # a stage: every axis's columns
 
     @property
     def finished(self) -> bool:
@@ -70,6 +76,8 @@ def trajectory_spec(traj) -> dict:
 
     if str(traj) in PAPER:
         return PAPER[str(traj)].spec()
+    if str(traj) in STAGE_NAMES:  # the daemon fills the defaults on its own axes
+        return {"kind": str(traj)}
     return trajectory_spec(load_trajectory(traj))
 
 
@@ -199,17 +207,14 @@ class Client:
         """Enter streaming mode; then send setpoints with ``setpoint`` faster than the watchdog."""
         return self.command("stream")
 
-    def setpoint(self, position_nm: float) -> None:
-        """Put a setpoint [nm] (streaming state); a non-finite one is refused here (ClientError)."""
-        real = isinstance(position_nm, numbers.Real) and not isinstance(position_nm, bool | np.bool_)
-        try:
-            y = float(position_nm) if real else math.nan
-        except OverflowError:
-            y = math.nan
-        if not math.isfinite(y):
-            raise ClientError("bad_field", f"position_nm: a finite number [nm] is needed, got {position_nm!r}",
-                              "position_nm")
-        self.session.put(self.key(keys.SETPOINT), json.dumps({"schema": SCHEMA, "position_nm": y}))
+    def setpoint(self, position_nm) -> None:
+        """Put a setpoint [nm] (streaming state): a number, or on a stage {axis: nm} (an axis not
+        named keeps its last); a non-finite one is refused here (ClientError)."""
+        if isinstance(position_nm, dict):
+            value = {str(k): _finite_nm(f"position_nm.{k}", v) for k, v in position_nm.items()}
+        else:
+            value = _finite_nm("position_nm", position_nm)
+        self.session.put(self.key(keys.SETPOINT), json.dumps({"schema": SCHEMA, "position_nm": value}))
 
     # -- subscriptions -------------------------------------------------------------------------
     def on_events(self, fn: Callable[[dict], None]):
@@ -304,8 +309,10 @@ class Client:
             esub.undeclare()
             self._subs = [s for s in self._subs if s not in (tsub, esub)]
         with cond:
-            cols, seq = _run_samples(batches, seen, end)
-        return RunResult(run=accepted, end_event=end, telemetry=cols, seq=seq, events=seen)
+            by_axis, seq = _run_samples(batches, seen, end)
+        first = next(iter(by_axis.values()))
+        return RunResult(run=accepted, end_event=end, telemetry=first, seq=seq, events=seen,
+                         axes=by_axis if len(by_axis) > 1 else {})
 
 
 def _json_or_none(data: bytes):
@@ -321,27 +328,57 @@ def _text(data: bytes, n: int = 200) -> str:
     return repr(text if len(text) <= n else text[:n] + "...")
 
 
-def concat(batches: list[telemetry.TelemetryBatch]) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Join batches into columns; raises TelemetryGap if a sequence number is missing."""
-    if not batches:
-        return {name: np.empty(0) for name, _ in telemetry.COLUMNS}, np.empty(0, dtype=np.int64)
+def _finite_nm(name: str, v) -> float:
+    real = isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+    try:
+        y = float(v) if real else math.nan
+    except OverflowError:
+        y = math.nan
+    if not math.isfinite(y):
+        raise ClientError("bad_field", f"{name}: a finite number [nm] is needed, got {v!r}", "position_nm")
+    return y
+
+
+def _ordered(batches: list[telemetry.TelemetryBatch]) -> list[telemetry.TelemetryBatch]:
     batches = sorted(batches, key=lambda b: b.first_seq)
     for a, b in zip(batches[:-1], batches[1:], strict=True):
         if b.first_seq != a.first_seq + a.n or b.lost:
             raise TelemetryGap(f"samples {a.first_seq + a.n}..{b.first_seq - 1} were lost")
+    return batches
+
+
+def concat(batches: list[telemetry.TelemetryBatch]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Join batches into columns (a stage's: its first axis's); raises TelemetryGap if a sequence
+    number is missing."""
+    if not batches:
+        return {name: np.empty(0) for name, _ in telemetry.COLUMNS}, np.empty(0, dtype=np.int64)
+    batches = _ordered(batches)
     seq = np.concatenate([b.seq for b in batches])
     return {name: np.concatenate([b[name] for b in batches]) for name, _ in telemetry.COLUMNS}, seq
 
 
+def concat_axes(batches: list[telemetry.TelemetryBatch]) -> tuple[dict[str, dict[str, np.ndarray]], np.ndarray]:
+    """Join batches into every axis's columns, {axis: columns} (a single axis's batches: under
+    the name ""); raises TelemetryGap if a sequence number is missing."""
+    if not batches:
+        return {"": {name: np.empty(0) for name, _ in telemetry.COLUMNS}}, np.empty(0, dtype=np.int64)
+    batches = _ordered(batches)
+    names = batches[0].axes or ("",)
+    seq = np.concatenate([b.seq for b in batches])
+    out = {a: {name: np.concatenate([(b.axis(a) if a else b.columns)[name] for b in batches])
+               for name, _ in telemetry.COLUMNS} for a in names}
+    return out, seq
+
+
 def _run_samples(batches, events, end):
-    """The samples of a run: from the tick its run_started event names to the end event's."""
-    cols, seq = concat(batches)
+    """Every axis's samples of a run: from the tick its run_started event names to the end event's."""
+    by_axis, seq = concat_axes(batches)
     start = next((e for e in events if e["kind"] == "run_started"), None)
     if start is None or not seq.size:
-        return cols, seq
-    t = cols["t_s"]
+        return by_axis, seq
+    t = next(iter(by_axis.values()))["t_s"]
     keep = (t >= start["t_s"] - 1e-12) & (t <= end["t_s"] + 1e-12)
-    return {k: v[keep] for k, v in cols.items()}, seq[keep]
+    return {a: {k: v[keep] for k, v in cols.items()} for a, cols in by_axis.items()}, seq[keep]
 
 
 def wait_until(pred: Callable[[], bool], timeout_s: float) -> bool:
@@ -354,4 +391,5 @@ def wait_until(pred: Callable[[], bool], timeout_s: float) -> bool:
     return pred()
 
 
-__all__ = ["Client", "ClientError", "RunResult", "TelemetryGap", "concat", "trajectory_spec", "wait_until"]
+__all__ = ["Client", "ClientError", "RunResult", "TelemetryGap", "concat", "concat_axes", "trajectory_spec",
+           "wait_until"]

@@ -37,6 +37,7 @@ beyond the limits), ``unknown_command``; ``field`` names the field when there is
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -242,11 +243,23 @@ def decode_run(payload: Any, now_unix_s: float | None = None) -> RunRequest:
     return RunRequest(trajectory=spec, start_at=start_at)
 
 
-def decode_setpoint(payload: Any) -> float:
-    """``{"schema": 1, "position_nm": Y}`` → Y [nm], a finite float (the daemon checks its range).
+def decode_setpoint(payload: Any) -> float | dict[str, float]:
+    """``{"schema": 1, "position_nm": Y}`` → Y [nm], a finite float; or, on a stage,
+    ``{"schema": 1, "position_nm": {"x": X, "y": Y}}`` → {axis: position [nm]} (1–8 axes named
+    like the config's axes; the daemon checks the names and each range).
 
     payload: zenoh.ZBytes, bytes, bytearray, memoryview or None; at most ``MAX_SETPOINT_BYTES``.
     Raises RequestError.
     """
     doc = _envelope(keys.SETPOINT, payload, ("schema", "position_nm"), ("position_nm",))
-    return _number("position_nm", doc["position_nm"])
+    v = doc["position_nm"]
+    if not isinstance(v, dict):
+        return _number("position_nm", v)
+    if not 1 <= len(v) <= 8:
+        raise RequestError("bad_field", f"position_nm: 1 to 8 axes, got {len(v)}", "position_nm")
+    out = {}
+    for name, x in v.items():
+        if re.fullmatch(r"[a-z0-9][a-z0-9_-]{0,31}", name) is None:
+            raise RequestError("bad_field", f"position_nm: {brief(name)} is not an axis name", "position_nm")
+        out[name] = _number(f"position_nm.{name}", x)
+    return out

@@ -64,9 +64,11 @@ class SampleSource(Protocol):
     capacity: int
     t0_unix: float
     generation: int  # changes when a new ring replaces the old one
+    axes: tuple[str, ...]  # the stage's axis names, in the ring's order
 
     def seq(self) -> int: ...
-    def rows(self, start: int, end: int) -> np.ndarray: ...
+    def rows(self, start: int, end: int, axis: int = 0) -> np.ndarray: ...
+    def ticks(self, start: int, end: int) -> np.ndarray: ...
 
 
 def _payload(query_or_sample):
@@ -191,11 +193,12 @@ class BusServer:
         src = self.samples
         cap, gen = src.capacity, src.generation
         sent = src.seq()  # clients get what happens from now on
-        last_v = math.nan
+        axes = src.axes
+        last_v = [math.nan] * len(axes)
         while not self.closed.wait(BATCH_S):
             try:
                 if src.generation != gen:  # a new loop (reset after its death): a new ring from 0
-                    cap, gen, sent, last_v = src.capacity, src.generation, 0, math.nan
+                    cap, gen, sent, last_v = src.capacity, src.generation, 0, [math.nan] * len(axes)
                 end = src.seq()
                 if end <= sent:
                     continue
@@ -204,14 +207,21 @@ class BusServer:
                     sent = end - (cap - 1)
                 while sent < end:
                     n = min(end - sent, MAX_BATCH)
-                    rows = src.rows(sent, sent + n)
-                    cols = {name: rows[:, i] for i, name in enumerate(RING_COLUMNS)}
-                    v = cols["voltage_v"]
-                    prev = np.concatenate([[v[0] if last_v != last_v else last_v], v[:-1]])
-                    out = {**cols, "error_nm": cols["position_nm"] - cols["setpoint_nm"],
-                           "voltage_rate_v_per_s": (v - prev) / src.dt}
-                    last_v = float(v[-1])
-                    self.telemetry_pub.put(telemetry.encode(sent, src.dt, src.t0_unix, out, lost=lost))
+                    ticks = src.ticks(sent, sent + n)  # (n, axes, columns): every axis of every tick
+                    per_axis = {}
+                    for a, axis in enumerate(axes):
+                        rows = ticks[:, a]
+                        cols = {name: rows[:, i] for i, name in enumerate(RING_COLUMNS)}
+                        v = cols["voltage_v"]
+                        prev = np.concatenate([[v[0] if last_v[a] != last_v[a] else last_v[a]], v[:-1]])
+                        per_axis[axis] = {**cols, "error_nm": cols["position_nm"] - cols["setpoint_nm"],
+                                          "voltage_rate_v_per_s": (v - prev) / src.dt}
+                        last_v[a] = float(v[-1])
+                    if len(axes) == 1:  # a single axis keeps schema 1 (clients written for it read it unchanged)
+                        payload = telemetry.encode(sent, src.dt, src.t0_unix, per_axis[axes[0]], lost=lost)
+                    else:
+                        payload = telemetry.encode_stage(sent, src.dt, src.t0_unix, per_axis, lost=lost)
+                    self.telemetry_pub.put(payload)
                     lost = False
                     sent += n
                 self.telemetry_sent = sent

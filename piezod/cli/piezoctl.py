@@ -1,8 +1,11 @@
 """piezoctl: the command-line client of a running piezod (built on piezod.client).
 
-    piezoctl [--axis X] [--connect ENDPOINT] [--zenoh-config FILE] [--json] COMMAND
-    status | run FILE|square|trapezoid [--follow] [--start-at UNIX] | stop | hold | estop | reset
-    | stream [--from FILE] | runs | alive
+    piezoctl [--axis NAME | --stage NAME] [--connect ENDPOINT] [--zenoh-config FILE] [--json] COMMAND
+    status | run FILE|square|trapezoid|raster|spiral|lissajous [--follow] [--start-at UNIX] | stop | hold
+    | estop | reset | stream [--from FILE] | runs | alive
+
+--axis (or --stage) names the daemon; without it piezoctl asks which daemons are up and takes the
+only one (or ``x`` among several).
 
 Exit codes: 0 ok, 1 the daemon refused, did not answer in time (``timeout``) or a run did not
 finish, 2 bad input or no daemon. A reply that is not piezod's JSON — Zenoh's own "Timeout" — is
@@ -55,15 +58,29 @@ def cmd_run(c, args) -> int:
             last[0] = now
 
     res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
-    e = res.telemetry["error_nm"]
-    ok = e[e == e]
     summary = {"run_id": res.run["run_id"], "end": res.end_event["kind"], "cause": res.end_event.get("cause"),
-               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size),
-               "rms_error_nm": float(math.sqrt((ok**2).mean())) if ok.size else None,
-               "max_error_nm": float(abs(ok).max()) if ok.size else None,
-               "peak_voltage_v": float(abs(res.telemetry["voltage_v"]).max()) if res.seq.size else None}
+               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size), **_figures(res.telemetry)}
+    if res.axes:  # a stage: every axis's figures; the top level's are over all of them together
+        per = {a: _figures(cols) for a, cols in res.axes.items()}
+        errs = [cols["error_nm"][cols["error_nm"] == cols["error_nm"]] for cols in res.axes.values()]
+        n = sum(e.size for e in errs)
+        summary["rms_error_nm"] = float(math.sqrt(sum(float((e**2).sum()) for e in errs) / n)) if n else None
+        summary["max_error_nm"] = max((v["max_error_nm"] for v in per.values() if v["max_error_nm"] is not None),
+                                      default=None)
+        summary["peak_voltage_v"] = max((v["peak_voltage_v"] for v in per.values()
+                                         if v["peak_voltage_v"] is not None), default=None)
+        summary["axes"] = per
     _print(summary, args.json)
     return EXIT_OK if res.finished else EXIT_FAILED
+
+
+def _figures(cols) -> dict:
+    """A run's figures from its telemetry columns (every tick, as recorded)."""
+    e = cols["error_nm"]
+    ok = e[e == e]
+    return {"rms_error_nm": float(math.sqrt((ok**2).mean())) if ok.size else None,
+            "max_error_nm": float(abs(ok).max()) if ok.size else None,
+            "peak_voltage_v": float(abs(cols["voltage_v"]).max()) if cols["voltage_v"].size else None}
 
 
 def cmd_stream(c, args) -> int:
@@ -105,7 +122,7 @@ def cmd_replay(c, args) -> int:
     if args.runs_dir:
         from piezod.runlog.index import RunIndex
 
-        runs = RunIndex(args.runs_dir, args.axis).runs()
+        runs = RunIndex(args.runs_dir, args.axis or "x").runs()
     else:
         runs = c.runs()
     entry = next((r for r in runs if r["run_id"] == args.run_id), None)
@@ -202,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezoctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"piezoctl {__version__}")
-    p.add_argument("--axis", default="x")
+    p.add_argument("--axis", "--stage", dest="axis", metavar="NAME",
+                   help="the daemon's axis or stage name (default: the only daemon up, else x)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="default tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", metavar="FILE")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S")
@@ -243,7 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     from piezod.client import Client, ClientError
 
     try:
-        with Client(args.axis, args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
+        with Client(args.axis or "x", args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
+            if args.axis is None and args.command not in ("alive", "replay"):
+                up = c.alive()
+                c.axis = up[0] if len(up) == 1 else "x"
             if args.command == "status":
                 _print(c.status(), args.json)
             elif args.command == "run":

@@ -254,11 +254,21 @@ def test_a_float_literal_of_many_digits_is_refused():
     assert "limit of 64" in err.value.message
 
 
-@pytest.mark.parametrize("value", ["50", True, False, None, [50], {"v": 50}])
+@pytest.mark.parametrize("value", ["50", True, False, None, [50], {"v": "50"}, {"x": True}, {"y": [1]}])
 def test_a_setpoint_must_be_a_json_number(value):
     with pytest.raises(RequestError) as err:
         decode_setpoint(json.dumps({"schema": 1, "position_nm": value}).encode())
-    assert err.value.code == "bad_field" and err.value.field == "position_nm" and "a number" in err.value.message
+    assert err.value.code == "bad_field" and err.value.field.startswith("position_nm")
+    assert "a number" in err.value.message
+
+
+def test_a_stage_setpoint_names_its_axes():
+    assert decode_setpoint(b'{"schema": 1, "position_nm": {"x": 12, "y": -3.5}}') == {"x": 12.0, "y": -3.5}
+    for bad, needle in (({}, "1 to 8 axes"), ({f"a{i}": 1 for i in range(9)}, "1 to 8 axes"),
+                        ({"X": 1}, "not an axis name"), ({"../x": 1}, "not an axis name"), ({"": 1}, "not an axis")):
+        with pytest.raises(RequestError) as err:
+            decode_setpoint(json.dumps({"schema": 1, "position_nm": bad}).encode())
+        assert err.value.code == "bad_field" and needle in err.value.message, (bad, err.value.message)
 
 
 @pytest.mark.parametrize("schema", [True, 1.0, "1", 2, None, [1]])
