@@ -31,7 +31,8 @@ import numpy as np
 
 from piezod import __version__
 from piezod.bus.codec import RequestError
-from piezod.config import DaemonConfig, profiles_dir
+from piezod.config import DaemonConfig, axis_configs, profiles_dir
+from piezod.control.paths import STAGE_KINDS, StagePath, stage_from_spec, validate_stage
 from piezod.control.trajectory import TrajectoryError, from_spec, validate
 from piezod.driver import driver_class
 from piezod.errors import PiezodError
@@ -54,6 +55,9 @@ SERVE_PERIOD_S = 0.005
 COMMAND_TIMEOUT_S = 1.0  # the loop takes a command within this, or it is cancelled
 TAKEN_TIMEOUT_S = 2.0  # once taken, the loop answers within this, or the command is reported stalled
 ESTOP_TIMEOUT_S = 0.25  # an estop the loop does not acknowledge within this: the loop is killed, output safe
+APPROACH_MIN_NM = 0.5  # a stage's path starting farther than this from an axis: an approach first
+APPROACH_MIN_S = 0.02  # the approach lasts at least this
+APPROACH_NM_PER_S = 10_000.0  # and no faster than 10 um/s on average
 REFUSAL_CODE = {Refusal.BUSY: "busy", Refusal.IN_FAULT: "in_fault", Refusal.NOT_APPLICABLE: "not_applicable",
                 Refusal.BAD_REQUEST: "bad_request", Refusal.FAILED: "failed"}
 COMMANDS = {"stop": Command.STOP, "hold": Command.HOLD, "estop": Command.ESTOP, "reset": Command.RESET,
@@ -123,6 +127,7 @@ class LoopSamples:
     def __init__(self, daemon: Daemon) -> None:
         self._d = daemon
         self.dt = daemon.dt
+        self.axes = tuple(daemon.axes)  # the stage's axis names, in the ring's order
 
     @property
     def capacity(self) -> int:
@@ -136,8 +141,12 @@ class LoopSamples:
     def seq(self) -> int:
         return self._d.link.daemon.sample_seq()
 
-    def rows(self, start: int, end: int) -> np.ndarray:
-        return self._d.link.daemon.rows(start, end)
+    def rows(self, start: int, end: int, axis: int = 0) -> np.ndarray:
+        return self._d.link.daemon.rows(start, end, axis)
+
+    def ticks(self, start: int, end: int) -> np.ndarray:
+        """Every axis's samples of ticks [start, end): shape (n, axes, columns)."""
+        return self._d.link.daemon.ticks(start, end)
 
     @property
     def t0_unix(self) -> float:
@@ -164,15 +173,29 @@ class Daemon:
         self.active_name = active if self.store_warning is None else None
         self.cfg = cfg
         self.dt = 1.0 / cfg.rate_hz
-        self.profile = load_profile(cfg.profile)
+        self.axis_cfgs = axis_configs(cfg)  # (name, effective config) per axis of the stage
+        self.axes = [n for n, _ in self.axis_cfgs]
+        self.stage = len(self.axes) > 1  # a stage of several axes (a single axis is a stage of one)
+        self.axis_profiles = {}
+        for name, acfg in self.axis_cfgs:
+            try:
+                self.axis_profiles[name] = load_profile(acfg.profile)
+            except PiezodError as exc:
+                if not self.stage:
+                    raise
+                raise type(exc)(f"axes.{name}.profile: {exc}") from None
+        self.profile = self.axis_profiles[self.axes[0]]
         self.swapping = threading.Event()  # a planned loop restart (profile use): not a death
         self.model_drift: dict | None = None  # the last model_drift, until another profile is used
         self.calibration: dict | None = None  # the calibration in progress (status), or None
         self.cal_lock = threading.Lock()
         self.cal_logged: dict[str, threading.Event] = {}  # run_id → set when its recording is final
         self.cal_worker = None
-        self.limits = trajectory_limits(self.profile, self.dt, cfg.safety.slew_v_per_s, cfg.safety.position_limits_nm)
+        self.axis_limits = {name: trajectory_limits(self.axis_profiles[name], self.dt, acfg.safety.slew_v_per_s,
+                                                    acfg.safety.position_limits_nm) for name, acfg in self.axis_cfgs}
+        self.limits = self.axis_limits[self.axes[0]]
         self.driver_cls = None
+        self.driver_classes = []  # per axis: the recovery path's class
         self.notifier = Notifier()
         self.stop_event = threading.Event()
         self.cmd_lock = threading.Lock()
@@ -200,7 +223,9 @@ class Daemon:
         self.old_links: list[Link] = []  # links of dead loops: closed at shutdown (a reader may still hold a view)
         self.generation = 0  # loop processes started: consumers of the sample ring restart their cursor on a change
         self.index = None
-        self.controller_desc = build_controller(cfg, self.profile, self.dt).describe()
+        self.axis_controllers = {name: build_controller(acfg, self.axis_profiles[name], self.dt).describe()
+                                 for name, acfg in self.axis_cfgs}
+        self.controller_desc = self.axis_controllers[self.axes[0]]
         self.samples = None
 
     # -- start-up ------------------------------------------------------------------------------
@@ -213,7 +238,9 @@ class Daemon:
             self.index = RunIndex(self.cfg.runs_dir, self.cfg.axis)
         except OSError as exc:
             raise AxisLockError(f"runs_dir: {self.cfg.runs_dir}: {exc.strerror}") from None
-        self.driver_cls = driver_class(self.cfg.driver)  # loaded now: the recovery path must not import
+        # loaded now: the recovery path must not import
+        self.driver_classes = [driver_class(acfg.driver) for _, acfg in self.axis_cfgs]
+        self.driver_cls = self.driver_classes[0]
         from piezod.bus.server import BusServer
 
         self.samples = LoopSamples(self)
@@ -243,7 +270,7 @@ class Daemon:
             self.proc.join(timeout=2)
             if not self.loop_dead:
                 try:
-                    self.driver_cls.safe_output(self.cfg.driver_config)
+                    self.safe_outputs()
                 except Exception:  # noqa: BLE001
                     log.exception("recovery after a failed start")
         if self.bus is not None:
@@ -267,7 +294,7 @@ class Daemon:
         capacity = int(self.cfg.ring_seconds * self.cfg.rate_hz)
         if self.link is not None:
             self.old_links.append(self.link)
-        self.link = Link(capacity, ctx=ctx)
+        self.link = Link(capacity, ctx=ctx, n_axes=len(self.axes))
         self.generation += 1
         self.conn, child = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(target=loop_main, args=(self.cfg.model_dump(), self.link.names, self.link.token, child),
@@ -292,10 +319,34 @@ class Daemon:
         self.dead_status = None
         self.wedged_seq = 0
 
+    def safe_outputs(self) -> list[float]:
+        """The recovery path, for every axis: a fresh driver instance opens the device and drives its
+        safe output. Every axis is tried; the first failure is raised after (naming its axis)."""
+        volts, failed = [], None
+        for (name, acfg), cls in zip(self.axis_cfgs, self.driver_classes, strict=True):
+            try:
+                volts.append(cls.safe_output(acfg.driver_config))
+            except Exception as exc:  # noqa: BLE001 - the other axes still get their safe output
+                volts.append(math.nan)
+                failed = failed or (name, exc)
+        if failed is not None:
+            name, exc = failed
+            if not self.stage:
+                raise exc
+            raise RuntimeError(f"axis {name}: {type(exc).__name__}: {exc}") from exc
+        return volts
+
     def run_properties(self) -> dict:
-        return {"profile": self.profile.name, "profile_file": self.cfg.profile, "profile_store_name": self.active_name,
-                "controller": self.controller_desc, "driver": self.cfg.driver,
-                "driver_config": self.cfg.driver_config, "rate_hz": self.cfg.rate_hz}
+        props = {"profile": self.profile.name, "profile_file": self.cfg.profile, "profile_store_name": self.active_name,
+                 "controller": self.controller_desc, "driver": self.cfg.driver,
+                 "driver_config": self.cfg.driver_config, "rate_hz": self.cfg.rate_hz, "stage": self.cfg.axis,
+                 "axes": list(self.axes)}
+        if self.stage:
+            props["axis_config"] = {name: {"profile": self.axis_profiles[name].name, "profile_file": acfg.profile,
+                                           "controller": self.axis_controllers[name], "driver": acfg.driver,
+                                           "driver_config": acfg.driver_config}
+                                    for name, acfg in self.axis_cfgs}
+        return props
 
     def drain_loop_messages(self) -> None:
         while self.conn is not None and not self.conn.closed:
@@ -396,8 +447,14 @@ class Daemon:
         st = self.link.daemon.status()
         safe_v, recovery = math.nan, ""
         try:
-            safe_v = self.driver_cls.safe_output(self.cfg.driver_config)
-            recovery = f"output brought to {safe_v:g} V by the recovery path"
+            volts = self.safe_outputs()
+            safe_v = volts[0]
+            if self.stage:
+                recovery = "outputs brought to " + ", ".join(f"{n} {v:g} V" for n, v in zip(self.axes, volts,
+                                                                                            strict=True))
+                recovery += " by the recovery path"
+            else:
+                recovery = f"output brought to {safe_v:g} V by the recovery path"
         except Exception as exc:  # noqa: BLE001 - nothing more can be done from here: say so loudly
             recovery = f"RECOVERY FAILED, the output may hold its last value: {type(exc).__name__}: {exc}"
             log.critical("%s", recovery)
@@ -437,14 +494,23 @@ class Daemon:
                 self.exit_code = 1
         self.drain_events()
         self.drain_loop_messages()
+        volts = None
         if not self.loop_dead:
-            self.last_voltage_v = d.status().voltage_v
+            st = d.status()
+            self.last_voltage_v = st.voltage_v
+            volts = {name: ax[0] for name, ax in zip(self.axes, st.axes, strict=True)}
         if self.repair is not None:
             self.repair.stop()
         if self.logger is not None:
             self.logger.stop()  # writes what is left, closes open runs as ended by the shutdown
-        self.publish_event({"kind": "shutdown", "voltage_v": self.last_voltage_v})
-        log.info("stopped: output at %.6g V", self.last_voltage_v)
+        doc = {"kind": "shutdown", "voltage_v": self.last_voltage_v}
+        if self.stage and volts is not None:
+            doc["axes"] = {name: {"voltage_v": v} for name, v in volts.items()}
+        self.publish_event(doc)
+        if self.stage and volts is not None:
+            log.info("stopped: outputs at %s", ", ".join(f"{n} {v:.6g} V" for n, v in volts.items()))
+        else:
+            log.info("stopped: output at %.6g V", self.last_voltage_v)
         if self.bus is not None:
             self.bus.close()  # ends every serving thread and joins it: nothing left in native code
         self.proc.join(timeout=0.5)
@@ -496,28 +562,70 @@ class Daemon:
         return None
 
     def submit_run(self, spec, start_at: float | None = None) -> dict:
-        """Check the daemon is free (cheap, first), then validate the trajectory, sample it where
-        the loop will, hand it to the loop; returns the accepted run."""
+        """Check the daemon is free (cheap, first), then validate the path of every axis it names
+        (piezod.control.paths), sample it where the loop will, hand it to the loop; returns the
+        accepted run. An axis of the stage the path does not name holds its present setpoint."""
         with self.run_lock:
             if (busy := self.busy_reason()) is not None:
                 raise busy
             try:
-                traj = from_spec(spec)
-                ref = validate(traj, self.limits)  # the very samples the loop follows
+                if (not self.stage and isinstance(spec, dict) and spec.get("kind") not in STAGE_KINDS
+                        and "axis" not in spec and "axes" not in spec):
+                    traj = from_spec(spec)  # a single axis: its trajectory as it always was
+                    path = StagePath(traj.kind, {self.axes[0]: traj}, traj.duration_s, traj.spec())
+                    refs = {self.axes[0]: validate(traj, self.limits)}
+                else:
+                    path = stage_from_spec(spec, self.axes)
+                    refs = validate_stage(path, self.axis_limits)  # the very samples the loop follows
             except TrajectoryError as exc:
                 raise RequestError("trajectory", str(exc), f"trajectory.{exc.field}") from None
-            return self._submit(ref, traj.spec(), traj.duration_s, start_at)
+            n = next(iter(refs.values())).size
+            st = self.link.daemon.status()
+            here = [y if y == y else (sp if sp == sp else 0.0) for _, y, sp in st.axes]
+            ordered = [refs[name] if name in refs else np.full(n, here[a])  # not in the path: it holds
+                       for a, name in enumerate(self.axes)]
+            spec_doc, duration_s = path.spec(), path.duration_s
+            if self.stage:
+                ordered, approach_s = self._approach(ordered, here)
+                if approach_s:
+                    spec_doc = {**spec_doc, "approach_s": approach_s}
+                    duration_s += approach_s
+            return self._submit(ordered, spec_doc, duration_s, start_at)
 
-    def _submit(self, ref: np.ndarray, spec: dict, duration_s: float, start_at: float | None,
+    def _approach(self, refs: list[np.ndarray], here: list[float]) -> tuple[list[np.ndarray], float]:
+        """A stage's run begins where its axes are: when a path starts more than APPROACH_MIN_NM
+        from an axis's reading, every axis first moves to the path's start on a half-cosine,
+        y(s) = here + (start - here)(1 - cos(pi s))/2, over max(APPROACH_MIN_S, distance /
+        APPROACH_NM_PER_S) (docs/daemon.md#stages). Returns the references and the approach [s]."""
+        dist = max(abs(r[0] - h) for r, h in zip(refs, here, strict=True))
+        if not dist > APPROACH_MIN_NM:
+            return refs, 0.0
+        n = int(math.ceil(max(APPROACH_MIN_S, dist / APPROACH_NM_PER_S) / self.dt))
+        shape = 0.5 - 0.5 * np.cos(np.pi * np.arange(n) / n)
+        out = []
+        for name, r, h in zip(self.axes, refs, here, strict=True):
+            pre = h + (r[0] - h) * shape
+            lim = self.axis_limits[name]
+            need = float(np.max(np.abs(np.diff(np.append(pre, r[0]))))) / self.dt / lim.gain_min_nm_per_v
+            if need > lim.slew_v_per_s or not lim.position_min_nm <= h <= lim.position_max_nm:
+                raise RequestError("trajectory", f"axis {name}: the approach from {h:.6g} nm to the path's start "
+                                   f"{r[0]:.6g} nm cannot be made within the slew and position limits",
+                                   "trajectory")
+            out.append(np.concatenate([pre, r]))
+        return out, n * self.dt
+
+    def _submit(self, refs: list[np.ndarray], spec: dict, duration_s: float, start_at: float | None,
                 playback: bool = False) -> dict:
-        """Hand a checked reference to the loop as a run (run_lock held)."""
+        """Hand checked references (one per axis, one length) to the loop as a run (run_lock held)."""
+        ref = refs[0]
         n_ticks = ref.size - 1
         self.run_num += 1
         num = self.run_num
         run_id = f"{self.cfg.axis}-{time.strftime('%Y%m%dT%H%M%S')}-{num:04d}"
-        info = RunInfo(run_id=run_id, num=num, spec=spec, duration_s=duration_s, ticks=n_ticks)
+        info = RunInfo(run_id=run_id, num=num, spec=spec, duration_s=duration_s, ticks=n_ticks, start_at=start_at)
         self.runs.add(info)
-        half = self.link.daemon.write_reference(ref)
+        for a, r in enumerate(refs):
+            half = self.link.daemon.write_reference(r, a)
         try:
             result = self.command(CommandRecord(Command.RUN, num, half, ref.size,
                                                 math.nan if start_at is None else float(start_at), playback))
@@ -598,6 +706,10 @@ class Daemon:
         process (piezod.runlog.calibration); progress and the result as events. Idle only."""
         from piezod.identify.data import excitation
 
+        if self.stage:
+            raise RequestError("not_applicable", f"calibrate refused: stage {self.cfg.axis} has {len(self.axes)} axes; "
+                               "calibration identifies one axis at a time: run piezocal on each axis's driver, "
+                               "or a single-axis daemon (docs/daemon.md#stages)")
         if not self.cfg.rerun.enabled:
             raise RequestError("not_applicable", "calibrate needs rerun.enabled: the data is read back from the "
                                "run's recording")
@@ -625,7 +737,7 @@ class Daemon:
             if (busy := self.busy_reason()) is not None:
                 raise RequestError(busy.code, "calibrate refused: " + busy.message.removeprefix("run refused: "))
             with self.cal_lock:
-                accepted = self._submit(ref, spec, (ref.size - 1) / self.cfg.rate_hz, None, playback=True)
+                accepted = self._submit([ref], spec, (ref.size - 1) / self.cfg.rate_hz, None, playback=True)
                 run_id = accepted["run_id"]
                 self.cal_logged[run_id] = threading.Event()
                 self.calibration = {"run_id": run_id, "phase": "collecting", "iteration": 0, "iters": 40,
@@ -734,6 +846,9 @@ class Daemon:
     # -- the profile store ----------------------------------------------------------------------
     def profile_request(self, op: str, name: str | None) -> dict:
         """list | show NAME | use NAME (docs/daemon.md#the-profile-store)."""
+        if op == "use" and self.stage:
+            raise RequestError("not_applicable", f"profile use refused: stage {self.cfg.axis} has {len(self.axes)} "
+                               "axes, each with its profile in the configuration (axes.<name>.profile)", "op")
         if op == "list":
             return {"ok": True, "dir": str(self.store.dir), "active": self.active_name, "running": self.profile.name,
                     "profiles": [p.as_dict() for p in self.store.list()]}
@@ -783,7 +898,7 @@ class Daemon:
             if self.proc.is_alive():
                 self.proc.kill()
                 self.proc.join(timeout=2)
-                self.driver_cls.safe_output(self.cfg.driver_config)
+                self.safe_outputs()
             self.drain_events()
             self.drain_loop_messages()
             with self.cmd_lock:
@@ -836,13 +951,27 @@ class Daemon:
                             "text": "a new loop process started", "run_id": None})
         return {"ok": True, "command": "reset", "state": self.state_name()}
 
-    def put_setpoint(self, position_nm: float) -> None:
-        lo, hi = self.limits.position_min_nm, self.limits.position_max_nm
-        if not (math.isfinite(position_nm) and lo <= position_nm <= hi):
-            raise RequestError("bad_field", f"position_nm = {position_nm!r} outside [{lo:.6g}, {hi:.6g}] nm",
-                               "position_nm")
+    def put_setpoint(self, position_nm) -> None:
+        """A streamed setpoint [nm]: a number (a single axis) or {axis: nm} (a stage; an axis not
+        named keeps its last setpoint). Every value is checked before any is posted."""
+        if not isinstance(position_nm, dict):
+            if self.stage:
+                raise RequestError("bad_field", f"position_nm: stage {self.cfg.axis} has axes {', '.join(self.axes)}: "
+                                   "send {axis: nm, ...}", "position_nm")
+            position_nm = {self.axes[0]: position_nm}
+        values: list[float | None] = [None] * len(self.axes)
+        for name, v in position_nm.items():
+            if name not in self.axis_limits:
+                raise RequestError("bad_field", f"position_nm.{name}: no such axis; stage {self.cfg.axis} has "
+                                   f"{', '.join(self.axes)}", "position_nm")
+            lim = self.axis_limits[name]
+            lo, hi = lim.position_min_nm, lim.position_max_nm
+            if not (math.isfinite(v) and lo <= v <= hi):
+                where = f"position_nm.{name}" if self.stage else "position_nm"
+                raise RequestError("bad_field", f"{where} = {v!r} outside [{lo:.6g}, {hi:.6g}] nm", "position_nm")
+            values[self.axes.index(name)] = v
         if not self.loop_dead:
-            self.link.daemon.put_setpoint(position_nm)
+            self.link.daemon.put_setpoint(values)
 
     def warn(self, kind: str, text: str) -> None:
         """A warning event, rate-limited per kind (one a second, then a count of the suppressed)."""
@@ -863,7 +992,7 @@ class Daemon:
                 self.publish_event(self.describe_event(row))
 
     def describe_event(self, row) -> dict:
-        seq, t, kind, frm, to, cause, run, fault, unix, arg = row
+        seq, t, kind, frm, to, cause, run, fault, unix, arg, axis = row
         kind = Event(int(kind))
         num = int(run)
         cause_s = cause_text(int(cause))
@@ -872,9 +1001,11 @@ class Daemon:
             f = Fault(int(fault))
             fault_doc = {"code": f.name.lower(), "text": FAULT_TEXT[f]}
         info = self.runs.get(num) if num else None
+        start_doc = None
         if info is not None:
             if kind is Event.RUN_STARTED:
                 info = self.runs.started(num)
+                start_doc = self._start_record(info, float(unix))
             elif kind is Event.RUN_FINISHED:
                 info = self.runs.finished(num, cause_s)
             elif kind is Event.RUN_ENDED:
@@ -882,6 +1013,8 @@ class Daemon:
         doc = {"kind": kind.name.lower(), "seq": int(seq), "t_s": float(t),
                "unix_s": float(unix if unix else self.link.daemon.t0_unix + t),
                "run_id": info.run_id if info else None}
+        if start_doc is not None and start_doc.get("start_at") is not None:
+            doc["start_skew_s"] = start_doc["skew_s"]
         if kind is Event.OUTPUT_SAFE:
             doc["voltage_v"] = float(arg)
         if kind is Event.STATE:
@@ -891,7 +1024,25 @@ class Daemon:
             doc["gap_s"] = float(arg)
             doc["text"] = f"no tick for {1e3 * float(arg):.1f} ms"
         if fault_doc is not None:
+            if int(axis):
+                fault_doc["axis"] = self.axes[int(axis) - 1]
             doc["fault"] = fault_doc
+        return doc
+
+    def _start_record(self, info, started_unix: float) -> dict:
+        """The run's start in its record (docs/daemon.md#across-hosts): the first tick's unix time on
+        this host's clock, the start_at asked and the skew between them (≥ 0, under one tick unless
+        the loop missed the start tick), and the kernel's view of how synchronized that clock is."""
+        from piezod.runtime.clocksync import clock_sync
+
+        doc = {"started_unix": started_unix, "start_at": info.start_at,
+               "skew_s": None if info.start_at is None else started_unix - info.start_at, "clock": clock_sync()}
+        self.runs.set_start(info.num, doc)
+        if self.index is not None and self.cfg.rerun.enabled:
+            try:
+                self.index.start(info.run_id, doc)
+            except OSError as exc:
+                self.warn("index", f"run index not written for {info.run_id}: {exc}")
         return doc
 
     def publish_event(self, doc: dict) -> None:
@@ -932,6 +1083,8 @@ class Daemon:
         armed = self.runs.get(st.armed) if st.armed else None  # one snapshot: state, run, armed agree
         fault = Fault(st.fault)
         fault_doc = None if fault is Fault.NONE else {"code": fault.name.lower(), "text": FAULT_TEXT[fault]}
+        if fault_doc is not None and st.fault_axis:
+            fault_doc["axis"] = self.axes[st.fault_axis - 1]
         if self.loop_dead:
             fault_doc = {"code": Fault.LOOP_DIED.name.lower(), "text": FAULT_TEXT[Fault.LOOP_DIED],
                          **self.dead_status}
@@ -953,6 +1106,14 @@ class Daemon:
             "armed": armed.run_id if armed is not None else None,
             "limits": {"position_nm": [self.limits.position_min_nm, self.limits.position_max_nm],
                        "slew_v_per_s": self.limits.slew_v_per_s},
+            "stage": self.cfg.axis,
+            "axes": {name: {"voltage_v": math.nan if self.loop_dead else v, "position_nm": y, "setpoint_nm": sp,
+                            "profile": self.axis_profiles[name].name,
+                            "controller": {"kind": acfg.controller.kind},
+                            "limits": {"position_nm": [self.axis_limits[name].position_min_nm,
+                                                       self.axis_limits[name].position_max_nm],
+                                       "slew_v_per_s": self.axis_limits[name].slew_v_per_s}}
+                     for (name, acfg), (v, y, sp) in zip(self.axis_cfgs, st.axes, strict=True)},
             "pid": os.getpid(), "uptime_s": time.time() - self.started_wall,
         }
 

@@ -77,6 +77,10 @@ class RunIndex:
         self._append({"event": "ended", "run_id": run_id, "outcome": outcome, "metrics": metrics, "ticks": ticks,
                       "end_unix": time.time()})
 
+    def start(self, run_id: str, start: dict) -> None:
+        """How the run started: its first tick's unix time, the start_at asked, the skew, the clock."""
+        self._append({"event": "start", "run_id": run_id, "start": start})
+
     def recovered(self, run_id: str, result: RepairResult) -> None:
         self._append({"event": "recovered", "run_id": run_id, "unix": time.time(), "bytes_in": result.bytes_in,
                       "bytes_out": result.bytes_out, "seconds": round(result.seconds, 3)})
@@ -115,6 +119,8 @@ class RunIndex:
                 continue
             elif event == "ended":
                 runs[rid].update(outcome=doc.get("outcome"), metrics=doc.get("metrics"), ticks=doc.get("ticks"))
+            elif event == "start":
+                runs[rid]["start"] = doc.get("start")
             elif event == "recovered":
                 runs[rid]["recovered"] = True
             elif event == "recovery_failed":

@@ -30,35 +30,63 @@ from piezod.runtime.runs import RunRegistry
 log = logging.getLogger("piezod.runlog")
 PERIOD_S = 0.5  # 5 000 samples a batch at 10 kHz: send_columns costs ~1 µs a sample (0.1 s: ~2 µs)
 _RUN = COLUMNS.index("run")
+_T = COLUMNS.index("t_s")
 SETTLE_S = 0.02  # metrics leave out the first 20 ms (the initial transient)
 
 
-class _Open:
-    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float, watch=None) -> None:
-        """watch: the run's model-error watch (``piezod.runlog.drift.Watch``) or None."""
-        self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
-        self.watch = watch
-        self.ticks = 0
+class _Figures:
+    """One axis's error and voltage figures over a run, from SETTLE_S on."""
+
+    def __init__(self, t0: float) -> None:
+        self.t0 = t0
         self.sq = 0.0
         self.n_err = 0
         self.max_err = 0.0
         self.peak_v = 0.0
 
     def add(self, cols: dict) -> None:
-        self.ticks += cols["t_s"].size
         e = cols["error_nm"][(cols["t_s"] - self.t0 >= SETTLE_S) & np.isfinite(cols["error_nm"])]
         if e.size:
             self.sq += float(np.sum(e * e))
             self.n_err += e.size
             self.max_err = max(self.max_err, float(np.max(np.abs(e))))
         self.peak_v = max(self.peak_v, float(np.max(np.abs(cols["voltage_v"]))))
+
+    def doc(self) -> dict:
+        return {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
+                "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v}
+
+
+class _Open:
+    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float, watch=None,
+                 axes: tuple[str, ...] = ("",)) -> None:
+        """watch: the run's model-error watch (``piezod.runlog.drift.Watch``) or None; axes: the
+        stage's axis names (figures per axis when there are several)."""
+        self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
+        self.watch = watch
+        self.ticks = 0
+        self.figures = {a: _Figures(t0) for a in axes}
+
+    def add(self, per_axis: dict[str, dict]) -> None:
+        first = next(iter(per_axis.values()))
+        self.ticks += first["t_s"].size
+        for a, cols in per_axis.items():
+            self.figures[a].add(cols)
         if self.watch is not None:
+            cols = first
             self.watch.add(cols["t_s"], cols["voltage_v"], cols["z"], cols["position_nm"], cols["setpoint_nm"])
 
     def metrics(self) -> dict:
-        doc = {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
-               "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v,
-               "metrics_from_s": SETTLE_S}
+        """The run's figures. A stage's top-level rms_error_nm is over every axis's samples together
+        (√(Σ e² / N) across axes), max_error_nm and peak_voltage_v the largest of any axis; each
+        axis's own under "axes"."""
+        figs = list(self.figures.values())
+        sq, n = sum(f.sq for f in figs), sum(f.n_err for f in figs)
+        doc = {"rms_error_nm": math.sqrt(sq / n) if n else None,
+               "max_error_nm": max(f.max_err for f in figs) if n else None,
+               "peak_voltage_v": max(f.peak_v for f in figs), "metrics_from_s": SETTLE_S}
+        if len(figs) > 1:
+            doc["axes"] = {a: f.doc() for a, f in self.figures.items()}
         if self.watch is not None:
             doc["model_rms_nm"] = self.watch.rms_nm
             doc["hysteresis_width_nm"], doc["hysteresis_width_model_nm"] = self.watch.widths_nm()
@@ -77,6 +105,7 @@ class RunLogger(threading.Thread):
         self.axis = cfg.axis
         self.index = index
         self.source = source
+        self.axes = tuple(getattr(source, "axes", (cfg.axis,)))  # the stage's axes, in the ring's order
         self.runs = runs
         self.properties = properties
         self.publish = publish
@@ -167,16 +196,17 @@ class RunLogger(threading.Thread):
             self.cursor = end - (cap - 1)
         self._check_disk()
         if end > self.cursor:
-            rows = src.rows(self.cursor, end)
+            ticks = src.ticks(self.cursor, end)
             self.cursor = end
             t0 = time.perf_counter()
-            self._write(rows)
+            self._write(ticks)
             self.write_s += time.perf_counter() - t0
         self._events()
         self._close_finished()
 
-    def _write(self, rows: np.ndarray) -> None:
-        runs = rows[:, _RUN]
+    def _write(self, ticks: np.ndarray) -> None:
+        """ticks: (n, axes, columns), every axis of n consecutive ticks."""
+        runs = ticks[:, 0, _RUN]
         self.last_run = int(runs[-1])
         if not np.any(runs) or self.disk_full is not None:
             return
@@ -185,27 +215,32 @@ class RunLogger(threading.Thread):
             num = int(runs[a])
             if num == 0:
                 continue
-            block = rows[a:b]
-            cols = {name: block[:, i] for i, name in enumerate(COLUMNS)}
-            cols["error_nm"] = cols["position_nm"] - cols["setpoint_nm"]
             if num in self.stopped_runs:
                 continue
-            o = self.open.get(num) or self._open(num, float(cols["t_s"][0]))
+            block = ticks[a:b]
+            per_axis = {}
+            for j, axis in enumerate(self.axes):
+                cols = {name: block[:, j, i] for i, name in enumerate(COLUMNS)}
+                cols["error_nm"] = cols["position_nm"] - cols["setpoint_nm"]
+                per_axis[axis] = cols
+            o = self.open.get(num) or self._open(num, float(block[0, 0, _T]))
             if o is None:
                 continue
-            o.recorder.write(cols)
-            o.add(cols)
-            self.samples_written += block.shape[0]
+            o.recorder.write_stage(per_axis)
+            o.add(per_axis)
+            self.samples_written += block.shape[0] * block.shape[1]
 
     def _open(self, num: int, t0: float) -> _Open | None:
         info = self.runs.get(num)
         if info is None:
             return None
         props = {**self.properties(), "trajectory": info.spec}
+        if info.start is not None:  # how it started: start_at, skew, clock synchronization
+            props["start"] = info.start
         rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.axis, props, t0,
-                          live_url=self.cfg.live_url)
+                          live_url=self.cfg.live_url, axes=list(self.axes))
         rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
-        o = _Open(num, rec, info.run_id, t0, self.watch())
+        o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes)
         self.open[num] = o
         return o
 
@@ -225,10 +260,13 @@ class RunLogger(threading.Thread):
                     o.recorder.event(ev.get("t_s", o.t0), text, "WARN" if "fault" in ev else "INFO")
 
     def _close_finished(self) -> None:
+        # the loop writes no more AND this pass read all it wrote: a loop that exits while a pass is
+        # under way leaves rows past this pass's end, which the next pass must add to the same file
+        drained = self.source.finished() and self.cursor >= self.source.seq()
         for num in list(self.open):
             info = self.runs.get(num)
             # ended: the daemon saw the run's end event and the loop has moved on (or will write no more)
-            if info is not None and info.ended is not None and (self.last_run != num or self.source.finished()):
+            if info is not None and info.ended is not None and (self.last_run != num or drained):
                 self._finalize(num)
 
     def _finalize(self, num: int, why: str | None = None) -> None:

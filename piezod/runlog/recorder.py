@@ -16,6 +16,12 @@ Entities (all scalars on the ``time`` [s, run time] and ``tick`` [the run's tick
 ``<axis>/events``            text log: run started, finished, faults
 =========================== =====================================================
 
+A stage of several axes (docs/daemon.md#stages) records every axis under its own name (``x/…``,
+``y/…``: the entities above), one row per tick for every axis on the shared ``tick`` timeline,
+the events under ``<stage>/events``, and the path in the plane of its first two axes:
+``<stage>/path/setpoint`` and ``<stage>/path/measured``, one point (first axis [nm], second axis
+[nm]) per tick. Its default blueprint adds the XY view beside each axis's position and error.
+
 Recording properties: axis, profile, controller (with its gains), trajectory, driver, rate,
 version. A default blueprint opens the run on position (measured vs setpoint), error, voltage,
 ẑ, loop timing and the hysteresis loop.
@@ -74,6 +80,28 @@ def blueprint(axis: str) -> rrb.Blueprint:
     )
 
 
+def stage_blueprint(stage: str, axes: list[str]) -> rrb.Blueprint:
+    """A stage's run: the XY path (setpoint vs measured) beside every axis's position and error."""
+    per_axis = []
+    for a in axes:
+        per_axis.append(rrb.TimeSeriesView(origin=f"/{a}/position", name=f"{a}: measured vs setpoint [nm]"))
+        per_axis.append(rrb.TimeSeriesView(origin=f"/{a}/error", name=f"{a}: error [nm]"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*per_axis),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"/{stage}/path", name=f"path: {axes[0]} vs {axes[1]} [nm], "
+                                  "setpoint (grey) and measured (blue)"),
+                rrb.Vertical(*(rrb.TimeSeriesView(origin=f"/{a}/voltage", name=f"{a}: voltage [V]") for a in axes)),
+                rrb.TextLogView(origin=f"/{stage}/events", name="events"),
+                row_shares=[3, 2, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
 class RunRecorder:
     """Write one run. ``write(columns)`` takes consecutive samples (dict of (n,) arrays with the
     telemetry column names, plus ``t_s``); ``event(t_s, text)``; ``flush()``; ``close()``.
@@ -94,10 +122,13 @@ class RunRecorder:
 
     def __init__(self, path: str | Path, run_id: str, axis: str, properties: dict, t0_s: float,
                  live_url: str | None = None, flush_timeout_s: float = FLUSH_TIMEOUT_S,
-                 min_free_bytes: int = RECORDER_MIN_FREE_BYTES) -> None:
+                 min_free_bytes: int = RECORDER_MIN_FREE_BYTES, axes: list[str] | None = None) -> None:
+        """axis: the daemon's name (a single axis's, or the stage's); axes: a stage's axis names
+        (None or one: a single axis, recorded under ``axis``)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.axis = axis
+        self.axes = list(axes) if axes and len(axes) > 1 else [axis]
         self.t0_s = t0_s
         self.ticks = 0
         self.flush_timeout_s = flush_timeout_s
@@ -120,14 +151,15 @@ class RunRecorder:
             for key, value in props.items():
                 text = value if isinstance(value, str) else json.dumps(value, default=str)
                 self.rec.send_property(key, rr.AnyValues(value=text))
-            self.rec.send_blueprint(blueprint(axis), make_active=True, make_default=True)
-            a = axis
-            self.rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"),
-                         static=True)
-            self.rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"),
-                         static=True)
-            self.rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
-            self.rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+            bp = blueprint(axis) if len(self.axes) == 1 else stage_blueprint(axis, self.axes)
+            self.rec.send_blueprint(bp, make_active=True, make_default=True)
+            for a in self.axes:
+                self.rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"),
+                             static=True)
+                self.rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"),
+                             static=True)
+                self.rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
+                self.rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
         except RuntimeError as exc:  # the sink could not write the recording's first messages
             raise self._fail(f"recording not started: {exc}") from exc
 
@@ -157,15 +189,34 @@ class RunRecorder:
             raise self._fail(f"recording stopped: {self.guard.why()}", errno.ENOSPC)
 
     def write(self, cols: dict[str, np.ndarray]) -> None:
-        n = int(cols["t_s"].size)
+        """Consecutive ticks of a single axis."""
+        self.write_stage({self.axes[0]: cols})
+
+    def write_stage(self, per_axis: dict[str, dict[str, np.ndarray]]) -> None:
+        """Consecutive ticks of every axis of the stage (each axis's columns, the same ticks)."""
+        first = next(iter(per_axis.values()))
+        n = int(first["t_s"].size)
         if n == 0:
             return
         self._usable()
         ticks = np.arange(self.ticks, self.ticks + n, dtype=np.int64)
         self.ticks += n
-        t = np.asarray(cols["t_s"], dtype=np.float64) - self.t0_s
+        t = np.asarray(first["t_s"], dtype=np.float64) - self.t0_s
         index = [rr.TimeColumn("time", duration=t), rr.TimeColumn("tick", sequence=ticks)]
-        a = self.axis
+        for a, cols in per_axis.items():
+            self._axis(a, cols, t, ticks, index)
+        if len(self.axes) > 1:
+            a0, a1 = (per_axis[a] for a in self.axes[:2])
+            for entity, col in (("setpoint", "setpoint_nm"), ("measured", "position_nm")):
+                xy = np.column_stack([np.asarray(a0[col], dtype=np.float64), np.asarray(a1[col], dtype=np.float64)])
+                ok = np.isfinite(xy).all(axis=1)
+                if ok.any():
+                    sub = index if ok.all() else [rr.TimeColumn("time", duration=t[ok]),
+                                                  rr.TimeColumn("tick", sequence=ticks[ok])]
+                    self.rec.send_columns(f"{self.axis}/path/{entity}", indexes=sub,
+                                          columns=rr.Points2D.columns(positions=xy[ok]))
+
+    def _axis(self, a: str, cols: dict[str, np.ndarray], t: np.ndarray, ticks: np.ndarray, index: list) -> None:
         for entity, name in SCALARS:
             values = np.asarray(cols[name], dtype=np.float64)
             ok = np.isfinite(values)
