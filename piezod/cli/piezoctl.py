@@ -215,6 +215,17 @@ def cmd_profile(c, args) -> int:
     return EXIT_OK
 
 
+def _daemons_up(c, timeout_s: float) -> list[str]:
+    """The daemons' names from their liveliness tokens; a session just opened may not have reached
+    its peer yet, so ask again (every 50 ms) until one answers or timeout_s has passed."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        up = c.alive()
+        if up or time.monotonic() >= deadline:
+            return up
+        time.sleep(0.05)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="piezoctl", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -263,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with Client(args.axis or "x", args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
             if args.axis is None and args.command not in ("alive", "replay"):
-                up = c.alive()
+                up = _daemons_up(c, args.timeout)
                 c.axis = up[0] if len(up) == 1 else "x"
             if args.command == "status":
                 _print(c.status(), args.json)
