@@ -63,8 +63,10 @@ class RunResult:
         return self.end_event.get("kind") == "run_finished"
 
 
-def trajectory_spec(traj) -> dict:
-    """A spec mapping from a mapping, a piezod Trajectory, a shipped name or a spec/CSV file."""
+def trajectory_spec(traj, axes: list[str] | None = None) -> dict:
+    """A spec mapping from a mapping, a piezod Trajectory, a shipped name or a spec/CSV file.
+    axes: a stage's axis names, for a file holding a stage path (a CSV ``t_s,x_nm,y_nm`` or a
+    raster/spiral/lissajous/per-axis spec)."""
     if isinstance(traj, dict):
         return traj
     if hasattr(traj, "spec") and not isinstance(traj, str | Path):
@@ -78,7 +80,23 @@ def trajectory_spec(traj) -> dict:
         return PAPER[str(traj)].spec()
     if str(traj) in STAGE_NAMES:  # the daemon fills the defaults on its own axes
         return {"kind": str(traj)}
+    if axes and len(axes) > 1:
+        return _stage_file_spec(traj, axes)
     return trajectory_spec(load_trajectory(traj))
+
+
+def _stage_file_spec(path, axes: list[str]) -> dict:
+    """A stage path file as the spec a run request carries (a table with its points)."""
+    from piezod.control.paths import load_stage_path
+
+    sp = load_stage_path(path, axes)
+    if sp.kind != "table":
+        return sp.spec()
+    names = list(sp.axes)
+    t = sp.axes[names[0]].t_s
+    cols = [sp.axes[a].position_nm_ for a in names]
+    return {"kind": "table", "axes": names, "points": np.column_stack([t, *cols]).tolist(),
+            "interpolation": sp.axes[names[0]].interpolation, "duration_s": sp.duration_s}
 
 
 class Client:
@@ -158,8 +176,12 @@ class Client:
         return runs
 
     def run(self, trajectory, start_at: float | None = None) -> dict:
-        """Submit a run; returns the accept reply (run_id, duration_s, ticks) or raises ClientError."""
-        doc = {"trajectory": trajectory_spec(trajectory)}
+        """Submit a run; returns the accept reply (run_id, duration_s, ticks) or raises ClientError.
+        A file is read for the daemon's axes (a stage's path: one status query first)."""
+        axes = None
+        if isinstance(trajectory, str | Path) and Path(trajectory).is_file():
+            axes = list(self.status().get("axes") or [])
+        doc = {"trajectory": trajectory_spec(trajectory, axes)}
         if start_at is not None:
             doc["start_at"] = start_at
         return self.request(keys.RUN, doc)

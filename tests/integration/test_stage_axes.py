@@ -178,6 +178,14 @@ def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
     assert np.ptp(res.axes["x"]["setpoint_nm"]) > 90.0
     assert np.ptp(res.axes["y"]["setpoint_nm"]) == 0.0
     assert abs(res.axes["y"]["setpoint_nm"][0] - y_before) < 2.0  # its reading when accepted (noise 1/3 nm rms)
+    # a table from CSV, one column per axis, sent by the client as the daemon's stage path
+    csv = tmp_path / "square.csv"
+    csv.write_text("t_s,x_nm,y_nm\n0,0,0\n0.01,20,-10\n0.02,40,0\n0.03,20,10\n0.04,0,0\n")
+    with Client(d.axis, [d.endpoint]) as c:
+        res = c.run_and_wait(str(csv))
+    assert res.finished and res.run["trajectory"]["kind"] == "table"
+    assert max(res.axes["x"]["setpoint_nm"]) == pytest.approx(40.0, abs=3.0)  # a tick may miss the peak
+    assert min(res.axes["y"]["setpoint_nm"]) == pytest.approx(-10.0, abs=3.0)
     assert d.terminate(timeout_s=10) == 0  # a busy machine: the recording's close may take a second
     assert outputs(tmp_path) == {"x": 0.0, "y": 0.0}
 
