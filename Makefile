@@ -19,6 +19,9 @@ demo: $(STAMP)
 	@echo
 	$(BIN)/python tools/demo.py
 	@echo
+	@echo "A stage: X and Y ticked in one loop (tools/config/sim-stage-xy.yaml), a raster and a Lissajous figure:"
+	$(BIN)/python tools/demo_stage.py --out demo/stage-xy.png
+	@echo
 	@echo "The same trapezoid in lockstep simulation, FL against its baselines (plots in demo/):"
 	@mkdir -p demo
 	@for ctrl in fl pi open; do \
@@ -30,7 +33,7 @@ demo: $(STAMP)
 	-$(BIN)/piezocal check profiles/paper-example1.yaml | tail -1
 	@echo
 	$(BIN)/piezocal sweep --plot demo/sweep.png | head -1
-	@echo "Plots: demo/sweep.png, demo/trapezoid-{fl,pi,open}.png"
+	@echo "Plots: demo/sweep.png, demo/trapezoid-{fl,pi,open}.png, demo/stage-xy.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -50,6 +53,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_runlog.py
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
+	$(BIN)/python tools/bench/bench_stage.py
 	$(BIN)/python tools/bench/bench_faults.py
 	$(BIN)/python tools/bench/bench_calibrate.py
 	$(BIN)/python tools/bench/bench_calibrate.py --realtime
