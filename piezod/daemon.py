@@ -32,7 +32,8 @@ import numpy as np
 from piezod import __version__
 from piezod.bus.codec import RequestError
 from piezod.config import DaemonConfig, axis_configs, profiles_dir
-from piezod.control.paths import STAGE_KINDS, StagePath, stage_from_spec, validate_stage
+from piezod.control.paths import NAMED as PLANE_KINDS
+from piezod.control.paths import StagePath, stage_from_spec, validate_stage
 from piezod.control.trajectory import TrajectoryError, from_spec, validate
 from piezod.driver import driver_class
 from piezod.errors import PiezodError
@@ -569,7 +570,7 @@ class Daemon:
             if (busy := self.busy_reason()) is not None:
                 raise busy
             try:
-                if (not self.stage and isinstance(spec, dict) and spec.get("kind") not in STAGE_KINDS
+                if (not self.stage and isinstance(spec, dict) and spec.get("kind") not in PLANE_KINDS
                         and "axis" not in spec and "axes" not in spec):
                     traj = from_spec(spec)  # a single axis: its trajectory as it always was
                     path = StagePath(traj.kind, {self.axes[0]: traj}, traj.duration_s, traj.spec())
