@@ -38,6 +38,7 @@ from piezod.runtime import rt
 from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock, wall_minus_perf_s
 from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
 from piezod.runtime.loop import SAFE, LoopCore, SafetyLimits
+from piezod.runtime.ring import COLUMNS, N_COLUMNS
 from piezod.runtime.states import Command, Event, Fault, Refusal, State
 from piezod.runtime.supervisor import Action, Decision, Ev, Situation, step
 
@@ -54,6 +55,7 @@ CAUSE_TEXT = {CAUSE_RUN_DONE: "trajectory finished", CAUSE_AT_SAFE: "output at t
               CAUSE_STALL: "loop stalled", CAUSE_LOOP_DIED: "loop process died"}
 
 SHUTDOWN_RAMP_S = 0.5
+_COMPUTE_COL = COLUMNS.index("compute_us")
 
 
 class AxisSetupError(PiezodError, RuntimeError):
@@ -145,6 +147,8 @@ class Engine:
         for name, drv in peers.items():
             drv.bind_stage(name, peers)  # the sim's cross-coupling; hardware needs nothing
         self.core = self.cores[0]
+        self._many = len(self.cores) > 1
+        self._row_stride = len(self.cores) * N_COLUMNS
         for c in self.cores:
             c.safe()
         self.fault_axis = 0  # the faulted axis's index + 1 (0: the stage as a whole, or none)
@@ -337,7 +341,7 @@ class Engine:
                     core.safe()
         for core in cores:
             core.act(k, t, late_us)
-        self._after_tick()
+        self._after_tick(tripped)
         if link.command_posted():
             rec = link.take_command()
             if rec is not None:
@@ -346,17 +350,22 @@ class Engine:
                 link.ack_command(verdict)
         self.executed += 1
         compute_us = (time.perf_counter() - start) * 1e6
-        for core in cores:
-            core.commit(compute_us, publish=False)
-        link.ring.seq += 1  # the tick, every axis of it, published at once
+        ring = link.ring
+        j = (ring.seq % ring.capacity) * self._row_stride + _COMPUTE_COL
+        flat = ring.flat
+        for _ in cores:  # each axis's row of this tick: its compute time (the tick's)
+            flat[j] = compute_us
+            j += N_COLUMNS
+        ring.seq += 1  # the tick, every axis of it, published at once
         self._publish()
         if self.executed & 4095 == 0 and os.getppid() != self._parent and not self.sit.exiting:
             self.decide(Ev.SHUTDOWN, CAUSE_COMMAND_BASE + Command.SHUTDOWN)  # the daemon died: output to safe
 
-    def _after_tick(self) -> None:
+    def _after_tick(self, tripped: bool = True) -> None:
+        """tripped: a core's check failed in this tick's sense (the only place a tick sets a fault)."""
         cores = self.cores
         st = self.sit.state
-        if st is not State.FAULT:
+        if tripped and st is not State.FAULT:
             for a, core in enumerate(cores):
                 if core.fault != Fault.NONE:
                     text = core.driver.last_error
@@ -378,7 +387,10 @@ class Engine:
                     cores[a].set_hold(self.link.setpoint(a))
             elif self.k - self.sp_tick > self.stream_timeout_ticks:
                 self.decide(Ev.TRIP, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
-        if all(core.at_safe for core in cores):
+        for core in cores:
+            if not core.at_safe:
+                break
+        else:  # every axis at its safe output
             if self.sit.state is State.STOPPING or self.sit.exiting:
                 self.decide(Ev.AT_SAFE, CAUSE_AT_SAFE)
             if self.await_safe:
@@ -399,7 +411,8 @@ class Engine:
     def _publish(self) -> None:
         core = self.core
         ref = core.ref
-        self.link.publish(int(self.sit.state), self._fault(), self.run_num, core.ref_i if self.run_num else 0,
+        self.link.publish(int(self.sit.state), self._fault() if self.fault_axis or self._many else int(core.fault),
+                          self.run_num, core.ref_i if self.run_num else 0,
                           ref.size - 1 if self.run_num else 0, self.armed.run if self.armed is not None else 0,
                           core.x_v, self.driver.position_nm, core.setpoint_nm, self.t,
                           self.clock.missed if self.clock is not None else 0,

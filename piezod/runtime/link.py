@@ -250,6 +250,7 @@ class LoopSide:
         self._i = tuple(i[n] for n in ("state", "fault", "run", "run_i", "run_n", "armed", "voltage_v",
                                        "position_nm", "setpoint_nm", "t_s", "missed", "late_max_us", "fault_axis"))
         self.n_axes = blocks.n_axes
+        self._many = self.n_axes > 1
         self._axis0 = N_FIELDS
         self._i_sp_axis = tuple(N_FIELDS + a * N_AXIS_FIELDS + AXIS_INDEX["sp_nm"] for a in range(self.n_axes))
 
@@ -325,12 +326,13 @@ class LoopSide:
         h[i[10]] = missed
         h[i[11]] = late_max_us
         h[i[12]] = fault_axis
-        j = self._axis0
-        for c in cores:
-            h[j] = c.x_v
-            h[j + 1] = c.driver.position_nm
-            h[j + 2] = c.setpoint_nm
-            j += N_AXIS_FIELDS
+        if self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
+            j = self._axis0
+            for c in cores:
+                h[j] = c.x_v
+                h[j + 1] = c.driver.position_nm
+                h[j + 2] = c.setpoint_nm
+                j += N_AXIS_FIELDS
         h[self._i_hb] = heartbeat
         h[ss] = h[ss] + 1.0  # even: done
         h[self._i_sample] = sample_seq
@@ -389,7 +391,10 @@ class DaemonSide:
             vals = [h[i] for i in idx]
         v = dict(zip(STATUS_FIELDS, vals[:len(STATUS_FIELDS)], strict=True))
         per = vals[len(STATUS_FIELDS):]
-        axes = tuple(tuple(per[a * 3:a * 3 + 3]) for a in range(self.n_axes))
+        if self.n_axes == 1:  # the loop publishes a single axis in the scalar fields only
+            axes = ((v["voltage_v"], v["position_nm"], v["setpoint_nm"]),)
+        else:
+            axes = tuple(tuple(per[a * 3:a * 3 + 3]) for a in range(self.n_axes))
         return Status(int(v["state"]), int(v["fault"]), int(v["run"]), int(v["run_i"]), int(v["run_n"]),
                       int(v["armed"]), v["voltage_v"], v["position_nm"], v["setpoint_nm"], v["t_s"], int(v["missed"]),
                       v["late_max_us"], int(v["heartbeat"]), int(v["fault_axis"]), axes)
