@@ -84,33 +84,37 @@ def _figures(cols) -> dict:
 
 
 def cmd_stream(c, args) -> int:
-    """Stream setpoints [nm], one per line, from a file or stdin, paced by optional 't_s,position_nm'.
-    A line that is not a number ends the stream: the axis is told to hold, and the exit code is 2."""
+    """Stream setpoints [nm], one per line, from a file or stdin, paced by an optional leading t_s:
+    'position_nm' or 't_s,position_nm' for a single axis; on a stage one value per axis in its
+    order ('x_nm,y_nm' or 't_s,x_nm,y_nm'). A line that is not that ends the stream: the axis (the
+    stage) is told to hold, and the exit code is 2."""
     src = open(args.source) if args.source and args.source != "-" else sys.stdin
+    axes = list(c.status().get("axes") or [])
+    n = len(axes) if len(axes) > 1 else 1
+    what = f"'{','.join(a + '_nm' for a in axes)}' or 't_s,{','.join(a + '_nm' for a in axes)}'" if n > 1 else (
+        "'position_nm' or 't_s,position_nm'")
     _print(c.stream(), args.json)
     t0 = time.monotonic()
     for number, line in enumerate(src, 1):
         line = line.strip()
-        if not line or line.startswith("#") or line.startswith("t_s"):
-            continue
+        if not line or line.startswith(("#", "t_s", "position_nm")) or (n > 1 and line.startswith(f"{axes[0]}_nm")):
+            continue  # a comment or a header
         parts = line.split(",")
         try:
             values = [float(p) for p in parts]
-            if len(values) not in (1, 2) or not all(math.isfinite(v) for v in values):
+            if len(values) not in (n, n + 1) or not all(math.isfinite(v) for v in values):
                 raise ValueError
         except ValueError:
             c.hold()
-            print(f"piezoctl stream: line {number}: {line[:80]!r} is not 'position_nm' or 't_s,position_nm' "
-                  "(finite numbers); the axis holds", file=sys.stderr)
+            print(f"piezoctl stream: line {number}: {line[:80]!r} is not {what} (finite numbers); "
+                  "the axis holds", file=sys.stderr)
             return EXIT_BAD_INPUT
-        if len(values) == 2:
-            t, y = values
-            delay = t0 + t - time.monotonic()
+        if len(values) == n + 1:
+            delay = t0 + values[0] - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        else:
-            y = values[0]
-        c.setpoint(y)
+            values = values[1:]
+        c.setpoint(dict(zip(axes, values, strict=True)) if n > 1 else values[0])
     _print(c.hold(), args.json)
     return EXIT_OK
 

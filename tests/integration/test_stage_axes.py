@@ -158,6 +158,26 @@ def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
     ax = put_until({"y": -10.0}, lambda ax: ax["y"]["setpoint_nm"] == -10.0)
     assert ax["x"]["setpoint_nm"] == 20.0 and ax["y"]["setpoint_nm"] == -10.0  # x kept its last
     assert d.cmd("hold")["ok"]
+    # piezoctl streams a file with one column per axis, paced by t_s
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    sp = tmp_path / "xy.csv"
+    sp.write_text("t_s,x_nm,y_nm\n" + "".join(f"{i * 0.01:.2f},{5.0 * i},{-2.0 * i}\n" for i in range(6)))
+    piezoctl = Path(sys.executable).parent / "piezoctl"
+    r = subprocess.run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "--json", "stream", str(sp)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    st = d.status()
+    assert st["state"] == "holding"
+    assert st["axes"]["x"]["setpoint_nm"] == 25.0 and st["axes"]["y"]["setpoint_nm"] == -10.0  # the last line, held
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0.0,1.0\n0.01,2.0,3.0,4.0\n")
+    r = subprocess.run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "stream", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "line 2" in r.stderr and "x_nm,y_nm" in r.stderr
+    assert d.status()["state"] == "holding"
     # refusals, each naming the axis or the constraint; the daemon stays up
     bad = d.get("run", {"schema": 1, "trajectory": {"kind": "trapezoid"}})
     assert bad["code"] == "trajectory" and "a stage of 2 axes" in bad["message"]
