@@ -256,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--print", action="store_true", help="print the command instead of running it")
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     sub.add_parser("alive", help="the axes whose daemons are up")
+    from piezod.cli import export
+
+    export.add_arguments(sub.add_parser("export", help="a run's data as Parquet, CSV, HDF5 or npz (docs/analysis.md)"))
     cal = sub.add_parser("calibrate", help="identify a profile through the daemon: excitation, PSO, check, store")
     cal.add_argument("--range", metavar="LO:HI", help="voltage range [V] (default: the axis's output range)")
     cal.add_argument("--cycles", type=int, help="full-range cycles before the minor loops (default 2)")
@@ -275,6 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(join_ranges(sys.argv[1:] if argv is None else argv))
     from piezod.client import Client, ClientError
 
+    if args.command == "export" and args.runs_dir:  # local files only: no daemon needed
+        from piezod.cli import export
+
+        return export.run(args, None)
     try:
         with Client(args.axis or "x", args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
             if args.axis is None and args.command not in ("alive", "replay"):
@@ -298,6 +305,10 @@ def main(argv: list[str] | None = None) -> int:
                 return cmd_profile(c, args)
             elif args.command == "calibrate":
                 return cmd_calibrate(c, args)
+            elif args.command == "export":
+                from piezod.cli import export
+
+                return export.run(args, c)
     except ClientError as exc:
         print(f"piezoctl: {exc}" + (f" (field {exc.field})" if exc.field else ""), file=sys.stderr)
         return EXIT_BAD_INPUT if exc.code in BAD_INPUT_CODES else EXIT_FAILED
