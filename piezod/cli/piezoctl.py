@@ -1,8 +1,21 @@
 """piezoctl: the command-line client of a running piezod (built on piezod.client).
 
-    piezoctl [--axis NAME | --stage NAME] [--connect ENDPOINT] [--zenoh-config FILE] [--json] COMMAND
-    status | run FILE|square|trapezoid|raster|spiral|lissajous [--follow] [--start-at UNIX] | stop | hold
-    | estop | reset | stream [--from FILE] | runs | alive
+    piezoctl [--axis NAME | --stage NAME] [--connect ENDPOINT] [--zenoh-config FILE] [--timeout S] [--json]
+             COMMAND [--json]
+
+    status                           state, fault, profile, loop statistics, current run
+    run TRAJECTORY [--follow] [--start-at UNIX]
+                                     square | trapezoid | raster | spiral | lissajous | a YAML/JSON/CSV file
+    stop | hold | estop | reset
+    stream [SOURCE]                  setpoints from a file (or - for stdin), one a line
+    runs                             the run index
+    replay RUN_ID [--print] [--web] [--runs-dir DIR]
+                                     open a run's recording in the Rerun viewer
+    alive                            the daemons up
+    export RUN_ID --format F --out FILE [--runs-dir DIR]
+                                     a run's data as parquet, csv, hdf5 or npz
+    calibrate [--range LO:HI] [--cycles N] [--points P] [--rate HZ] [--seed S]
+    profile list | show NAME | use NAME
 
 --axis (or --stage) names the daemon; without it piezoctl asks which daemons are up and takes the
 only one (or ``x`` among several).
@@ -17,12 +30,16 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import time
 
+import numpy as np
+
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
+from piezod.runlog.logger import SETTLE_S
 
 # refusals of what the user gave (exit 2); the rest — busy, in_fault, timeout, ... — exit 1
 BAD_INPUT_CODES = ("no_daemon", "trajectory", "bad_json", "bad_field", "schema", "bad_request", "too_large",
@@ -34,9 +51,11 @@ def _print(doc, as_json: bool) -> None:
         print(json.dumps(doc, indent=2))
         return
     if isinstance(doc, dict):
-        for k, v in doc.items():
-            if k != "schema":
-                print(f"{k:<14}{json.dumps(v) if isinstance(v, dict | list) else v}")
+        keys = [k for k in doc if k != "schema"]
+        width = max((len(str(k)) for k in keys), default=0) + 2  # a key never runs into its value
+        for k in keys:
+            v = doc[k]
+            print(f"{str(k):<{width}}{json.dumps(v) if isinstance(v, dict | list) else v}")
     else:
         print(doc)
 
@@ -58,11 +77,15 @@ def cmd_run(c, args) -> int:
             last[0] = now
 
     res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
+    # the figures from the same start as the run index's metrics (SETTLE_S after the first tick)
+    t = res.telemetry["t_s"]
+    keep = t - t[0] >= SETTLE_S if t.size else np.zeros(0, dtype=bool)
     summary = {"run_id": res.run["run_id"], "end": res.end_event["kind"], "cause": res.end_event.get("cause"),
-               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size), **_figures(res.telemetry)}
+               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size),
+               **_figures(res.telemetry, keep), "metrics_from_s": SETTLE_S}
     if res.axes:  # a stage: every axis's figures; the top level's are over all of them together
-        per = {a: _figures(cols) for a, cols in res.axes.items()}
-        errs = [cols["error_nm"][cols["error_nm"] == cols["error_nm"]] for cols in res.axes.values()]
+        per = {a: _figures(cols, keep) for a, cols in res.axes.items()}
+        errs = [cols["error_nm"][keep][cols["error_nm"][keep] == cols["error_nm"][keep]] for cols in res.axes.values()]
         n = sum(e.size for e in errs)
         summary["rms_error_nm"] = float(math.sqrt(sum(float((e**2).sum()) for e in errs) / n)) if n else None
         summary["max_error_nm"] = max((v["max_error_nm"] for v in per.values() if v["max_error_nm"] is not None),
@@ -74,9 +97,10 @@ def cmd_run(c, args) -> int:
     return EXIT_OK if res.finished else EXIT_FAILED
 
 
-def _figures(cols) -> dict:
-    """A run's figures from its telemetry columns (every tick, as recorded)."""
-    e = cols["error_nm"]
+def _figures(cols, keep) -> dict:
+    """A run's figures from its telemetry columns: the errors over the ticks ``keep`` selects (from
+    SETTLE_S on, as the run index's metrics), the peak voltage over every tick."""
+    e = cols["error_nm"][keep]
     ok = e[e == e]
     return {"rms_error_nm": float(math.sqrt((ok**2).mean())) if ok.size else None,
             "max_error_nm": float(abs(ok).max()) if ok.size else None,
@@ -119,8 +143,14 @@ def cmd_stream(c, args) -> int:
     return EXIT_OK
 
 
+def has_display() -> bool:
+    """A graphical session the native viewer can open a window in (Linux: X11 or Wayland)."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def cmd_replay(c, args) -> int:
-    import os
     from pathlib import Path
 
     if args.runs_dir:
@@ -135,11 +165,22 @@ def cmd_replay(c, args) -> int:
         print(f"piezoctl replay: no recording for run {args.run_id!r}; latest runs: {known}", file=sys.stderr)
         return EXIT_BAD_INPUT
     rerun = Path(sys.executable).parent / "rerun"
-    cmd = [str(rerun) if rerun.exists() else "rerun", entry["file"]]
+    exe = str(rerun) if rerun.exists() else "rerun"
+    web = ["--serve-web", "--bind", "127.0.0.1"]
     if args.print:
-        print(f"rerun {entry['file']}")
+        print(f"rerun {' '.join(web) + ' ' if args.web else ''}{entry['file']}")
         return EXIT_OK
-    os.execvp(cmd[0], cmd)
+    if args.web:  # the browser viewer, on this host only: forward its port to look from another PC
+        print(f"piezoctl replay: the web viewer of {entry['file']} on http://127.0.0.1:9090 (Ctrl-C ends it)",
+              file=sys.stderr, flush=True)
+        os.execvp(exe, [exe, *web, entry["file"]])
+    if not has_display():
+        print(f"piezoctl replay: no display is available here (neither DISPLAY nor WAYLAND_DISPLAY is set), so the "
+              f"Rerun viewer cannot open a window. Use --web for the browser viewer on http://127.0.0.1:9090, or "
+              f"--print for the command to run where there is a display (with the file: {entry['file']})",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    os.execvp(exe, [exe, entry["file"]])
     return EXIT_FAILED
 
 
@@ -249,11 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("stop", "hold", "estop", "reset"):
         sub.add_parser(name, help=f"{name} the axis")
     s = sub.add_parser("stream", help="stream setpoints from a file or stdin (one per line, or t_s,position_nm)")
-    s.add_argument("source", nargs="?", default="-")
+    s.add_argument("source", nargs="?", default="-", metavar="SOURCE", help="a file, or - for stdin (default)")
     sub.add_parser("runs", help="the run index")
     rp = sub.add_parser("replay", help="open a run's recording in the Rerun viewer")
     rp.add_argument("run_id")
     rp.add_argument("--print", action="store_true", help="print the command instead of running it")
+    rp.add_argument("--web", action="store_true", help="the browser viewer (http://127.0.0.1:9090), e.g. headless")
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     sub.add_parser("alive", help="the axes whose daemons are up")
     from piezod.cli import export
@@ -270,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     prs.add_parser("list", help="the stored profiles, the active one marked")
     prs.add_parser("show", help="a stored profile, in its file's own structure").add_argument("name")
     prs.add_parser("use", help="make a stored profile the axis's (idle only; survives a restart)").add_argument("name")
+    for sp in [*sub.choices.values(), *prs.choices.values()]:
+        sp.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="JSON output")
     return p
 
 

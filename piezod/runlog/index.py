@@ -37,7 +37,7 @@ RECOVERY_NICE = 10  # the repair's thread and its child process: below the daemo
 
 class RunIndex:
     def __init__(self, runs_dir: str | Path, axis: str) -> None:
-        self.dir = Path(runs_dir) / axis
+        self.dir = Path(runs_dir).absolute() / axis  # the files it names resolve from any working directory
         self.dir.mkdir(parents=True, exist_ok=True)
         self.path = self.dir / "index.jsonl"
         self._lock = threading.Lock()  # one line at a time
@@ -109,9 +109,12 @@ class RunIndex:
             rid = doc.get("run_id")
             event = doc.get("event")
             if event == "started":
+                file = doc.get("file")
+                if isinstance(file, str) and not Path(file).is_absolute():  # written by an older piezod
+                    file = str(self.rrd_path(rid))  # the recordings live next to their index
                 runs[rid] = {"run_id": rid, "axis": doc.get("axis"), "trajectory": doc.get("trajectory"),
                              "start_unix": doc.get("start_unix"), "duration_s": doc.get("duration_s"),
-                             "file": doc.get("file"), "outcome": "incomplete", "metrics": None, "ticks": None}
+                             "file": file, "outcome": "incomplete", "metrics": None, "ticks": None}
                 props = doc.get("properties") if isinstance(doc.get("properties"), dict) else {}
                 for k in ("profile", "profile_store_name"):  # the profile the run used
                     runs[rid][k] = props.get(k)

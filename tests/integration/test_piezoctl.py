@@ -54,3 +54,21 @@ def test_stream_setpoints_from_a_file(daemon_factory, tmp_path):
     st = d.status()
     assert st["state"] == "holding" and st["setpoint_nm"] == 10.0  # the last streamed setpoint, held
     assert abs(st["position_nm"] - 10.0) < 3.0
+
+
+def test_run_follow_reports_the_figures_the_run_index_keeps(daemon_factory):
+    """The summary's errors leave out the first 20 ms as the index's metrics do (the same ticks)."""
+    d = daemon_factory()
+    run = ctl(d, "--json", "run", "trapezoid", "--follow")
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout)
+    assert summary["metrics_from_s"] == 0.02
+    assert d.terminate() == 0  # closes the recording: the index has the run's metrics
+    from piezod.runlog.index import RunIndex
+
+    rec = next(r for r in RunIndex(d.dir / "runs", d.axis).runs() if r["run_id"] == summary["run_id"])
+    m = rec["metrics"]
+    assert m["metrics_from_s"] == summary["metrics_from_s"]
+    assert abs(summary["rms_error_nm"] - m["rms_error_nm"]) <= 1e-9 * m["rms_error_nm"]
+    assert summary["max_error_nm"] == m["max_error_nm"]
+    assert summary["peak_voltage_v"] == m["peak_voltage_v"]
