@@ -2,8 +2,13 @@
 
     .venv/bin/python tools/hil_check.py --config /etc/piezod/x.yaml [--move-nm 20]
 
-Steps, each printed PASS/FAIL: device found; AO range programmed and enforced by the card; AI noise
-at rest; loop timing on the DAQ clock; a short closed-loop move and back. Exit 0 when all pass.
+Steps, each printed PASS/FAIL. Before anything touches an output: the driver can run here (for
+nidaqmx: the package and the NI-DAQmx runtime; the runtime's version and every device, with whether
+it supports hardware-timed single point and AO watchdog expiration states); the configured device
+is among them and supports what the config asks. Then: device found (opened, the safe output
+written); AO range programmed and enforced by the card; AI noise at rest; loop timing on the DAQ
+clock; a short closed-loop move and back. Exit 0 when all pass, 1 when a check fails, 2 when the
+config or the host cannot run the driver (no NI-DAQmx runtime: the message says what to install).
 """
 
 from __future__ import annotations
@@ -15,9 +20,9 @@ import time
 
 import numpy as np
 
-from piezod.config import load_config
+from piezod.config import ConfigError, load_config
 from piezod.control import make_controller
-from piezod.driver import create_driver
+from piezod.driver import DriverConfigError, DriverNotFoundError, driver_class
 from piezod.model.profile import load_profile
 from piezod.runtime.loop import LoopCore, SafetyLimits
 from piezod.runtime.ring import SampleRing
@@ -28,15 +33,62 @@ def step(name: str, ok: bool, detail: str) -> bool:
     return ok
 
 
+def nidaqmx_survey(cfg) -> bool | None:
+    """The NI-DAQmx host before any output is touched. None: the runtime is missing (exit 2)."""
+    from piezod_nidaqmx.config import parse
+    from piezod_nidaqmx.survey import survey
+
+    host = survey(cfg.driver_config)
+    if host.runtime_problem is not None:
+        step("NI-DAQmx runtime", False, host.runtime_problem)
+        return None
+    step("NI-DAQmx runtime", True, f"version {host.driver_version}; {len(host.devices)} device(s)")
+    for dev in host.devices:
+        print(f"         {dev.line()}", flush=True)
+    dc = parse(cfg.driver_config)
+    name = dc.device
+    dev = host.device(name)
+    if dev is None:
+        return step("configured device", False, f"device {name!r} not found; devices on this host: "
+                    f"{', '.join(d.name for d in host.devices) or 'none'}")
+    if dc.timing == "hw_single_point" and dev.hw_single_point is False:
+        return step("configured device", False, f"timing: hw_single_point, but {name} has no hardware-timed "
+                    f"single point: set timing: on_demand (and realtime.clock: realtime)")
+    if dc.watchdog.enabled is True and dev.ao_watchdog is False:
+        return step("configured device", False, f"watchdog.enabled: true, but {name} has no AO watchdog "
+                    f"expiration state: set watchdog.enabled to auto or false")
+    return step("configured device", True, f"{name} supports what the config asks")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True)
     ap.add_argument("--move-nm", type=float, default=20.0)
     ap.add_argument("--noise-limit-nm", type=float, default=3.0)
     args = ap.parse_args()
-    cfg = load_config(args.config)
+    try:
+        cfg = load_config(args.config)
+        cls = driver_class(cfg.driver)
+    except (ConfigError, DriverNotFoundError) as exc:
+        print(f"hil_check: error: {args.config}: {exc}", file=sys.stderr)
+        return 2
     results = []
-    d = create_driver(cfg.driver)
+    if cfg.driver == "nidaqmx":
+        try:
+            surveyed = nidaqmx_survey(cfg)
+        except DriverConfigError as exc:
+            step("NI-DAQmx survey", False, f"{args.config}: {exc}")
+            return 2
+        if surveyed is None:
+            return 2
+        if not surveyed:  # the configured device is missing or cannot do what the config asks: open nothing
+            print("some steps FAILED")
+            return 1
+        results.append(surveyed)
+    elif (why := cls.availability()) is not None:
+        step(f"driver {cfg.driver} available", False, why)
+        return 2
+    d = cls()
     try:
         caps = d.open(cfg.driver_config)
     except Exception as exc:  # noqa: BLE001 - the message is the diagnosis

@@ -1,12 +1,20 @@
 """The only module of piezod that imports nidaqmx (an optional extra: pip install 'piezod[nidaqmx]').
 
 Everything the driver needs from NI-DAQmx goes through here: tasks, channels, timing, the watchdog
-task, the error type and its codes, the device list.
+task, the error type and its codes, the device list, whether the NI-DAQmx runtime is there.
+
+Two installs make a working host: the ``nidaqmx`` Python package (PyPI, any machine) and NI's
+NI-DAQmx runtime (ni.com), the C library the package calls. With the package alone ``import
+nidaqmx`` succeeds and the first call that needs the library (``System.local()``, ``Task()``,
+``WatchdogTask()``) raises ``nidaqmx.errors.DaqNotFoundError`` — not a ``DaqError``.
+``runtime_problem`` asks ``System.local()`` for the runtime's version: it loads the library and
+creates no task, so no output is touched (docs/nidaqmx.md#no-ni-daqmx-runtime-a-clear-answer).
 """
 
 from __future__ import annotations
 
 INSTALL_HINT = "pip install 'piezod[nidaqmx]' (and NI-DAQmx from ni.com on the DAQ host)"
+RUNTIME_NOT_FOUND = "nidaqmx package installed, NI-DAQmx runtime not found: install NI-DAQmx from ni.com"
 
 # NI-DAQmx error codes the driver treats as "the loop was late" (hardware-timed single point)
 LATE_CODES = {
@@ -30,6 +38,22 @@ WATCHDOG_EXPIRED_CODES = {
     -201434,  # DAQmxErrorConfigFailedBecauseWatchdogExpired
     -200712,  # DAQmxErrorInputCfgFailedBecauseWatchdogExpired
     -200681,  # DAQmxErrorRouteFailedBecauseWatchdogExpired
+}
+
+# every code above by its name in nidaqmx.error_codes.DAQmxErrors (what a real DaqError's
+# error_type is); tests/drivers/test_nidaqmx_conformance.py holds them to the real package
+ERROR_NAMES = {
+    -209800: "READ_NOT_COMPLETE_BEFORE_SAMP_CLK",
+    -209801: "WRITE_NOT_COMPLETE_BEFORE_SAMP_CLK",
+    -209802: "WAIT_FOR_NEXT_SAMP_CLK_DETECTED_MISSED_SAMP_CLK",
+    -209803: "WAIT_FOR_NEXT_SAMP_CLK_DETECTED_3_OR_MORE_SAMP_CLKS",
+    -200662: "WATCHDOG_TIMER_NOT_SUPPORTED",
+    -200452: "ATTRIBUTE_NOT_SUPPORTED_IN_TASK_CONTEXT",
+    -200678: "WRITE_FAILED_BECAUSE_WATCHDOG_EXPIRED",
+    -200644: "CANT_RESET_EXPIRED_WATCHDOG",
+    -201434: "CONFIG_FAILED_BECAUSE_WATCHDOG_EXPIRED",
+    -200712: "INPUT_CFG_FAILED_BECAUSE_WATCHDOG_EXPIRED",
+    -200681: "ROUTE_FAILED_BECAUSE_WATCHDOG_EXPIRED",
 }
 
 
@@ -57,10 +81,24 @@ def ao_voltage_expiration(ni, physical_channel: str, pin_v: float):
                                                 output_type=ni.constants.WatchdogAOExpirState.VOLTAGE)
 
 
-def available() -> str | None:
-    """None when nidaqmx imports, else why not and how to fix it."""
+def runtime_problem(ni) -> str | None:
+    """None when the NI-DAQmx runtime answers, else why not and how to fix it. Loads NI's library
+    (``System.local().driver_version``); creates no task and touches no output."""
     try:
-        load()
+        ni.system.System.local().driver_version  # noqa: B018 - the call is the probe
+    except ni.errors.DaqNotFoundError:
+        return RUNTIME_NOT_FOUND
+    except ni.errors.DaqNotSupportedError as exc:
+        return f"nidaqmx package installed, but NI-DAQmx does not run on this platform: {exc}"
+    except ni.errors.DaqError as exc:
+        return f"nidaqmx package installed, but the NI-DAQmx runtime does not answer: {str(exc).splitlines()[0]}"
+    return None
+
+
+def available() -> str | None:
+    """None when nidaqmx imports and the NI-DAQmx runtime answers, else why not and how to fix it."""
+    try:
+        ni = load()
     except ImportError as exc:
         return str(exc)
-    return None
+    return runtime_problem(ni)

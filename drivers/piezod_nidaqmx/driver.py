@@ -89,18 +89,18 @@ class NidaqmxDriver(Driver):
             ni = daq.load()
         except ImportError as exc:
             raise DriverConfigError(f"nidaqmx driver: {exc}") from None
+        why = daq.runtime_problem(ni)  # before any task: the package without NI's runtime fails here
+        if why is not None:
+            raise DriverConfigError(f"nidaqmx driver: {why}")
         names = [d.name for d in ni.system.System.local().devices]
         if cfg.device not in names:
             raise DriverConfigError(f"nidaqmx driver config: device: {cfg.device!r} not found; devices on this "
                                     f"host: {', '.join(names) or 'none'}")
         self.config, self._ni = cfg, ni
         const = ni.constants
-        terminal = {"diff": const.TerminalConfiguration.DIFF, "rse": const.TerminalConfiguration.RSE,
-                    "nrse": const.TerminalConfiguration.NRSE, "default": const.TerminalConfiguration.DEFAULT}
         try:
             self._ai = ni.Task(f"piezod-ai-{cfg.device}")
-            self._ai.ai_channels.add_ai_voltage_chan(cfg.ai_physical_channel,
-                                                     terminal_config=terminal[cfg.ai_terminal],
+            self._ai.ai_channels.add_ai_voltage_chan(cfg.ai_physical_channel, terminal_config=self._terminal(),
                                                      min_val=cfg.ai_limits_v[0], max_val=cfg.ai_limits_v[1])
             self._ao = ni.Task(f"piezod-ao-{cfg.device}")
             self._ao.ao_channels.add_ao_voltage_chan(cfg.ao_physical_channel,
@@ -135,6 +135,11 @@ class NidaqmxDriver(Driver):
                             safe_voltage_v=cfg.safe_voltage_v, hardware_clock=cfg.timing == "hw_single_point",
                             sweep=False, acquire=True, sensor_delay_s=cfg.sensor_delay_s,
                             hardware_watchdog=armed, watchdog_timeout_s=cfg.watchdog.timeout_s if armed else None)
+
+    def _terminal(self):
+        """The AI terminal configuration of ``ai_terminal`` (the loop's and acquire's AI channel alike)."""
+        tc = self._ni.constants.TerminalConfiguration
+        return {"diff": tc.DIFF, "rse": tc.RSE, "nrse": tc.NRSE, "default": tc.DEFAULT}[self.config.ai_terminal]
 
     def _arm_watchdog(self) -> None:
         """Create the watchdog task with the safe pin volts as the AO's expiration state (not started)."""
@@ -417,8 +422,8 @@ class NidaqmxDriver(Driver):
         part = v.size if self._wd is None else max(1, int(self._pet_every_s * rate_hz))
         try:
             self._start_watchdog()  # guards the block too (a cDAQ starts it before the block's tasks)
-            ai.ai_channels.add_ai_voltage_chan(c.ai_physical_channel, min_val=c.ai_limits_v[0],
-                                               max_val=c.ai_limits_v[1])
+            ai.ai_channels.add_ai_voltage_chan(c.ai_physical_channel, terminal_config=self._terminal(),
+                                               min_val=c.ai_limits_v[0], max_val=c.ai_limits_v[1])
             ao.ao_channels.add_ao_voltage_chan(c.ao_physical_channel, min_val=c.ao_limits_v[0],
                                                max_val=c.ao_limits_v[1])
             ai.timing.cfg_samp_clk_timing(rate_hz, sample_mode=const.AcquisitionType.FINITE, samps_per_chan=v.size)

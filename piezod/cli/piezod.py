@@ -1,6 +1,7 @@
 """piezod: the per-axis daemon. ``piezod [--config FILE]``; with no file it runs the embedded
 defaults (sim driver, lab-plate profile, 10 kHz, FL, Zenoh on tcp/127.0.0.1:7447, runs in ./runs).
-Exit codes: 0 stopped cleanly (SIGTERM/SIGINT), 1 the loop failed, 2 bad configuration."""
+Exit codes: 0 stopped cleanly (SIGTERM/SIGINT), 1 the loop failed, 2 bad configuration or a driver
+that cannot run on this host (its availability(): a missing package or runtime)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,24 @@ import sys
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED
-from piezod.config import ConfigError, load_config
+from piezod.config import ConfigError, axis_configs, load_config
 from piezod.errors import PiezodError
+
+
+def driver_unavailable(cfg) -> str | None:
+    """Why a driver of the config cannot run on this host (its ``availability()``), or None. Asked
+    before the loop process opens it, so the answer is the driver's one line, exit 2."""
+    from piezod.driver import driver_class
+
+    for name, acfg in axis_configs(cfg):
+        try:
+            why = driver_class(acfg.driver).availability()
+        except PiezodError as exc:  # an unknown driver name: the message lists the installed ones
+            return str(exc)
+        if why is not None:
+            field = f"axes.{name}.driver" if cfg.axes else "driver"
+            return f"{field}: {acfg.driver}: {why}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,6 +75,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"piezod: error: command line: {where}: {e['msg']}", file=sys.stderr)
         else:
             print(f"piezod: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    unavailable = driver_unavailable(cfg)
+    if unavailable:
+        print(f"piezod: error: {args.config or '<defaults>'}: {unavailable}", file=sys.stderr)
         return EXIT_BAD_INPUT
     from piezod.daemon import Daemon
 

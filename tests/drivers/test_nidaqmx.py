@@ -1,5 +1,6 @@
-"""The NI-DAQmx driver against a FakeTask at the nidaqmx boundary (tests/fakes/nidaqmx): the
-driver's code path is the one that runs on hardware."""
+"""The NI-DAQmx driver against the fake nidaqmx package at its boundary (tests/fakes/nidaqmx, held
+to the real package by test_nidaqmx_conformance.py): the driver's code path is the one that runs on
+hardware."""
 
 import importlib
 import sys
@@ -164,11 +165,108 @@ def test_hil_check_passes_on_the_fake_device(tmp_path):
     r = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
                        timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES})
     assert r.returncode == 0, r.stdout + r.stderr
-    assert r.stdout.count("[PASS]") == 5 and "all steps passed" in r.stdout
+    assert r.stdout.count("[PASS]") == 7 and "all steps passed" in r.stdout
+    assert "[PASS] NI-DAQmx runtime: version 25.5.0; 1 device(s)" in r.stdout
+    assert "Dev1 (PCIe-6363): hardware-timed single point yes; AO watchdog expiration states yes" in r.stdout
+    # before anything touches an output: the configured device must be there and able to do what is asked
     bad = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
                          timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
                                            "FAKE_NIDAQMX_DEVICES": "Dev7"})
-    assert bad.returncode == 1 and "[FAIL] device found" in bad.stdout and "Dev7" in bad.stdout
+    assert bad.returncode == 1
+    assert "[FAIL] configured device: device 'Dev1' not found; devices on this host: Dev7" in bad.stdout
+    assert "device found" not in bad.stdout  # nothing was opened
+    slow = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
+                          timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
+                                            "FAKE_NIDAQMX_NO_HWTSP": "Dev1"})
+    assert slow.returncode == 1
+    assert ("[FAIL] configured device: timing: hw_single_point, but Dev1 has no hardware-timed single point: "
+            "set timing: on_demand") in slow.stdout
+
+
+# -- the package without the NI-DAQmx runtime -------------------------------------------------------
+RUNTIME_MESSAGE = "nidaqmx package installed, NI-DAQmx runtime not found: install NI-DAQmx from ni.com"
+
+
+def test_without_the_runtime_availability_and_the_registry_say_what_to_install(fake_ni, monkeypatch):
+    from piezod_nidaqmx import NidaqmxDriver
+
+    assert NidaqmxDriver.availability() is None and describe_drivers()["nidaqmx"] == "available"
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_RUNTIME", "1")  # System(), Task(), WatchdogTask(): DaqNotFoundError
+    assert NidaqmxDriver.availability() == RUNTIME_MESSAGE
+    assert describe_drivers()["nidaqmx"] == f"unavailable: {RUNTIME_MESSAGE}"
+
+
+def test_without_the_runtime_open_fails_with_the_runtime_message_before_any_task(fake_ni, monkeypatch):
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_RUNTIME", "1")
+    with pytest.raises(DriverConfigError) as info:
+        driver()
+    assert str(info.value) == f"nidaqmx driver: {RUNTIME_MESSAGE}"
+    assert not [c for c in fake_ni.CALLS if c[1] in ("Task", "WatchdogTask")]
+    with pytest.raises(DriverConfigError, match="rate_hz"):  # a config error is still named first
+        driver(rate_hz=-1.0)
+
+
+def test_a_platform_ni_daqmx_does_not_run_on_is_named_with_nis_text(fake_ni, monkeypatch):
+    from piezod_nidaqmx import NidaqmxDriver
+
+    def unsupported():
+        raise fake_ni.errors.DaqNotSupportedError("NI-DAQmx Python is not supported on this platform: darwin.")
+
+    monkeypatch.setattr(fake_ni.system.System, "local", staticmethod(unsupported))
+    assert NidaqmxDriver.availability() == ("nidaqmx package installed, but NI-DAQmx does not run on this "
+                                            "platform: NI-DAQmx Python is not supported on this platform: darwin.")
+    with pytest.raises(DriverConfigError, match="does not run on this platform"):
+        driver()
+
+
+def test_acquire_reads_with_the_configured_ai_terminal_as_the_loop_does(fake_ni):
+    d = driver(ai_terminal="rse")
+    d.start()
+    d.acquire(np.zeros(50), 1000.0)
+    terminals = {c[0]: c[5] for c in fake_ni.CALLS if c[1] == "add_ai_voltage_chan"}
+    rse = fake_ni.constants.TerminalConfiguration.RSE
+    assert terminals == {"piezod-ai-Dev1": rse, "piezod-acq-ai": rse}
+
+
+def test_hardware_timed_single_point_on_a_device_without_it_is_nis_refusal(fake_ni, monkeypatch):
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_HWTSP", "Dev1")
+    with pytest.raises(DriverConfigError, match=r"(?s)DAQmx_SampQuant_SampMode.*HW_TIMED_SINGLE_POINT.*-200077"):
+        driver()
+    driver(timing="on_demand").close()
+
+
+# -- what tools/hil_check.py reads before it touches an output -------------------------------------------
+def test_the_survey_lists_every_device_with_single_point_and_ao_watchdog_without_touching_an_output(
+        fake_ni, monkeypatch):
+    from piezod_nidaqmx.survey import survey
+
+    monkeypatch.setenv("FAKE_NIDAQMX_DEVICES", "Dev1,Dev2,cDAQ1,cDAQ1Mod1")
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_AO_WATCHDOG", "Dev1")  # an X Series board: a timer for DIO only
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_WATCHDOG", "Dev2")
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_HWTSP", "Dev2")
+    host = survey({**SCALED, "device": "cDAQ1", "ao_channel": "cDAQ1Mod1/ao0", "ai_channel": "cDAQ1Mod1/ai0"})
+    assert host.runtime_problem is None and host.driver_version == "25.5.0"
+    got = {d.name: (d.hw_single_point, d.ao_watchdog, d.analog_io) for d in host.devices}
+    assert got == {"Dev1": (True, False, True), "Dev2": (False, False, True), "cDAQ1": (None, None, False),
+                   "cDAQ1Mod1": (True, True, True)}
+    assert "-200452" in host.device("Dev1").line() and "-200662" in host.device("Dev2").line()
+    assert host.device("cDAQ1").line() == "cDAQ1 (cDAQ-9189): no analog I/O of its own"
+    # the module's watchdog is its chassis's, probed with the configured safe voltage at the pin
+    probe = [c for c in fake_ni.CALLS if c[1] == "cfg_watchdog_ao_expir_states"]
+    assert (probe[-1][0], probe[-1][2][0][:2]) == ("piezod-wd-cDAQ1", ("cDAQ1Mod1/ao0", SAFE_PIN_V))
+    # nothing started, nothing written, every watchdog task it made closed
+    assert not [c for c in fake_ni.CALLS if c[1] in ("start", "Task", "write_buffer")]
+    assert fake_ni.AO_PINS == {} and not fake_ni.system.watchdog.TIMERS
+    made = [c[0] for c in fake_ni.CALLS if c[1] == "WatchdogTask"]
+    assert made and made == [c[0] for c in fake_ni.CALLS if c[1] == "close"]
+
+
+def test_the_survey_without_the_runtime_is_the_runtime_message(fake_ni, monkeypatch):
+    from piezod_nidaqmx.survey import survey
+
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_RUNTIME", "1")
+    host = survey({})
+    assert host.runtime_problem == RUNTIME_MESSAGE and host.devices == ()
 
 
 # -- the hardware watchdog -------------------------------------------------------------------------
@@ -427,3 +525,16 @@ def test_the_fakes_stall_knob_expires_the_watchdog_at_that_sample(fake_ni):
     ok, fault = Status.OK, Status.FAULT
     assert statuses[:5] == [(ok, ok)] * 5 and statuses[5][1] is fault and statuses[6:] == [(fault, fault)] * 2
     assert "hardware watchdog expired" in d.last_error and fake_ni.ao_pin_v("Dev1/ao0") == 0.0
+
+
+def test_piezod_refuses_a_stage_axis_whose_driver_cannot_run_here_naming_the_axis(fake_ni, monkeypatch, tmp_path,
+                                                                                  capsys):
+    from piezod.cli.piezod import main
+
+    cfg = tmp_path / "xy.yaml"
+    cfg.write_text("stage: xy\ndriver: sim\nrate_hz: 2000\naxes:\n  x: {}\n  y:\n    driver: nidaqmx\n"
+                   f"    driver_config: {{rate_hz: 2000.0}}\nruns_dir: {tmp_path / 'runs'}\n")
+    monkeypatch.setenv("FAKE_NIDAQMX_NO_RUNTIME", "1")
+    assert main(["--config", str(cfg)]) == 2
+    assert capsys.readouterr().err.strip() == f"piezod: error: {cfg}: axes.y.driver: nidaqmx: {RUNTIME_MESSAGE}"
+    assert not (tmp_path / "runs").exists()

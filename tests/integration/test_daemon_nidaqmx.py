@@ -1,7 +1,14 @@
 """The daemon on the NI-DAQmx driver, paced by the DAQ's sample clock (realtime.clock: driver),
-with the FakeTask package standing in for nidaqmx in the daemon's own process."""
+with the fake nidaqmx package standing in for nidaqmx in the daemon's own process (PYTHONPATH); and
+the daemon with the REAL package and no NI-DAQmx runtime, which must say what to install and exit 2."""
 
+import os
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
+import yaml
 
 from piezod.client import Client
 
@@ -32,3 +39,25 @@ def test_a_late_sample_faults_to_the_safe_output_with_nis_text(daemon_factory):
     assert st["voltage_v"] == 0.0
     log = d.log_text()
     assert "driver: " in log and "-209802" in log
+
+
+RUNTIME_MESSAGE = "nidaqmx package installed, NI-DAQmx runtime not found: install NI-DAQmx from ni.com"
+
+
+def test_with_the_real_package_and_no_runtime_the_daemon_names_what_to_install_and_exits_2(tmp_path, free_tcp_port):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH" and not k.startswith("FAKE_NIDAQMX")}
+    probe = subprocess.run([sys.executable, "-c", "import nidaqmx.system; nidaqmx.system.System.local()"],
+                           capture_output=True, text=True, env=env, timeout=60)
+    if probe.returncode == 0:
+        pytest.skip("this host has the NI-DAQmx runtime")
+    assert "DaqNotFoundError" in probe.stderr, probe.stderr  # the real package, without NI's library
+    cfg = tmp_path / "piezod.yaml"
+    runs = tmp_path / "runs"
+    cfg.write_text(yaml.safe_dump({**CONFIG, "axis": "x", "zenoh": {"listen": [f"tcp/127.0.0.1:{free_tcp_port}"]},
+                                   "runs_dir": str(runs)}))
+    piezod = Path(sys.executable).parent / "piezod"
+    r = subprocess.run([str(piezod), "--config", str(cfg)], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.strip() == f"piezod: error: {cfg}: driver: nidaqmx: {RUNTIME_MESSAGE}"
+    assert "Traceback" not in r.stdout + r.stderr
+    assert not runs.exists()  # refused before the axis was locked or a loop process started

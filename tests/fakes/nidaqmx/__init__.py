@@ -9,11 +9,21 @@ it. Settings for a subprocess: FAKE_NIDAQMX_DEVICES (comma list, default Dev1), 
 writes that are late), FAKE_NIDAQMX_NM_PER_V (the plate's output scale, default 100),
 FAKE_NIDAQMX_STALL_AT / FAKE_NIDAQMX_STALL_S (at those AI sample indices the host "stalls" for
 STALL_S seconds, default 1, on the watchdog's clock: nothing sleeps), FAKE_NIDAQMX_NO_WATCHDOG and
-FAKE_NIDAQMX_NO_AO_WATCHDOG (devices without a watchdog; see ``nidaqmx.system.watchdog``).
+FAKE_NIDAQMX_NO_AO_WATCHDOG (devices without a watchdog; see ``nidaqmx.system.watchdog``),
+FAKE_NIDAQMX_NO_RUNTIME (the package without the NI-DAQmx runtime: ``System()``, ``Task()`` and
+``WatchdogTask()`` raise ``DaqNotFoundError``), FAKE_NIDAQMX_NO_HWTSP (see ``nidaqmx.system``).
 
 In-process knobs: ``clock`` (the fake hardware's time base [s], time.monotonic; replace it to move
 time by hand), ``skip(seconds)``, ``ao_pin_v(physical_channel)`` (the pin's volts now, after the
 watchdog timers had their say), ``AO_PINS``, ``PLATE``, ``CALLS``, ``LATE_AT``, ``LATE_WRITE_AT``.
+
+The rest mirrors the real package (nidaqmx 1.7.0): the same modules, and in them the same names,
+classes, methods (with the real signatures, defaults included), properties and enum members, so
+that what the driver meets here is what it meets on a lab PC. A class the real package builds
+itself and does not export (a task's channel collections, timing, triggers; a system's device
+collection) has its real name with a leading underscore and is returned by a property annotated
+with it. Every other name a fake module defines is in its ``FAKE_ONLY``.
+tests/drivers/test_nidaqmx_conformance.py holds all of this to the real package.
 """
 
 from __future__ import annotations
@@ -23,8 +33,13 @@ import time
 
 import numpy as np
 
-from nidaqmx import constants, errors, system  # noqa: F401  (the submodules the driver imports)
+from nidaqmx import constants, error_codes, errors, system, types  # noqa: F401  (the real package's submodules)
+from nidaqmx.error_codes import DAQmxErrors as _E
 from nidaqmx.errors import DaqError
+
+FAKE_ONLY = ("CALLS", "clock", "SKIPPED_S", "now_s", "skip", "FakePlate", "PLATE", "AO_PINS", "BUFFERED_AO",
+             "BUFFERED_CHANNEL", "BUFFERED_POS", "LATE_AT", "LATE_WRITE_AT", "STALL_AT", "STALL_S", "plate", "set_ao",
+             "ao_pin_v")
 
 CALLS: list[tuple] = []  # every configuration call, in order: what the tests inspect
 
@@ -102,132 +117,186 @@ def ao_pin_v(physical_channel: str) -> float:
     return AO_PINS.get(physical_channel, float("nan"))
 
 
-class _Channels:
-    def __init__(self, task, kind):
-        self.task, self.kind = task, kind
+class UnsetNumSamplesSentinel:  # the real defaults of Task.read and Task.write, by their class names
+    pass
 
-    def add_ai_voltage_chan(self, physical_channel, terminal_config=None, min_val=-5.0, max_val=5.0, **kw):
-        self._add(physical_channel, min_val, max_val, terminal_config)
 
-    def add_ao_voltage_chan(self, physical_channel, min_val=-10.0, max_val=10.0, **kw):
-        self._add(physical_channel, min_val, max_val, None)
+class UnsetAutoStartSentinel:
+    pass
 
-    def _add(self, phys, lo, hi, terminal):
-        dev = phys.split("/")[0]
-        if dev not in system.device_names():
-            raise DaqError(f"Device identifier is invalid.\nDevice Specified: {dev}", -200220, self.task.name)
-        self.task.channel = (phys, lo, hi)
-        CALLS.append((self.task.name, f"add_{self.kind}_voltage_chan", phys, lo, hi, terminal))
+
+_NUM_SAMPLES_UNSET = UnsetNumSamplesSentinel()
+_AUTO_START_UNSET = UnsetAutoStartSentinel()
+del UnsetNumSamplesSentinel, UnsetAutoStartSentinel
+
+
+class _AIChannelCollection:
+    def __init__(self, task):
+        self._task = task
+
+    def add_ai_voltage_chan(self, physical_channel, name_to_assign_to_channel="",
+                            terminal_config=constants.TerminalConfiguration.DEFAULT, min_val=-5.0, max_val=5.0,
+                            units=constants.VoltageUnits.VOLTS, custom_scale_name=""):
+        _add_channel(self._task, "ai", physical_channel, min_val, max_val, terminal_config)
+
+
+class _AOChannelCollection:
+    def __init__(self, task):
+        self._task = task
+
+    def add_ao_voltage_chan(self, physical_channel, name_to_assign_to_channel="", min_val=-10.0, max_val=10.0,
+                            units=constants.VoltageUnits.VOLTS, custom_scale_name=""):
+        _add_channel(self._task, "ao", physical_channel, min_val, max_val, None)
+
+
+def _add_channel(task, kind, phys, lo, hi, terminal):
+    dev = phys.split("/")[0]
+    if dev not in system.device_names():
+        raise DaqError(f"Device identifier is invalid.\nDevice Specified: {dev}", _E.INVALID_DEVICE_ID, task.name)
+    task._channel = (phys, lo, hi)
+    CALLS.append((task.name, f"add_{kind}_voltage_chan", phys, lo, hi, terminal))
 
 
 class _Timing:
     def __init__(self, task):
-        self.task = task
+        self._task = task
 
-    def cfg_samp_clk_timing(self, rate, source="", active_edge=None, sample_mode=constants.AcquisitionType.FINITE,
-                            samps_per_chan=1000):
-        self.task.rate, self.task.mode = rate, sample_mode
-        CALLS.append((self.task.name, "cfg_samp_clk_timing", rate, source, sample_mode, samps_per_chan))
+    def cfg_samp_clk_timing(self, rate, source="", active_edge=constants.Edge.RISING,
+                            sample_mode=constants.AcquisitionType.FINITE, samps_per_chan=1000):
+        phys = self._task._channel[0]
+        if sample_mode not in system.Device(phys.split("/")[0]).ai_samp_modes:
+            raise DaqError(f"Requested value is not a supported value for this property. The property value may be "
+                           f"invalid because it conflicts with another property.\nProperty: DAQmx_SampQuant_SampMode\n"
+                           f"Requested Value: {sample_mode.name}\nChannel Name: {phys}", _E.INVALID_ATTRIBUTE_VALUE,
+                           self._task.name)
+        self._task._rate, self._task._mode = rate, sample_mode
+        CALLS.append((self._task.name, "cfg_samp_clk_timing", rate, source, sample_mode, samps_per_chan))
 
 
 class _StartTrigger:
     def __init__(self, task):
-        self.task = task
+        self._task = task
 
-    def cfg_dig_edge_start_trig(self, trigger_source, trigger_edge=None):
-        CALLS.append((self.task.name, "cfg_dig_edge_start_trig", trigger_source))
+    def cfg_dig_edge_start_trig(self, trigger_source, trigger_edge=constants.Edge.RISING):
+        CALLS.append((self._task.name, "cfg_dig_edge_start_trig", trigger_source))
 
 
 class _Triggers:
     def __init__(self, task):
-        self.start_trigger = _StartTrigger(task)
+        self._start_trigger = _StartTrigger(task)
+
+    @property
+    def start_trigger(self) -> _StartTrigger:
+        return self._start_trigger
 
 
-class FakeTask:
+class Task:
     """nidaqmx.Task as piezod uses it."""
 
-    def __init__(self, new_task_name=""):
-        self.name = new_task_name
-        self.ai_channels = _Channels(self, "ai")
-        self.ao_channels = _Channels(self, "ao")
-        self.timing = _Timing(self)
-        self.triggers = _Triggers(self)
-        self.channel = None
-        self.rate = None
-        self.mode = None
-        self.started = False
-        self.k = 0
-        self.t0 = 0.0
-        CALLS.append((self.name, "Task"))
+    def __init__(self, new_task_name="", *, grpc_options=None):
+        system.require_runtime()
+        self._name = new_task_name
+        self._ai_channels = _AIChannelCollection(self)
+        self._ao_channels = _AOChannelCollection(self)
+        self._timing = _Timing(self)
+        self._triggers = _Triggers(self)
+        self._channel = None
+        self._rate = None
+        self._mode = None
+        self._started = False
+        self._k = 0
+        self._t0 = 0.0
+        CALLS.append((self._name, "Task"))
+
+    @property
+    def name(self):
+        return self._name
+
+    @property
+    def ai_channels(self) -> _AIChannelCollection:
+        return self._ai_channels
+
+    @property
+    def ao_channels(self) -> _AOChannelCollection:
+        return self._ao_channels
+
+    @property
+    def timing(self) -> _Timing:
+        return self._timing
+
+    @property
+    def triggers(self) -> _Triggers:
+        return self._triggers
 
     def start(self):
-        self.started = True
-        self.k = 0
-        self.t0 = time.monotonic()
-        CALLS.append((self.name, "start"))
+        self._started = True
+        self._k = 0
+        self._t0 = time.monotonic()
+        CALLS.append((self._name, "start"))
 
     def stop(self):
-        self.started = False
-        CALLS.append((self.name, "stop"))
+        self._started = False
+        CALLS.append((self._name, "stop"))
 
     def close(self):
-        CALLS.append((self.name, "close"))
+        CALLS.append((self._name, "close"))
 
-    def write(self, data, auto_start=True, timeout=10.0):
+    def write(self, data, auto_start=_AUTO_START_UNSET, timeout=10.0):
         global BUFFERED_AO, BUFFERED_CHANNEL, BUFFERED_POS
-        phys, lo, hi = self.channel
+        phys, lo, hi = self._channel
         values = list(data) if isinstance(data, list | tuple) else [data]
+        if auto_start is _AUTO_START_UNSET:  # as the real package: a block waits for start(), a sample does not
+            auto_start = len(values) == 1
         for v in values:
             if not (lo - 1e-12 <= v <= hi + 1e-12):
                 raise DaqError(f"Attempted writing analog data that is too large or too small.\nChannel: {phys}\n"
-                               f"Value: {v}\nLimits: {lo} to {hi}", -200561, self.name)
-        if len(values) > 1 or auto_start is False and self.mode == constants.AcquisitionType.FINITE:
+                               f"Value: {v}\nLimits: {lo} to {hi}", _E.INVALID_AO_DATA_WRITE, self._name)
+        if len(values) > 1 or auto_start is False and self._mode == constants.AcquisitionType.FINITE:
             BUFFERED_AO, BUFFERED_CHANNEL, BUFFERED_POS = values, phys, 0
-            CALLS.append((self.name, "write_buffer", len(values)))
+            CALLS.append((self._name, "write_buffer", len(values)))
             return len(values)
-        if self.mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self.started:
-            late = self.k in LATE_WRITE_AT
-            self.k += 1
+        if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
+            late = self._k in LATE_WRITE_AT
+            self._k += 1
             if late:
                 raise DaqError("DAQmx Write did not complete before the arrival of the next sample clock which "
-                               "indicates that your program is not keeping up with the hardware clock.", -209801,
-                               self.name)
+                               "indicates that your program is not keeping up with the hardware clock.",
+                               _E.WRITE_NOT_COMPLETE_BEFORE_SAMP_CLK, self._name)
         if system.watchdog.guarded_and_expired(phys):
-            raise DaqError(f"Write failed, because the watchdog timer expired.\nChannel: {phys}", -200678, self.name)
+            raise DaqError(f"Write failed, because the watchdog timer expired.\nChannel: {phys}",
+                           _E.WRITE_FAILED_BECAUSE_WATCHDOG_EXPIRED, self._name)
         set_ao(phys, float(values[0]))
         return 1
 
-    def read(self, number_of_samples_per_channel=None, timeout=10.0):
+    def read(self, number_of_samples_per_channel=_NUM_SAMPLES_UNSET, timeout=10.0):
         global BUFFERED_POS
-        if number_of_samples_per_channel is not None and self.mode == constants.AcquisitionType.FINITE:
+        n = number_of_samples_per_channel
+        if n is not _NUM_SAMPLES_UNSET and self._mode == constants.AcquisitionType.FINITE:
             # the buffered AO and AI share the sample clock; the block takes its duration on the
             # hardware's time, during which an expired watchdog holds the AO at its expiration state
-            block = (BUFFERED_AO or [])[BUFFERED_POS:BUFFERED_POS + number_of_samples_per_channel]
+            block = (BUFFERED_AO or [])[BUFFERED_POS:BUFFERED_POS + n]
             BUFFERED_POS += len(block)
             out = []
             for v in block:
-                skip(1.0 / self.rate)
+                skip(1.0 / self._rate)
                 if not system.watchdog.guarded_and_expired(BUFFERED_CHANNEL):
                     set_ao(BUFFERED_CHANNEL, v)
                 out.append(plate().ai_volts())
             return out
-        if self.mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self.started:
-            deadline = self.t0 + self.k / self.rate
-            late = self.k in LATE_AT
-            if self.k in STALL_AT:
+        if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
+            deadline = self._t0 + self._k / self._rate
+            late = self._k in LATE_AT
+            if self._k in STALL_AT:
                 skip(STALL_S)
-            self.k += 1
+            self._k += 1
             if late:
                 raise DaqError("Wait for next sample clock detected one or more missed sample clocks since the "
                                "last call to Wait For Next Sample Clock which indicates that your program is not "
-                               "keeping up with the sample clock.", -209802, self.name)
+                               "keeping up with the sample clock.", _E.WAIT_FOR_NEXT_SAMP_CLK_DETECTED_MISSED_SAMP_CLK,
+                               self._name)
             while time.monotonic() < deadline:  # the hardware clock: block until the edge
                 time.sleep(max(0.0, min(deadline - time.monotonic() - 5e-5, 1e-3)))
         system.watchdog.settle()
         v = plate().ai_volts()
-        lo, hi = self.channel[1], self.channel[2]
+        lo, hi = self._channel[1], self._channel[2]
         return float(min(max(v, lo), hi))
-
-
-Task = FakeTask
-
