@@ -40,14 +40,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--listen", metavar="ENDPOINT", action="append",
                         help="Zenoh endpoint to listen on (repeatable); default tcp/127.0.0.1:7447")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    parser.add_argument("--list-drivers", action="store_true", help="list the installed drivers and exit")
+    parser.add_argument("--list-drivers", action="store_true",
+                        help="list the installed drivers and exit (2 when one of them cannot run here)")
     args = parser.parse_args(argv)
     if args.list_drivers:
         from piezod.driver import describe_drivers
 
-        for name, state in describe_drivers().items():
+        states = describe_drivers()
+        for name, state in states.items():
             print(f"{name:<10} {state}")
-        return 0
+        # exit 2 when an installed driver cannot run here (the line says why, e.g. no NI-DAQmx runtime)
+        return 2 if any(state != "available" for state in states.values()) else 0
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -42,7 +42,7 @@ def run(args: list[str], **kw) -> subprocess.CompletedProcess:
 
 def test_list_drivers_says_the_package_is_there_and_the_runtime_is_not(no_runtime):
     r = run([str(BIN / "piezod"), "--list-drivers"])
-    assert r.returncode == 0, r.stderr  # a listing: the sim driver still runs here
+    assert r.returncode == 2, r.stderr  # an installed driver cannot run here: said, and exit 2
     lines = r.stdout.splitlines()
     assert f"nidaqmx    unavailable: {RUNTIME_MESSAGE}" in lines and "sim        available" in lines
     assert "Traceback" not in r.stdout + r.stderr
