@@ -81,23 +81,30 @@ def test_a_finished_run_loads_as_the_telemetry_received_and_exports_through_the_
 
 
 def test_a_kill_9_run_loads_incomplete_as_a_prefix_of_the_telemetry(daemon_factory):
-    d = daemon_factory({"rerun": {"flush_s": 0.2}})
+    d = daemon_factory()
     batches: list = []
     lock = threading.Lock()
     started: dict = {}
-    reached = threading.Event()
     with Client(d.axis, connect=[d.endpoint]) as c:
         c.on_events(lambda e: started.setdefault("t", e["t_s"]) if e["kind"] == "run_started" else None)
 
         def on_batch(b):
             with lock:
                 batches.append(b)
-            if "t" in started and b.n and b["t_s"][-1] - started["t"] > 2.5:
-                reached.set()
 
         c.on_telemetry(on_batch)
         run = c.run({"kind": "sine", "amplitude_nm": 50, "frequency_hz": 10, "duration_s": 30})
-        assert reached.wait(60)
+        seen = [0]
+
+        def complete_ticks() -> int:  # load reads the open file as it is (or a repaired copy of it)
+            try:
+                seen[0] = runs.load(Path(run["file"])).num_rows
+            except runs.RunsError:  # not there yet, or no tick in it yet
+                pass
+            return seen[0]
+
+        # killed once the recording holds 5 000 complete ticks (every signal of them): whatever the machine's speed
+        assert wait_until(lambda: complete_ticks() >= 5_000, 60), seen
         os.kill(d.proc.pid, signal.SIGKILL)
         d.proc.wait(timeout=10)
         with lock:
@@ -107,9 +114,10 @@ def test_a_kill_9_run_loads_incomplete_as_a_prefix_of_the_telemetry(daemon_facto
     table = runs.load(run["run_id"], runs_dir=d.dir / "runs")
     props = runs.properties(table)
     assert props["incomplete"] is True and props["incomplete_why"]
-    assert props["trajectory"]["kind"] == "sine"
+    assert props["trajectory"]["kind"] == "sine" and props["run_id"] == run["run_id"]
+    assert table.num_rows >= seen[0] >= 5_000  # at least what was there before the kill
     n = min(table.num_rows, tel["t_s"].size)  # the logger may have written a batch the client had not yet received
-    assert n > 10_000, (table.num_rows, tel["t_s"].size)  # at least 1 s of the 2.5 s before the kill
+    assert n >= 5_000, (table.num_rows, tel["t_s"].size)
     assert_rows_equal(table, tel, n)
     np.testing.assert_array_equal(table.column("tick").to_numpy(), np.arange(table.num_rows))  # no gap
     assert np.isfinite(table.column("voltage_v").to_numpy()).all()  # a cut batch was dropped, not padded
