@@ -51,6 +51,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_identify_dynamic.py
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_runlog.py
+	$(BIN)/python tools/bench/bench_export.py
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_stage.py

@@ -248,15 +248,17 @@ class Daemon:
         self.bus = BusServer(self.cfg, self, self.samples)  # opens the session: a taken port fails here
         sys.setswitchinterval(0.0005)  # a busy thread of this process holds the GIL for 0.5 ms, not 5
         self.start_loop()
-        self.bus.start()
-        self.event_listeners.append(self.bus.publish_event)
         if self.cfg.rerun.enabled:
+            # the logger reads the ring from here on before the API takes a run: every run is recorded
             from piezod.runlog.logger import RunLogger
 
             self.logger = RunLogger(self.cfg, self.index, self.samples, self.runs, self.run_properties,
                                     self.publish_event, watch=self.model_watch, on_logged=self.on_run_logged)
             self.event_listeners.append(self.logger.on_event)
             self.logger.start()
+        self.bus.start()
+        self.event_listeners.append(self.bus.publish_event)
+        if self.cfg.rerun.enabled:
             # a crash's incomplete recordings get their footer in the background: READY does not wait
             self.repair = self.index.start_recovery(on_done=self._recovered)
         self.notifier.send("READY=1", f"STATUS={self.status_line()}", f"MAINPID={os.getpid()}")

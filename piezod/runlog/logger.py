@@ -122,6 +122,11 @@ class RunLogger(threading.Thread):
         self.stopped_runs: set[int] = set()  # runs whose recording was stopped: not reopened
         self.min_free_bytes = self.cfg.min_free_mb * 1e6
         self.retention = RetentionPolicy.from_config(self.cfg.max_total_gb, self.cfg.max_age_days)
+        # where it starts reading: now, when it is made (before the API takes a run), not when its
+        # thread first runs (a run accepted in between would never be recorded)
+        self.cursor = source.seq()
+        self.capacity = source.capacity
+        self.generation = source.generation
 
     def on_event(self, doc: dict) -> None:
         self.events.put(doc)
@@ -140,9 +145,6 @@ class RunLogger(threading.Thread):
 
     def run(self) -> None:
         self._retain()
-        self.cursor = self.source.seq()
-        self.capacity = self.source.capacity
-        self.generation = self.source.generation
         last_flush = time.monotonic()
         while not self.stopping.wait(PERIOD_S):
             try:

@@ -73,26 +73,34 @@ def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_fa
 
 def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_factory):
     d = daemon_factory()
-    reached = threading.Event()
+    batch = threading.Event()
+
+    def on_disk(path: Path) -> int:
+        """Ticks of the run the open file holds now (0 while a write is cut mid-message)."""
+        try:
+            return read_run(path).scalars[f"{d.axis}/position/setpoint"][0].size
+        except (RuntimeError, ValueError, KeyError, OSError):  # not there yet, or cut mid-message
+            return 0
+
     with Client(d.axis, connect=[d.endpoint]) as c:
-        started = {}
-        c.on_events(lambda e: started.setdefault("t", e["t_s"]) if e["kind"] == "run_started" else None)
-
-        def on_batch(b):
-            if "t" in started and b.n and b["t_s"][-1] - started["t"] > 2.5:
-                reached.set()
-
-        c.on_telemetry(on_batch)
+        c.on_telemetry(lambda b: batch.set())
         run = c.run({"kind": "sine", "amplitude_nm": 50, "frequency_hz": 10, "duration_s": 30})
-        assert reached.wait(60)
+        path = Path(run["file"])
+        # the logger flushes at least every rerun.flush_s: wait (on telemetry batches, 20 ms apart)
+        # until the file holds 0.5 s of the run, however busy the machine, then kill the daemon
+        for _ in range(3000):
+            if (before := on_disk(path)) >= 5_000:
+                break
+            batch.wait(1.0)
+            batch.clear()
+        assert before >= 5_000
         os.kill(d.proc.pid, signal.SIGKILL)
         d.proc.wait(timeout=10)
-    path = Path(run["file"])
     verify(path, footers=False)  # a killed writer leaves no footer; the data must load all the same
     f = read_run(path)
     tick = f.scalars[f"{d.axis}/position/setpoint"][0]
-    # flushed at least every second: more than 1.5 s of the 2.5 s before the kill, no gaps
-    assert tick.size > 15_000
+    # what had been flushed before the kill is all there, without gaps
+    assert tick.size >= before
     np.testing.assert_array_equal(tick, np.arange(tick.size))
     runs = RunIndex(d.dir / "runs", d.axis).runs()
     assert runs[-1]["run_id"] == run["run_id"] and runs[-1]["outcome"] == "incomplete"

@@ -65,3 +65,13 @@ def test_rows_published_after_a_pass_read_its_end_go_to_the_same_file(tmp_path):
     assert rec["ticks"] == 150
     tick, _, _ = read_run(rec["file"]).scalars["x/position/setpoint"]
     assert np.array_equal(tick, np.arange(150))
+
+
+def test_the_logger_reads_from_when_it_is_made_not_from_when_its_thread_runs(tmp_path):
+    """The daemon makes and starts the logger before the API takes a run; a run accepted before the
+    logger's thread first ran would otherwise start before the logger's cursor and never be recorded."""
+    cfg = DaemonConfig(axis="x", runs_dir=str(tmp_path), rerun={"min_free_mb": 0})
+    src = FakeSource(150)
+    src.answers = [40]  # the ring's end when the logger is made
+    logger = RunLogger(cfg, RunIndex(tmp_path, "x"), src, RunRegistry(), lambda: {}, lambda doc: None)
+    assert logger.cursor == 40 and not logger.is_alive()
