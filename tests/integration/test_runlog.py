@@ -72,7 +72,8 @@ def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_fa
 
 
 def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_factory):
-    d = daemon_factory()
+    # a loaded machine's stall must not end the run with a fault before the kill (it is about the file)
+    d = daemon_factory({"safety": {"max_gap_s": 2.0, "max_error_nm": None}, "supervision": {"loop_dead_s": 10.0}})
     batch = threading.Event()
 
     def on_disk(path: Path) -> int:

@@ -25,6 +25,11 @@ PER_AXIS = ("setpoint_nm", "position_nm", "error_nm", "voltage_v", "z")
 SHARED = ("lateness_us", "compute_us")
 
 
+# a loaded test machine stalls the loop now and then: a stall or a burst of missed ticks must not
+# end these runs with a fault (loop_stall, tracking_error) — they are about the recording, not timing
+STEADY = {"safety": {"max_gap_s": 2.0, "max_error_nm": None}, "supervision": {"loop_dead_s": 10.0}}
+
+
 def assert_rows_equal(table, telemetry: dict, n: int | None = None, prefix: str = "") -> None:
     """The table's rows (its first n) equal the telemetry's, column by column (NaN where NaN)."""
     n = table.num_rows if n is None else n
@@ -49,7 +54,7 @@ def piezoctl(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_a_finished_run_loads_as_the_telemetry_received_and_exports_through_the_daemon(daemon_factory, tmp_path):
-    d = daemon_factory()
+    d = daemon_factory(STEADY)
     with Client(d.axis, connect=[d.endpoint]) as c:
         res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.1})
         rid = res.run["run_id"]
@@ -81,7 +86,7 @@ def test_a_finished_run_loads_as_the_telemetry_received_and_exports_through_the_
 
 
 def test_a_kill_9_run_loads_incomplete_as_a_prefix_of_the_telemetry(daemon_factory):
-    d = daemon_factory()
+    d = daemon_factory(STEADY)
     batches: list = []
     lock = threading.Lock()
     started: dict = {}
@@ -127,7 +132,7 @@ def test_a_stage_run_has_per_axis_columns_equal_to_each_axis_telemetry(daemon_fa
     axes = {"x": {"driver_config": {"sensor": {"seed": 1}, "state_file": str(tmp_path / "x.bin")}},
             "y": {"driver_config": {"sensor": {"seed": 2}, "coupling": {"x": 0.02},
                                     "state_file": str(tmp_path / "y.bin")}}}
-    d = daemon_factory({"axes": axes, "safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}})
+    d = daemon_factory({"axes": axes, **STEADY})
     with Client(d.axis, connect=[d.endpoint]) as c:
         res = c.run_and_wait({"kind": "lissajous", "amplitude_nm": [60.0, 40.0], "frequency_hz": [20.0, 15.0],
                               "duration_s": 0.15})

@@ -28,7 +28,8 @@ def stage_config(d_dir, y_extra: dict | None = None, **top) -> dict:
             "y": {"driver_config": {"sensor": {"seed": 2}, "coupling": {"x": 0.02},
                                     "state_file": str(d_dir / "y.bin"), **(y_extra or {})}}}
     # a loaded test machine may miss ticks: this test is about the stage, not the loop's timing
-    return {"axes": axes, "safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}, **top}
+    return {"axes": axes, "safety": {"max_gap_s": 2.0, "max_error_nm": None}, "supervision": {"loop_dead_s": 10.0},
+            **top}
 
 
 @pytest.fixture
@@ -244,7 +245,7 @@ def test_the_shipped_xy_stage_runs_a_raster_from_piezoctl(daemon_factory, tmp_pa
     cfg = yaml.safe_load(shipped.read_text())
     for a in cfg["axes"]:
         cfg["axes"][a]["driver_config"]["state_file"] = str(tmp_path / f"{a}.bin")
-    cfg.update({"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}})
+    cfg.update({"safety": {"max_gap_s": 2.0, "max_error_nm": None}, "supervision": {"loop_dead_s": 10.0}})
     cfg["axis"] = cfg.pop("stage")  # the harness names the daemon with `axis`
     del cfg["zenoh"], cfg["runs_dir"]  # the harness gives its own port and directory
     d = daemon_factory(cfg)
