@@ -250,17 +250,21 @@ class Client:
         self._subs.append(sub)
         return sub
 
-    def on_telemetry(self, fn: Callable[[telemetry.TelemetryBatch], None]):
+    def on_telemetry(self, fn: Callable[[telemetry.TelemetryBatch], None], arrow: bool = False):
         """Call fn with each telemetry batch; a put that is not one is skipped (a gap in the
-        sequence numbers then shows it: ``concat`` raises TelemetryGap)."""
+        sequence numbers then shows it: ``concat`` raises TelemetryGap). arrow: take the batches
+        as Arrow IPC from ``telemetry/arrow`` (the daemon encodes them only while subscribed to);
+        fn gets the same TelemetryBatch either way."""
+        decode = telemetry.decode_arrow if arrow else telemetry.decode
+
         def deliver(sample) -> None:
             try:
-                batch = telemetry.decode(sample.payload.to_bytes())
+                batch = decode(sample.payload.to_bytes())
             except ValueError:  # TelemetryError: not a batch of this schema
                 return
             fn(batch)
 
-        sub = self.session.declare_subscriber(self.key(keys.TELEMETRY), deliver)
+        sub = self.session.declare_subscriber(self.key(keys.TELEMETRY_ARROW if arrow else keys.TELEMETRY), deliver)
         self._subs.append(sub)
         return sub
 

@@ -12,3 +12,5 @@ def key(axis: str, leaf: str) -> str:
 
 STATUS, ALIVE, RUN, CMD, SETPOINT, TELEMETRY, EVENTS, RUNS, PROFILE, CALIBRATE = (
     "status", "alive", "run", "cmd", "setpoint", "telemetry", "events", "runs", "profile", "calibrate")
+TELEMETRY_ARROW = "telemetry/arrow"  # the same batches as Arrow IPC, published only while subscribed to
+ARROW_MEDIA_TYPE = "application/vnd.apache.arrow.stream"

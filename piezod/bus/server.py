@@ -11,7 +11,8 @@ subscriber, reported in a rate-limited warning) and the thread goes on.
 * ``run``: its own thread (validation of a long trajectory does not hold up ``cmd``).
 * ``setpoint``: a ring channel of depth one — a flood coalesces to the newest sample, so a
   stream never applies stale setpoints after the client stops.
-* ``telemetry``: every sample once, in batches (piezod/bus/telemetry.py).
+* ``telemetry``: every sample once, in batches (piezod/bus/telemetry.py); the same batches as Arrow
+  IPC on ``telemetry/arrow``, encoded and put only while something subscribes to that key.
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ class BusServer:
         self.closed = threading.Event()
         self.work: queue.Queue = queue.Queue()
         self.telemetry_sent = 0
+        self.arrow_batches = 0  # Arrow batches put (none while nothing subscribes to telemetry/arrow)
 
     def k(self, leaf: str) -> str:
         return keys.key(self.axis, leaf)
@@ -110,6 +112,10 @@ class BusServer:
         self.telemetry_pub = s.declare_publisher(
             self.k(keys.TELEMETRY), congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
+        # the per-subscriber option: Arrow IPC, encoded only while a subscriber matches (docs/protocol.md)
+        self.telemetry_arrow_pub = s.declare_publisher(
+            self.k(keys.TELEMETRY_ARROW), encoding=zenoh.Encoding(keys.ARROW_MEDIA_TYPE),
+            congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
         self._thread(self._serve, "zenoh-status", q_status, lambda q: self.control.status())
         self._thread(self._serve, "zenoh-runs", q_runs, lambda q: {"runs": self.control.runs_index()})
         self._thread(self._serve, "zenoh-run", q_run, self._run)
@@ -222,6 +228,10 @@ class BusServer:
                     else:
                         payload = telemetry.encode_stage(sent, src.dt, src.t0_unix, per_axis, lost=lost)
                     self.telemetry_pub.put(payload)
+                    if self.telemetry_arrow_pub.matching_status.matching:  # a local check, ~0.5 µs (make bench)
+                        self.telemetry_arrow_pub.put(
+                            telemetry.encode_arrow(sent, src.dt, src.t0_unix, per_axis, lost=lost))
+                        self.arrow_batches += 1
                     lost = False
                     sent += n
                 self.telemetry_sent = sent

@@ -27,14 +27,26 @@ for each axis in that order the schema-1 column block above (n values of each co
 batch holds every axis of each of its ticks: sample first_seq + i of every axis is the same tick.
 A single axis keeps schema 1, so clients written for it read a single-axis daemon unchanged; a
 schema-1 reader meets a stage with the clear "schema 2 is not supported" error.
+
+The same batch as Arrow IPC (``encode_arrow``/``decode_arrow``, key ``piezod/<axis>/telemetry/arrow``,
+docs/protocol.md "Telemetry as Arrow IPC"): each message is a whole IPC stream — the schema, one
+record batch, the end-of-stream marker — so a subscriber that joins mid-stream decodes the first
+message it gets. Columns: ``seq`` u64 (one per tick), then the 14 columns above with the same
+names and types (a stage's: ``<axis>/<column>`` for each axis in order), each field's unit in its
+metadata (``{"unit": "nm"}``). Schema metadata: ``piezod_telemetry`` ("1"), ``first_seq``, ``n``,
+``lost`` ("0"/"1"), ``dt_s``, ``t0_unix`` (decimal text, exact), ``axes`` (the names, comma-separated).
 """
 
 from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 MAGIC = b"PZT1"
 SCHEMA = 1
@@ -165,3 +177,131 @@ def decode(payload: bytes) -> TelemetryBatch:
         by_axis[name], off = _columns(payload, n, off)
     return TelemetryBatch(first_seq=first_seq, lost=lost, dt_s=dt_s, t0_unix=t0_unix, columns=by_axis[names[0]],
                           axes=tuple(names), by_axis=by_axis)
+
+
+# -- Arrow IPC -------------------------------------------------------------------------------------
+ARROW_VERSION = "1"
+UNITS = {
+    "t_s": "s", "measured_at_s": "s", "setpoint_nm": "nm", "position_nm": "nm", "error_nm": "nm",
+    "voltage_v": "V", "voltage_rate_v_per_s": "V/s", "u_v_per_s": "V/s", "z": "1", "lateness_us": "us",
+    "compute_us": "us", "state": "enum", "read_status": "enum", "clamped": "bits",
+}
+_NP_TYPES = {name: np.dtype(dtype).newbyteorder("=") for name, dtype in COLUMNS}
+_META_KEYS = (b"piezod_telemetry", b"first_seq", b"n", b"lost", b"dt_s", b"t0_unix", b"axes")
+_ARROW_TYPES: dict = {}  # numpy dtype string -> pyarrow type, once pyarrow is loaded
+_SCHEMAS: dict = {}  # axes -> schema
+
+
+def _pyarrow():
+    """pyarrow, imported on first use: a client of the binary layout never pays its ~70 ms import."""
+    import pyarrow as pa
+
+    if not _ARROW_TYPES:
+        _ARROW_TYPES.update({"<f8": pa.float64(), "<f4": pa.float32(), "u1": pa.uint8()})
+    return pa
+
+
+def arrow_schema(axes: tuple[str, ...]) -> pa.Schema:
+    """The batch's schema without its per-batch metadata: ``seq``, then one axis's columns under
+    their own names, or a stage's as ``<axis>/<column>``."""
+    schema = _SCHEMAS.get(axes)
+    if schema is None:
+        pa = _pyarrow()
+
+        def fields(prefix: str) -> list:
+            return [pa.field(prefix + name, _ARROW_TYPES[dtype], nullable=False, metadata={"unit": UNITS[name]})
+                    for name, dtype in COLUMNS]
+
+        seq = pa.field("seq", pa.uint64(), nullable=False, metadata={"unit": "tick"})
+        columns = fields("") if len(axes) == 1 else [f for a in axes for f in fields(a + "/")]
+        schema = _SCHEMAS.setdefault(axes, pa.schema([seq, *columns]))
+    return schema
+
+
+def _buffer_array(pa, values: np.ndarray, dtype: str) -> pa.Array:
+    arr = np.ascontiguousarray(values, dtype=dtype)
+    return pa.Array.from_buffers(_ARROW_TYPES[dtype], arr.size, [None, pa.py_buffer(arr)])
+
+
+def encode_arrow(first_seq: int, dt_s: float, t0_unix: float, axes: dict[str, dict[str, np.ndarray]],
+                 lost: bool = False) -> bytes:
+    """One batch as a self-contained Arrow IPC stream (schema, one record batch, end of stream).
+    axes maps each axis name, in the stage's order, to its columns (a single axis: one entry)."""
+    pa = _pyarrow()
+    names = tuple(axes)
+    if not 1 <= len(names) <= MAX_AXES:
+        raise TelemetryError(f"a batch has 1 to {MAX_AXES} axes, got {len(names)}")
+    n = int(next(iter(axes.values()))["t_s"].size)
+    arrays = [pa.Array.from_buffers(pa.uint64(), n, [None, pa.py_buffer(
+        np.arange(first_seq, first_seq + n, dtype=np.uint64))])]
+    for cols in axes.values():
+        if cols["t_s"].size != n:
+            raise TelemetryError("every axis of a stage batch has the same ticks")
+        arrays += [_buffer_array(pa, cols[name], dtype) for name, dtype in COLUMNS]
+    meta = {b"piezod_telemetry": ARROW_VERSION, b"first_seq": str(int(first_seq)), b"n": str(n),
+            b"lost": "1" if lost else "0", b"dt_s": repr(float(dt_s)), b"t0_unix": repr(float(t0_unix)),
+            b"axes": ",".join(names)}
+    schema = arrow_schema(names).with_metadata(meta)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, schema) as writer:
+        writer.write_batch(pa.RecordBatch.from_arrays(arrays, schema=schema))
+    return sink.getvalue().to_pybytes()
+
+
+def decode_arrow(payload) -> TelemetryBatch:
+    """A batch published as Arrow IPC (encode_arrow), as the same TelemetryBatch ``decode`` gives
+    (a single axis: ``axes`` empty; a stage: ``axes`` and ``by_axis``). Raises TelemetryError only."""
+    pa = _pyarrow()
+    try:
+        return _decode_arrow(pa, payload)
+    except TelemetryError:
+        raise
+    except (pa.ArrowException, OSError, EOFError, MemoryError, ValueError, TypeError, KeyError, IndexError,
+            OverflowError, StopIteration) as exc:  # pyarrow raises ArrowInvalid, OSError ("Invalid IPC stream")…
+        raise TelemetryError(f"not a piezod Arrow telemetry batch: {type(exc).__name__}: {exc}") from None
+
+
+def _decode_arrow(pa, payload) -> TelemetryBatch:
+    buf = pa.py_buffer(payload if isinstance(payload, bytes | bytearray | memoryview) else bytes(payload))
+    with pa.ipc.open_stream(buf) as reader:
+        meta = reader.schema.metadata or {}
+        if meta.get(b"piezod_telemetry") != ARROW_VERSION.encode():
+            raise TelemetryError(f"Arrow telemetry version {meta.get(b'piezod_telemetry')!r} is not supported "
+                                 f"(this client reads {ARROW_VERSION!r})")
+        missing = [k.decode() for k in _META_KEYS if k not in meta]
+        if missing:
+            raise TelemetryError(f"Arrow telemetry without {', '.join(missing)} in its schema metadata")
+        batch = reader.read_next_batch()
+        try:
+            reader.read_next_batch()
+        except StopIteration:
+            pass
+        else:
+            raise TelemetryError("an Arrow telemetry message holds one record batch, this one more")
+    first_seq, n = int(meta[b"first_seq"]), int(meta[b"n"])
+    lost = meta[b"lost"] == b"1"
+    dt_s, t0_unix = float(meta[b"dt_s"]), float(meta[b"t0_unix"])
+    names = tuple(meta[b"axes"].decode("ascii").split(","))
+    if not 1 <= len(names) <= MAX_AXES or len(set(names)) != len(names) or (len(names) > 1 and not all(names)):
+        raise TelemetryError(f"axes {meta[b'axes']!r}: 1 to {MAX_AXES} distinct names")
+    expect = arrow_schema(names)
+    if not batch.schema.remove_metadata().equals(expect):
+        raise TelemetryError(f"Arrow telemetry columns are not piezod's for axes {', '.join(names)}: "
+                             f"{batch.schema.names[:6]}...")
+    if batch.num_rows != n or not 0 <= first_seq < 1 << 64:
+        raise TelemetryError(f"{batch.num_rows} rows, the metadata says n = {n}")
+    seq = batch.column(0).to_numpy(zero_copy_only=True)
+    if n and (int(seq[0]) != first_seq or np.any(np.diff(seq) != 1)):
+        raise TelemetryError(f"seq is not first_seq = {first_seq} onwards, one by one")
+    by_axis = {}
+    i = 1
+    for a in names:
+        cols = {}
+        for name, _ in COLUMNS:
+            cols[name] = batch.column(i).to_numpy(zero_copy_only=True).astype(_NP_TYPES[name])  # writable, as decode's
+            i += 1
+        by_axis[a] = cols
+    if len(names) == 1:  # as schema 1: a single axis's batch
+        return TelemetryBatch(first_seq=first_seq, lost=lost, dt_s=dt_s, t0_unix=t0_unix, columns=by_axis[names[0]])
+    return TelemetryBatch(first_seq=first_seq, lost=lost, dt_s=dt_s, t0_unix=t0_unix, columns=by_axis[names[0]],
+                          axes=names, by_axis=by_axis)
