@@ -25,6 +25,11 @@ the events under ``<stage>/events``, and the path in the plane of its first two 
 Recording properties: axis, profile, controller (with its gains), trajectory, driver, rate,
 version. A default blueprint opens the run on position (measured vs setpoint), error, voltage,
 ẑ, loop timing and the hysteresis loop.
+
+The live view (``live_url``, docs/runlog.md "Watching a running axis live") is a second stream of
+the same recording id with a gRPC sink, written by a thread of its own (:class:`LiveView`) — never
+a second sink of the file's stream: Rerun flushes every sink of a stream together, and a gRPC sink
+whose viewer is down makes each flush wait a second and fail, which would stop the file.
 """
 
 from __future__ import annotations
@@ -33,7 +38,14 @@ import atexit
 import ctypes
 import errno
 import json
+import logging
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 import rerun as rr
@@ -46,6 +58,14 @@ FLUSH_TIMEOUT_S = 2.0  # a flush of 1 s of 10 kHz samples (~2 MB) takes millisec
 RECORDER_MIN_FREE_BYTES = 16_000_000  # the recorder's own last line; the logger stops at rerun.min_free_mb
 FULL_DISK_BYTES = 1_000_000  # below this much free space a failed flush is reported as a full disk
 _ABANDONED: list = []  # wedged streams: kept, never called (see _abandon)
+log = logging.getLogger("piezod.runlog")
+
+LIVE_CONNECT_TIMEOUT_S = 1.0  # is anything listening at live_url (one TCP connect, before Rerun is asked)
+LIVE_FLUSH_S = 0.5  # the live stream is flushed this often: what it holds unsent stays bounded
+LIVE_FLUSH_TIMEOUT_S = 8.0  # a flush longer (Rerun gives up connecting after 5 s): the viewer stopped reading
+LIVE_QUEUE = 16  # calls waiting for the live thread (a logger pass is one): 8 s of the run, then dropped
+LIVE_EXIT_S = 3.0  # at exit, live threads get this long to close their streams
+_LIVE: list = []  # live views whose thread may still run (joined at exit)
 
 SCALARS = (
     ("position/measured", "position_nm"),
@@ -122,9 +142,12 @@ class RunRecorder:
 
     def __init__(self, path: str | Path, run_id: str, axis: str, properties: dict, t0_s: float,
                  live_url: str | None = None, flush_timeout_s: float = FLUSH_TIMEOUT_S,
-                 min_free_bytes: int = RECORDER_MIN_FREE_BYTES, axes: list[str] | None = None) -> None:
+                 min_free_bytes: int = RECORDER_MIN_FREE_BYTES, axes: list[str] | None = None,
+                 on_live_warning: Callable[[str], None] | None = None) -> None:
         """axis: the daemon's name (a single axis's, or the stage's); axes: a stage's axis names
-        (None or one: a single axis, recorded under ``axis``)."""
+        (None or one: a single axis, recorded under ``axis``); live_url: also stream the run to a
+        viewer (:class:`LiveView`), whose trouble is logged and given to on_live_warning(text) (from
+        the live view's thread), or without it noted in the run's event log — never raised here."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.axis = axis
@@ -141,26 +164,16 @@ class RunRecorder:
         if not self.guard.ok():
             raise RecordingError(self.path, f"recording refused: {self.guard.why()}", errno.ENOSPC)
         self.rec = rr.RecordingStream("piezod", recording_id=run_id)
+        self.live = LiveView(live_url, run_id, on_live_warning) if live_url else None
+        self._last_t = 0.0  # run time of the last tick written (where a live-view note goes)
+        props = {"axis": axis, "run_id": run_id, "version": __version__, **properties}
+        bp = blueprint(axis) if len(self.axes) == 1 else stage_blueprint(axis, self.axes)
         try:
-            sinks = [rr.FileSink(str(self.path))]
-            if live_url:
-                sinks.append(rr.GrpcSink(live_url))
-            self.rec.set_sinks(*sinks)
-            self.rec.send_recording_name(run_id)
-            props = {"axis": axis, "run_id": run_id, "version": __version__, **properties}
-            for key, value in props.items():
-                text = value if isinstance(value, str) else json.dumps(value, default=str)
-                self.rec.send_property(key, rr.AnyValues(value=text))
-            bp = blueprint(axis) if len(self.axes) == 1 else stage_blueprint(axis, self.axes)
-            self.rec.send_blueprint(bp, make_active=True, make_default=True)
-            for a in self.axes:
-                self.rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"),
-                             static=True)
-                self.rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"),
-                             static=True)
-                self.rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
-                self.rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+            self.rec.set_sinks(rr.FileSink(str(self.path)))
+            self._both(lambda rec: _header(rec, run_id, props, bp, self.axes))
         except RuntimeError as exc:  # the sink could not write the recording's first messages
+            if self.live is not None:
+                self.live.close()
             raise self._fail(f"recording not started: {exc}") from exc
 
     @property
@@ -202,9 +215,11 @@ class RunRecorder:
         ticks = np.arange(self.ticks, self.ticks + n, dtype=np.int64)
         self.ticks += n
         t = np.asarray(first["t_s"], dtype=np.float64) - self.t0_s
+        self._last_t = float(t[-1])
         index = [rr.TimeColumn("time", duration=t), rr.TimeColumn("tick", sequence=ticks)]
+        calls: list[tuple] = []  # (entity, indexes, columns): built once, sent to the file and the live view
         for a, cols in per_axis.items():
-            self._axis(a, cols, t, ticks, index)
+            self._axis(calls, a, cols, t, ticks, index)
         if len(self.axes) > 1:
             a0, a1 = (per_axis[a] for a in self.axes[:2])
             for entity, col in (("setpoint", "setpoint_nm"), ("measured", "position_nm")):
@@ -213,32 +228,51 @@ class RunRecorder:
                 if ok.any():
                     sub = index if ok.all() else [rr.TimeColumn("time", duration=t[ok]),
                                                   rr.TimeColumn("tick", sequence=ticks[ok])]
-                    self.rec.send_columns(f"{self.axis}/path/{entity}", indexes=sub,
-                                          columns=rr.Points2D.columns(positions=xy[ok]))
+                    calls.append((f"{self.axis}/path/{entity}", sub, rr.Points2D.columns(positions=xy[ok])))
+        self._both(lambda rec: _send(rec, calls))
+        self._live_notes()
 
-    def _axis(self, a: str, cols: dict[str, np.ndarray], t: np.ndarray, ticks: np.ndarray, index: list) -> None:
+    def _axis(self, calls: list, a: str, cols: dict[str, np.ndarray], t: np.ndarray, ticks: np.ndarray,
+              index: list) -> None:
         for entity, name in SCALARS:
             values = np.asarray(cols[name], dtype=np.float64)
             ok = np.isfinite(values)
             if ok.all():
-                self.rec.send_columns(f"{a}/{entity}", indexes=index, columns=rr.Scalars.columns(scalars=values))
+                calls.append((f"{a}/{entity}", index, rr.Scalars.columns(scalars=values)))
             elif ok.any():  # a missing reading stays missing: no row, rather than a NaN point
                 sub = [rr.TimeColumn("time", duration=t[ok]), rr.TimeColumn("tick", sequence=ticks[ok])]
-                self.rec.send_columns(f"{a}/{entity}", indexes=sub, columns=rr.Scalars.columns(scalars=values[ok]))
+                calls.append((f"{a}/{entity}", sub, rr.Scalars.columns(scalars=values[ok])))
         pos = np.asarray(cols["position_nm"], dtype=np.float64)
         ok = np.isfinite(pos)
         if ok.any():
             pts = np.column_stack([np.asarray(cols["voltage_v"])[ok], pos[ok]])
             sub = [rr.TimeColumn("time", duration=t[ok]), rr.TimeColumn("tick", sequence=ticks[ok])]
-            self.rec.send_columns(f"{a}/hysteresis/loop", indexes=sub, columns=rr.Points2D.columns(positions=pts))
+            calls.append((f"{a}/hysteresis/loop", sub, rr.Points2D.columns(positions=pts)))
+
+    def _both(self, fn: Callable[[rr.RecordingStream], None]) -> None:
+        """fn on the file's stream (its errors are the recording's), then queued for the live view."""
+        fn(self.rec)
+        if self.live is not None:
+            self.live.call(fn)
+
+    def _live_notes(self) -> None:
+        """What the live view reported (from its thread), into the run's event log (this thread) —
+        unless on_live_warning takes it (the daemon's warning events reach the run's log anyway)."""
+        if self.live is None or self.live.on_warning is not None or self.failed is not None or self.closed:
+            return
+        while True:
+            try:
+                text = self.live.notes.get_nowait()
+            except queue.Empty:
+                return
+            _event(self.rec, f"{self.axis}/events", self._last_t, text, "WARN")
 
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """Log a text event at run time ``t_s`` [s, the daemon's clock]; dropped once ``failed``."""
         if self.failed is not None or self.closed:
             return
-        self.rec.set_time("time", duration=max(0.0, t_s - self.t0_s))
-        self.rec.log(f"{self.axis}/events", rr.TextLog(text, level=level))
-        self.rec.reset_time()
+        t = max(0.0, t_s - self.t0_s)
+        self._both(lambda rec: _event(rec, f"{self.axis}/events", t, text, level))
 
     def flush(self) -> None:
         """Wait (at most ``flush_timeout_s``) until everything written so far is in the file."""
@@ -263,11 +297,14 @@ class RunRecorder:
             return
         err = None
         if self.failed is None:
+            self._live_notes()
             try:
                 self.flush()
             except RecordingError as exc:
                 err = exc
         self.closed = True
+        if self.live is not None:
+            self.live.close()  # it finishes on its own thread: never waited for here
         if not self.wedged:
             try:
                 self.rec.disconnect()
@@ -276,6 +313,176 @@ class RunRecorder:
                     err = self._fail(f"closing failed: {exc}")
         if err is not None:
             raise err
+
+
+def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint, axes: list[str]) -> None:
+    """The recording's first messages: its name, properties, blueprint and the series' styles."""
+    rec.send_recording_name(run_id)
+    for key, value in props.items():
+        text = value if isinstance(value, str) else json.dumps(value, default=str)
+        rec.send_property(key, rr.AnyValues(value=text))
+    rec.send_blueprint(bp, make_active=True, make_default=True)
+    for a in axes:
+        rec.log(f"{a}/position/measured", rr.SeriesLines(colors=[31, 119, 180], names="measured"), static=True)
+        rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"), static=True)
+        rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
+        rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+
+
+def _send(rec: rr.RecordingStream, calls: list[tuple]) -> None:
+    for entity, indexes, columns in calls:
+        rec.send_columns(entity, indexes=indexes, columns=columns)
+
+
+def _event(rec: rr.RecordingStream, entity: str, t: float, text: str, level: str) -> None:
+    rec.set_time("time", duration=t)  # the time context is the calling thread's, per stream
+    rec.log(entity, rr.TextLog(text, level=level))
+    rec.reset_time()
+
+
+_CLOSE = object()
+
+
+class LiveView(threading.Thread):
+    """A run streamed to a Rerun viewer while it is recorded: ``call(fn)`` queues fn(stream) — the
+    very calls the recorder made on its file's stream — and this thread makes them on a stream of
+    its own (same application and recording id) with a ``GrpcSink(url)``.
+
+    Nothing here can hold up or fail the recording (measured with rerun-sdk 0.41: with nobody at the
+    URL, ``set_sinks`` waits 5 s, every ``flush`` waits 1 s and fails, and the unsent data piles up
+    in memory; a viewer killed mid-run fails every later flush at once). So: one TCP connect first
+    (LIVE_CONNECT_TIMEOUT_S) — nothing listening, and the live view is ``down`` before Rerun is
+    asked; a flush every LIVE_FLUSH_S — the first that fails makes it ``down`` and the stream is
+    disconnected, one that does not return within LIVE_FLUSH_TIMEOUT_S (a viewer that stopped
+    reading) abandons it as a wedged file stream is; once down, calls are dropped at once; calls
+    beyond LIVE_QUEUE waiting are dropped (the viewer misses them, the file never does). ``down``
+    says why; each problem is logged, put on ``notes`` (the recorder writes them to the run's event
+    log) and given to on_warning(text), once."""
+
+    def __init__(self, url: str, run_id: str, on_warning: Callable[[str], None] | None = None) -> None:
+        super().__init__(name=f"rerun-live-{run_id}", daemon=True)
+        self.url, self.run_id, self.on_warning = url, run_id, on_warning
+        self.q: queue.Queue = queue.Queue(LIVE_QUEUE)
+        self.notes: queue.Queue = queue.Queue()
+        self.down: str | None = None
+        self.connected = False
+        self.dropped = 0
+        self.closing = threading.Event()
+        _LIVE[:] = [v for v in _LIVE if v.is_alive()] + [self]
+        self.start()
+
+    def call(self, fn: Callable[[rr.RecordingStream], None]) -> None:
+        if self.down is not None or self.closing.is_set():
+            return
+        try:
+            self.q.put_nowait(fn)
+        except queue.Full:
+            self.dropped += 1
+            if self.dropped == 1:
+                self._warn(f"live view {self.url}: the viewer is {LIVE_QUEUE} batches behind; what it cannot take "
+                           "is dropped (the run's file has everything)")
+
+    def close(self) -> None:
+        """Finish: flush what is queued (bounded) and disconnect, on this view's own thread."""
+        self.closing.set()
+        if self.down is not None:
+            return  # its thread has ended, or ends without another call
+        try:
+            self.q.put_nowait(_CLOSE)
+        except queue.Full:
+            pass  # the thread sees ``closing`` once it has taken what is queued
+
+    def _warn(self, text: str) -> None:
+        log.warning("%s", text)
+        self.notes.put(text)
+        if self.on_warning is not None:
+            try:
+                self.on_warning(text)
+            except Exception:  # noqa: BLE001 - a consumer of the warning must not end the view
+                log.exception("live view warning")
+
+    def _go_down(self, text: str) -> None:
+        if self.down is None:
+            self.down = text
+            self._warn(text)
+        while True:  # what is queued is dropped: nothing piles up for a viewer that is not there
+            try:
+                self.q.get_nowait()
+            except queue.Empty:
+                return
+
+    def run(self) -> None:
+        try:
+            address = _address(self.url)
+            socket.create_connection(address, timeout=LIVE_CONNECT_TIMEOUT_S).close()
+        except (OSError, ValueError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc) or type(exc).__name__
+            self._go_down(f"live view {self.url}: nothing listens there ({why}); the run is recorded to its file "
+                          "only")
+            return
+        rec = rr.RecordingStream("piezod", recording_id=self.run_id)
+        try:
+            rec.set_sinks(rr.GrpcSink(self.url))
+        except Exception as exc:  # noqa: BLE001 - a URL Rerun refuses: the view is down, the run goes on
+            self._go_down(f"live view {self.url}: {exc}; the run is recorded to its file only")
+            return
+        self.connected = True
+        last_flush = time.monotonic()
+        while True:
+            try:
+                fn = self.q.get(timeout=LIVE_FLUSH_S)
+            except queue.Empty:
+                fn = _CLOSE if self.closing.is_set() else None
+            if fn is _CLOSE:
+                break
+            if fn is not None:
+                try:
+                    fn(rec)
+                except Exception as exc:  # noqa: BLE001
+                    self._go_down(f"live view {self.url}: {exc}; the run goes on, recorded to its file")
+                    break
+            if time.monotonic() - last_flush >= LIVE_FLUSH_S:
+                if not self._flush(rec):
+                    return
+                last_flush = time.monotonic()
+        if self.down is None and not self._flush(rec):
+            return
+        try:
+            rec.disconnect()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _flush(self, rec: rr.RecordingStream) -> bool:
+        try:
+            rec.flush(timeout_sec=LIVE_FLUSH_TIMEOUT_S)
+            return True
+        except Exception as exc:  # noqa: BLE001 - Rerun's RuntimeError: the viewer went away or stopped reading
+            text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            self._go_down(f"live view {self.url} lost: {text}; the run goes on, recorded to its file")
+            if "timed out" in text.lower():
+                _abandon(rec)  # its flush may never return, nor its disconnect, nor Rerun's exit hook
+                return False
+            try:
+                rec.disconnect()
+            except Exception:  # noqa: BLE001
+                pass
+            return False
+
+
+def _address(url: str) -> tuple[str, int]:
+    """host, port of a rerun+http(s):// or rerun:// URL (Rerun's own defaults when no port is given)."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or not parts.hostname:
+        raise ValueError("not a rerun+http://HOST:PORT/proxy URL")
+    return parts.hostname, parts.port or (80 if parts.scheme == "rerun+http" else 443)
+
+
+@atexit.register
+def _join_live() -> None:
+    """Give live views still closing their streams a moment (bounded) before Rerun's own exit hook."""
+    deadline = time.monotonic() + LIVE_EXIT_S
+    for view in list(_LIVE):
+        view.join(timeout=max(0.0, deadline - time.monotonic()))
 
 
 def _abandon(stream: rr.RecordingStream) -> None:
