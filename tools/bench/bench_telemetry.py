@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -178,6 +179,7 @@ def live_runs(rounds: int, duration_s: float) -> None:
     spec = {"kind": "sine", "amplitude_nm": 50, "frequency_hz": 20, "duration_s": duration_s}
     faults: list = []
     rows: dict[str, list] = {"no viewer": [], "viewer up": [], "viewer killed mid-run": [], "viewer down": []}
+    servers: list[subprocess.Popen] = []  # killed at the end whatever happens
     try:
         with Client("live", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=10) as c:
             c.run_and_wait(spec)  # warm-up, not counted: the first run after the start pays for its caches
@@ -191,6 +193,7 @@ def live_runs(rounds: int, duration_s: float) -> None:
                         d.cfg.rerun.live_url = f"rerun+http://127.0.0.1:{vport}/proxy"
                         if case != "viewer down":
                             srv = rerun_server(vport, tmp / f"viewer-{r}-{len(rows[case])}.rrd")
+                            servers.append(srv)
                     st = c.status()
                     if st["state"] == "fault":  # e.g. a loop_stall while holding between runs: noted, reset
                         faults.append(st["fault"])
@@ -227,8 +230,13 @@ def live_runs(rounds: int, duration_s: float) -> None:
                     rows[case].append((first + second, res.run["ticks"], complete and res.finished, wall, cpu,
                                        first, second))
     finally:
+        for srv in servers:
+            if srv.poll() is None:
+                srv.kill()
+                srv.wait()
         d.stop_event.set()
         th.join(timeout=10)
+        shutil.rmtree(tmp, ignore_errors=True)
     print(f"\nLive viewer (a real daemon, sim at 10 kHz, {duration_s:g} s sine, {rounds} rounds interleaved; "
           f"load average {os.getloadavg()[0]:.2f}): missed deadlines per run, and in its first and second half "
           "(the viewer is killed at the middle); the daemon process's CPU during the run (its threads: bus, "
