@@ -50,6 +50,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_identify.py
 	$(BIN)/python tools/bench/bench_identify_dynamic.py
 	$(BIN)/python tools/bench/bench_bus.py
+	$(BIN)/python tools/bench/bench_telemetry.py --live
 	$(BIN)/python tools/bench/bench_runlog.py
 	$(BIN)/python tools/bench/bench_export.py
 	$(BIN)/python tools/bench/bench_repair.py

@@ -240,7 +240,9 @@ class RunLogger(threading.Thread):
         if info.start is not None:  # how it started: start_at, skew, clock synchronization
             props["start"] = info.start
         rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.axis, props, t0,
-                          live_url=self.cfg.live_url, axes=list(self.axes))
+                          live_url=self.cfg.live_url, axes=list(self.axes),
+                          on_live_warning=lambda text, r=info.run_id: self.publish(
+                              {"kind": "warning", "text": text, "run_id": r}))
         rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
         o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes)
         self.open[num] = o
