@@ -64,6 +64,7 @@ class _Open:
         stage's axis names (figures per axis when there are several)."""
         self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
         self.watch = watch
+        self.start_written = False  # the run's start (piezod.runtime.runs.RunInfo.start) in its properties
         self.ticks = 0
         self.figures = {a: _Figures(t0) for a in axes}
 
@@ -230,6 +231,11 @@ class RunLogger(threading.Thread):
                 continue
             o.recorder.write_stage(per_axis)
             o.add(per_axis)
+            if not o.start_written:  # the run's start is known once its run_started event was read
+                info = self.runs.get(num)
+                if info is not None and info.start is not None:
+                    o.recorder.property("start", info.start)
+                    o.start_written = True
             self.samples_written += block.shape[0] * block.shape[1]
 
     def _open(self, num: int, t0: float) -> _Open | None:
@@ -245,6 +251,7 @@ class RunLogger(threading.Thread):
                               {"kind": "warning", "text": text, "run_id": r}))
         rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
         o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes)
+        o.start_written = info.start is not None
         self.open[num] = o
         return o
 
@@ -281,6 +288,8 @@ class RunLogger(threading.Thread):
         else:
             outcome, cause = "ended", why or "daemon shutdown"
         try:
+            if not o.start_written and info is not None and info.start is not None:
+                o.recorder.property("start", info.start)
             o.recorder.event(o.t0 + o.ticks * self.source.dt, f"run {o.run_id} {outcome}: {cause}")
             o.recorder.close()
         except Exception as exc:  # noqa: BLE001 - a full disk: the file keeps what was flushed

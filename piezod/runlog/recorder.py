@@ -267,6 +267,13 @@ class RunRecorder:
                 return
             _event(self.rec, f"{self.axis}/events", self._last_t, text, "WARN")
 
+    def property(self, key: str, value) -> None:
+        """A recording property learnt after the recording began (e.g. how the run started)."""
+        if self.failed is not None or self.closed:
+            return
+        self.rec.send_property(key, rr.AnyValues(value=value if isinstance(value, str) else json.dumps(value,
+                                                                                                    default=str)))
+
     def event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """Log a text event at run time ``t_s`` [s, the daemon's clock]; dropped once ``failed``."""
         if self.failed is not None or self.closed:

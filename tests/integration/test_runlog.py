@@ -80,7 +80,7 @@ def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_fact
         """Ticks of the run the open file holds now (0 while a write is cut mid-message)."""
         try:
             return read_run(path).scalars[f"{d.axis}/position/setpoint"][0].size
-        except (RuntimeError, ValueError, KeyError, OSError):  # not there yet, or cut mid-message
+        except (RuntimeError, ValueError, KeyError, IndexError, OSError):  # not there yet, cut mid-message
             return 0
 
     with Client(d.axis, connect=[d.endpoint]) as c:

@@ -133,7 +133,7 @@ def test_arrow_batches_are_encoded_only_while_someone_subscribes(free_tcp_port):
         got: queue.Queue = queue.Queue()
         sub = session.declare_subscriber("piezod/arr/telemetry/arrow", lambda s: got.put(s.payload.to_bytes()))
         batches = [decode_arrow(b) for b in collect(got, 5)]
-        assert server.arrow_batches >= 5
+        wait(lambda: server.arrow_batches >= 5, "counted once put")  # the count follows the put it counts
         by_axis, seq = concat_axes(batches)  # a stage's: every axis, contiguous (TelemetryGap otherwise)
         assert set(by_axis) == {"x", "y"} and seq.size == sum(b.n for b in batches)
         sub.undeclare()
