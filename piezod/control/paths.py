@@ -48,7 +48,6 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import yaml
 
 from piezod.control import trajectory as tj
 from piezod.control.trajectory import (
@@ -926,28 +925,14 @@ def named_stage(name: str, axes: Sequence[str]) -> StagePath:
 def load_stage_path(path: str | Path, axes: Sequence[str]) -> StagePath:
     """A stage path from a spec file (.yaml/.yml/.json) or a CSV table: header ``t_s,<axis>_nm,...``
     (``t_s,position_nm`` on a one-axis stage), one row per point; errors name the file and line."""
-    path = Path(path)
-    src = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise TrajectoryError("file", "not found", src) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TrajectoryError("file", f"cannot be read: {exc}", src) from None
-    if path.suffix.lower() == ".csv":
+    src, text, spec = tj.read_spec_file(path)
+    if text is not None:
         try:
             return _load_csv(text, _check_stage_axes(axes), src)
         except TrajectoryError as exc:
             if exc.source is None:
                 raise TrajectoryError(exc.field, _message(exc), src) from None
             raise
-    what = "JSON" if path.suffix.lower() == ".json" else "YAML"
-    try:
-        spec = json.loads(text) if what == "JSON" else yaml.load(text, Loader=tj._SpecLoader)  # a SafeLoader
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise TrajectoryError("file", f"not valid {what}: {exc}", src) from None
-    except (RecursionError, ValueError) as exc:
-        raise TrajectoryError("file", f"not valid {what}: {type(exc).__name__}", src) from None
     return stage_from_spec(spec, axes, source=src)
 
 

@@ -479,8 +479,9 @@ _SpecLoader.add_implicit_resolver(
     list("-+0123456789."))
 
 
-def load_trajectory(path: str | Path) -> Trajectory:
-    """A spec file (.yaml/.yml/.json) or a CSV table (header t_s,position_nm)."""
+def read_spec_file(path: str | Path) -> tuple[str, str, Any]:
+    """A trajectory file's (source name, CSV text or None, parsed spec or None): a CSV file's text
+    for its own loader, else the YAML/JSON spec parsed; every error a TrajectoryError naming the file."""
     path = Path(path)
     src = str(path)
     try:
@@ -490,7 +491,7 @@ def load_trajectory(path: str | Path) -> Trajectory:
     except (OSError, UnicodeDecodeError) as exc:
         raise TrajectoryError("file", f"cannot be read: {exc}", src) from None
     if path.suffix.lower() == ".csv":
-        return _load_csv(text, src)
+        return src, text, None
     what = "JSON" if path.suffix.lower() == ".json" else "YAML"
     try:
         spec = json.loads(text) if what == "JSON" else yaml.load(text, Loader=_SpecLoader)  # a SafeLoader
@@ -498,6 +499,14 @@ def load_trajectory(path: str | Path) -> Trajectory:
         raise TrajectoryError("file", f"not valid {what}: {exc}", src) from None
     except (RecursionError, ValueError) as exc:  # nested thousands deep; an integer beyond 4300 digits
         raise TrajectoryError("file", f"not valid {what}: {type(exc).__name__}", src) from None
+    return src, None, spec
+
+
+def load_trajectory(path: str | Path) -> Trajectory:
+    """A spec file (.yaml/.yml/.json) or a CSV table (header t_s,position_nm)."""
+    src, text, spec = read_spec_file(path)
+    if text is not None:
+        return _load_csv(text, src)
     return from_spec(spec, source=src)
 
 
