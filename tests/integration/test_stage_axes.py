@@ -143,6 +143,32 @@ def test_a_fault_on_y_brings_x_to_its_safe_output_in_the_same_tick(stage, tmp_pa
     assert outputs(tmp_path) == {"x": 0.0, "y": 0.0}
 
 
+def test_a_killed_loop_leaves_every_axis_of_the_stage_at_its_safe_output(stage, tmp_path):
+    """kill -9 of the loop process mid-scan: the recovery path drives every axis's output register
+    to 0 V (each axis's own driver), the fault is reported, and reset starts a new loop."""
+    import os
+    import signal
+
+    d = stage()
+    slow = {"kind": "lissajous", "amplitude_nm": [60.0, 60.0], "frequency_hz": [5.0, 4.0], "duration_s": 20.0}
+    assert d.get("run", {"schema": 1, "trajectory": slow})["ok"]
+    d.wait_event(lambda e: e["kind"] == "run_started")
+    for _ in range(2000):  # the scan has moved both outputs away from 0 V
+        out = outputs(tmp_path)
+        if abs(out["x"]) > 0.5 and abs(out["y"]) > 0.5:
+            break
+    assert abs(out["x"]) > 0.5 and abs(out["y"]) > 0.5, out
+    os.kill(d.status()["loop"]["pid"], signal.SIGKILL)
+    ev = d.wait_event(lambda e: e["kind"] == "output_safe", 30.0)
+    assert "x 0 V, y 0 V" in ev["cause"]  # the recovery path says it for every axis
+    st = d.status()
+    assert st["state"] == "fault" and st["fault"]["code"] == "loop_died"
+    assert outputs(tmp_path) == {"x": 0.0, "y": 0.0}
+    assert d.cmd("reset")["state"] == "idle"
+    assert d.terminate(timeout_s=10) == 0
+    assert outputs(tmp_path) == {"x": 0.0, "y": 0.0}
+
+
 def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
     d = stage()
     assert d.cmd("stream")["ok"]
