@@ -119,6 +119,7 @@ def cmd_stream(c, args) -> int:
         "'position_nm' or 't_s,position_nm'")
     _print(c.stream(), args.json)
     t0 = time.monotonic()
+    last = None
     for number, line in enumerate(src, 1):
         line = line.strip()
         if not line or line.startswith(("#", "t_s", "position_nm")) or (n > 1 and line.startswith(f"{axes[0]}_nm")):
@@ -138,9 +139,34 @@ def cmd_stream(c, args) -> int:
             if delay > 0:
                 time.sleep(delay)
             values = values[1:]
-        c.setpoint(dict(zip(axes, values, strict=True)) if n > 1 else values[0])
+        last = dict(zip(axes, values, strict=True)) if n > 1 else values[0]
+        c.setpoint(last)
+    if last is not None:
+        _settle(c, last, axes if n > 1 else None)
     _print(c.hold(), args.json)
     return EXIT_OK
+
+
+SETTLE_TIMEOUT_S = 1.0
+
+
+def _settle(c, last, axes, timeout_s: float = SETTLE_TIMEOUT_S) -> None:
+    """Wait (≤ timeout_s) until the daemon has applied the stream's last setpoint before the hold.
+    A setpoint is a put and hold a query: they travel apart, so a hold sent right after the last put
+    can overtake it and freeze the line before. The put is repeated each status round trip (setpoints
+    coalesce, the newest wins); a setpoint the daemon changed (clamped to reach) ends the wait at the
+    timeout, and the hold then keeps what the daemon applied."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = c.status()
+        if axes is None:
+            applied = st.get("setpoint_nm") == last
+        else:
+            have = st.get("axes") or {}
+            applied = all((have.get(a) or {}).get("setpoint_nm") == v for a, v in last.items())
+        if applied:
+            return
+        c.setpoint(last)
 
 
 def has_display() -> bool:
