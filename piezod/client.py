@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from piezod.bus import keys, telemetry
 from piezod.bus.keys import SCHEMA
@@ -104,7 +105,13 @@ class Client:
                  timeout_s: float = 5.0) -> None:
         self.axis = axis
         self.timeout_s = timeout_s
-        self.session = open_session(None, connect or [keys.DEFAULT_ENDPOINT], config_file)
+        try:
+            self.session = open_session(None, connect or [keys.DEFAULT_ENDPOINT], config_file)
+        except zenoh.ZError as exc:
+            where = config_file or ", ".join(connect or [keys.DEFAULT_ENDPOINT])
+            raise ClientError("connect", f"cannot open a Zenoh session ({where}): {str(exc).split(' at ')[0]} — "
+                                         "nothing listens there, or the router refused this client (its user "
+                                         "and password, or a connection without TLS: docs/deployment.md)") from None
         self._subs = []
 
     def __enter__(self) -> Client:
@@ -131,8 +138,9 @@ class Client:
         Codes beyond the daemon's own (docs/protocol.md): ``no_daemon`` — no reply at all (nothing
         serves the key, or the client waited timeout_s for nothing); ``timeout`` — Zenoh ended the
         query after timeout_s without the daemon's answer (a run or command may still have been
-        carried out: check the status); ``bad_reply`` — an answer that is not a JSON object;
-        ``error`` — an error reply that is not piezod's (its text is the message)."""
+        carried out: check the status); ``refused`` — the daemon answers status but not this key: an
+        access-control rule drops this user's query (docs/deployment.md); ``bad_reply`` — an answer
+        that is not a JSON object; ``error`` — an error reply that is not piezod's (its text is the message)."""
         key = self.key(leaf)
         payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
         t0 = time.monotonic()
@@ -145,8 +153,17 @@ class Client:
         if waited >= 0.9 * timeout:
             raise ClientError("no_daemon", f"no answer from {key} within {timeout:g} s (client timeout): "
                                            "no piezod answered")
+        if leaf != keys.STATUS and self._status_answers():
+            raise ClientError("refused", f"{key}: refused — the daemon answers {self.key(keys.STATUS)} but nothing "
+                                         f"answers {leaf} for this session: an access-control rule (the router's "
+                                         "ACL) does not let this user send it (docs/deployment.md)")
         raise ClientError("no_daemon", f"no piezod answered on {key}: nothing serves it (is the daemon up, the "
                                        "axis right, the endpoint reachable?)")
+
+    def _status_answers(self) -> bool:
+        """Whether the daemon answers status to this session (tells an ACL's refusal — a query
+        dropped, ended at once without a reply — from a daemon that is not there)."""
+        return any(r.ok is not None for r in self.session.get(self.key(keys.STATUS), timeout=self.timeout_s))
 
     def _reply_ok(self, key: str, data: bytes) -> dict:
         doc = _json_or_none(data)
