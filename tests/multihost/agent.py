@@ -57,6 +57,11 @@ class Agent:
         self.telemetry: dict[str, Telemetry] = {}
         self.alive: dict[str, list] = {}
         self.slow = []
+        self.pumps = {}
+        self.slow_calls = 0
+
+    def op_slow_calls(self, req):
+        return self.slow_calls
 
     def op_ping(self, req):
         return {"now": time.monotonic(), "unix": time.time()}
@@ -106,9 +111,16 @@ class Agent:
         return self.telemetry[req["name"]].summary(req.get("since"))
 
     def op_slow_subscribe(self, req):
-        """A subscriber that never reads: Zenoh's default FIFO handler, never drained."""
+        """A subscriber that never reads: its callback never returns, so the Zenoh thread that
+        delivers to it blocks on the first sample and the session stops reading its socket."""
         c = self.c(req)
-        self.slow.append(c.session.declare_subscriber(c.key("telemetry")))
+        never = threading.Event()
+
+        def never_returns(sample):
+            self.slow_calls += 1
+            never.wait()
+
+        self.slow.append(c.session.declare_subscriber(c.key("telemetry"), never_returns))
         return True
 
     def op_watch_alive(self, req):
@@ -123,6 +135,29 @@ class Agent:
 
     def op_alive_events(self, req):
         return [{"kind": k.split(".")[-1].lower(), "key": key, "t": t} for k, key, t in self.alive[req["session"]]]
+
+    def op_pump(self, req):
+        """Put setpoints at rate_hz from a thread until op_stop_pump (a streaming client)."""
+        c = self.c(req)
+        stop = threading.Event()
+        period_s = 1.0 / req.get("rate_hz", 100.0)
+        sent = [0]
+
+        def run():
+            while not stop.wait(period_s):
+                c.setpoint(req["position_nm"])
+                sent[0] += 1
+
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        self.pumps[req["session"]] = (stop, th, sent)
+        return True
+
+    def op_stop_pump(self, req):
+        stop, th, sent = self.pumps.pop(req["session"])
+        stop.set()
+        th.join()
+        return sent[0]
 
     def handle(self, req) -> dict:
         try:
