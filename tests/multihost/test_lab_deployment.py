@@ -97,6 +97,13 @@ def test_who_may_do_what_the_router_decides_and_the_refusals_are_seen(deployment
         ans = op.try_call("open", session=name, config=str(dep.config(name)))
         assert not ans["ok"] and ans["code"] == "connect" and "Unable to connect" in ans["error"], (name, ans)
     assert op.call("open", session="again", config=str(dep.config("operator")))  # the right one still connects
+    # a daemon's credential serves an axis and commands none (a stolen daemon.json5 cannot move a stage)
+    # (it may not even ask: its queries are dropped at once, while the operator's are answered)
+    op.call("open", session="as-daemon", config=str(dep.config("daemon")))
+    for leaf in ("cmd", "run", "status"):
+        raw = op.call("raw_get", session="as-daemon", axis=d.axis, leaf=leaf, timeout_s=30.0)
+        assert raw["replies"] == 0 and raw["elapsed_s"] < 10.0, (leaf, raw)
+    assert op.call("raw_get", session="o", axis=d.axis, leaf="status")["replies"] == 1
     # the daemon listens on no interface: a client on the LAN cannot reach it but through the router
     r = dep.lab.run(d.host, ["ss", "-Hltn"], capture_output=True, text=True, timeout=30)
     assert r.returncode == 0 and r.stdout.strip() == "", r.stdout
