@@ -56,6 +56,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_stage.py
+	$(BIN)/python tools/bench/bench_multihost.py
 	$(BIN)/python tools/bench/bench_faults.py
 	$(BIN)/python tools/bench/bench_calibrate.py
 	$(BIN)/python tools/bench/bench_calibrate.py --realtime

@@ -186,9 +186,22 @@ def test_the_acl_lets_only_the_operator_start_a_run(daemon_factory, tmp_path, fr
         assert viewer.status()["state"] == "idle"  # watching is allowed
         with pytest.raises(ClientError) as err:
             viewer.run(trajectory)
-        assert err.value.code == "no_daemon"  # the ACL dropped the query: no reply at all
+        # the ACL dropped the query (no reply at all), and status answers: the client says refused
+        assert err.value.code == "refused" and "access-control" in str(err.value)
         with pytest.raises(ClientError):
             viewer.estop()
     assert d.status()["state"] == "idle" and d.status()["run"] is None
     with Client(d.axis, config_file=adapted("client-operator.json5")) as operator:
         assert operator.run(trajectory)["ok"]
+
+
+def test_a_client_that_cannot_open_its_session_says_so(tmp_path, free_tcp_port):
+    """A client-mode config (as the lab's, docs/deployment.md) with nothing at its endpoint: the
+    session does not open, and the client names the config and the likely causes."""
+    cfg = tmp_path / "client.json5"
+    cfg.write_text(f'{{mode: "client", connect: {{endpoints: ["tcp/127.0.0.1:{free_tcp_port}"]}}, '
+                   'scouting: {multicast: {enabled: false}}}')
+    with pytest.raises(ClientError) as err:
+        Client("x", config_file=str(cfg))
+    assert err.value.code == "connect" and str(cfg) in str(err.value) and "Unable to connect" in str(err.value)
+

@@ -261,17 +261,28 @@ def telemetry_rounds(probes: dict[str, Probe]) -> dict[str, list[dict]]:
     return out
 
 
-def loop_window(status: Probe) -> dict:
-    """The daemon's loop over WINDOW_S: ticks/s, missed deadlines, the last second's lateness p99."""
+def cpu_s(pid: int) -> float:
+    """CPU time [s] (user + system) a process has used, all its threads (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loop_window(status: Probe, pids: dict[str, int]) -> dict:
+    """The daemon's loop over WINDOW_S: ticks/s, missed deadlines, the last second's lateness p99;
+    and the CPU share [% of one core] of the processes in pids (the daemon without its loop, the router)."""
     s0, t0 = status.call("status")["loop"], time.monotonic()
+    c0 = {k: cpu_s(p) for k, p in pids.items()}
     time.sleep(WINDOW_S)
     s1, t1 = status.call("status")["loop"], time.monotonic()
+    c1 = {k: cpu_s(p) for k, p in pids.items()}
     ticks, missed = s1["ticks"] - s0["ticks"], s1["missed"] - s0["missed"]
     return {"ticks_per_s": ticks / (t1 - t0), "missed": missed, "missed_per_s": missed / (t1 - t0),
-            "missed_pct": 100.0 * missed / max(1, ticks + missed), "late_p99_us": s1["last_second"]["p99_us"]}
+            "missed_pct": 100.0 * missed / max(1, ticks + missed), "late_p99_us": s1["last_second"]["p99_us"],
+            **{f"cpu_{k}_pct": 100.0 * (c1[k] - c0[k]) / (t1 - t0) for k in pids}}
 
 
-def fanout_rounds(status: Probe, fans: list[Probe]) -> tuple[dict[int, list[dict]], list[list[dict]]]:
+def fanout_rounds(status: Probe, fans: list[Probe], pids: dict[str, int]) -> tuple[dict[int, list[dict]],
+                                                                                   list[list[dict]]]:
     """ROUNDS_FANOUT rounds of a window with 0 and one with 20 subscribers, alternating; per subscriber its stats."""
     loops: dict[int, list[dict]] = {0: [], len(fans) * SESSIONS_PER_HOST: []}
     subs: list[list[dict]] = []
@@ -279,11 +290,11 @@ def fanout_rounds(status: Probe, fans: list[Probe]) -> tuple[dict[int, list[dict
         for n in (list(loops) if r % 2 == 0 else list(loops)[::-1]):
             if n == 0:
                 time.sleep(SETTLE_S)
-                loops[0].append(loop_window(status))
+                loops[0].append(loop_window(status, pids))
                 continue
             call_all(fans, "start")
             time.sleep(SETTLE_S)
-            loops[n].append(loop_window(status))
+            loops[n].append(loop_window(status, pids))
             subs.append([s for per_host in call_all(fans, "stop") for s in per_host])
     return loops, subs
 
@@ -314,11 +325,14 @@ def report(tel: dict[str, list[dict]], loops: dict[int, list[dict]], subs: list[
           f"behind the router: the daemon's loop,\n     {ROUNDS_FANOUT} rounds of a {WINDOW_S:g} s window per case, "
           "alternating; medians over rounds")
     print(f"     {'subscribers':<11} {'ticks/s':>9} {'missed/window':>13} {'missed/s':>9} {'missed %':>9} "
-          f"{'late p99 us':>11}")
+          f"{'late p99 us':>11} {'daemon CPU %':>12} {'router CPU %':>12}")
     for n, rows in loops.items():
         print(f"     {n:<11} {med(r['ticks_per_s'] for r in rows):>9,.0f} {med(r['missed'] for r in rows):>13.1f} "
               f"{med(r['missed_per_s'] for r in rows):>9.1f} {med(r['missed_pct'] for r in rows):>9.2f} "
-              f"{med(r['late_p99_us'] for r in rows):>11.1f}")
+              f"{med(r['late_p99_us'] for r in rows):>11.1f} {med(r['cpu_daemon_pct'] for r in rows):>12.1f} "
+              f"{med(r['cpu_router_pct'] for r in rows):>12.1f}")
+    print("     (daemon CPU: the daemon's process without its loop process — it sends each batch once to the router,\n"
+          "     whatever the number of subscribers; the router fans out; here the subscribers share the 2 cores)")
     flat = [s for window in subs for s in window]
     whole = sum(1 for s in flat if s["missing"] == 0 and s["lost_flags"] == 0 and s["batches"] > 0)
     paired = med(a["missed"] / b["missed"] for a, b in zip(loops[n_sub], loops[0], strict=True) if b["missed"])
@@ -373,7 +387,8 @@ def main() -> None:
                               ["--axis", "mhr", "--config", viewer, "--sessions", str(SESSIONS_PER_HOST)], host))
         for p in fans:
             p.wait_status()
-        loops, subs = fanout_rounds(probes["router"], fans)
+        pids = {"daemon": dep.daemons[0].proc.pid, "router": dep.router.proc.pid}  # ip netns exec execs them
+        loops, subs = fanout_rounds(probes["router"], fans, pids)
         faults["router"] = probes["router"].call("status")["fault"]
         for p in [*probes.values(), *fans]:
             p.close()
