@@ -14,6 +14,7 @@ from conftest import daemon_config, wait_for
 from piezod import runs
 
 LONG_RUN = {"kind": "sine", "amplitude_nm": 40.0, "offset_nm": 70.0, "frequency_hz": 2.0, "duration_s": 30.0}
+MAX_GAP_S = daemon_config("x")["safety"]["max_gap_s"]
 LEASE_S = 3.0  # transport.link.tx.lease of the shipped lab configs
 DETECT_S = 4 * LEASE_S + 10.0  # an outage is seen within a lease; generous for a loaded machine
 
@@ -32,13 +33,15 @@ def ended(agent, session, axis, run_id):
 
 def recorded_whole(entry, duration_s: float | None = None) -> int:
     """The run's .rrd on the daemon's host: ticks 0..n-1, each once, n the ticks it logged, and
-    (when it ran to its end) its samples from the start to the trajectory's end."""
+    (when it ran to its end) its samples from the start to the trajectory's end — within the
+    daemon's max_gap_s (2 s here): a loaded machine may skip the last ticks' deadlines, a longer
+    stall would have faulted the run."""
     tab = runs.load(entry["file"])
     tick = tab.column("tick").to_numpy()
     np.testing.assert_array_equal(tick, np.arange(entry["ticks"]))
     if duration_s is not None:
         t = tab.column("t_s").to_numpy()
-        assert t[0] < 0.01 and t[-1] > duration_s - 0.01, (t[0], t[-1])
+        assert t[0] < 0.01 and t[-1] > duration_s - MAX_GAP_S, (t[0], t[-1])
     return tick.size
 
 
