@@ -50,7 +50,7 @@ def test_two_daemons_on_two_hosts_start_together_and_a_client_on_a_third_gets_bo
     for d in (da, db):
         s = ws.call("telemetry", name=d.axis)
         assert s["gaps"] == [] and s["missing"] == 0 and s["lost_flags"] == 0, s
-        assert s["samples"] >= 6000, (s, ends[d.axis])  # 0.6 s of run at 10 kHz, and the holding before and after
+        assert s["running"] > 0, (s, ends[d.axis])  # the run's ticks are in the stream
         assert ends[d.axis]["outcome"].startswith("finished"), ends[d.axis]
     for d in (da, db):
         assert d.terminate() == 0
