@@ -1070,6 +1070,13 @@ class Daemon:
         return (f"{self.state_name(st)}; ticks {st.heartbeat}, missed {st.missed}, "
                 f"max lateness {st.late_max_us:.0f} us")
 
+    def missed_by_class(self) -> dict:
+        """The loop's missed deadlines by class (docs/daemon.md#missed-deadlines): its own work
+        overran, it woke late (preempted), or the host stalled."""
+        get = self.link.daemon.get
+        return {"overrun": int(get("missed_overrun")), "late_wake": int(get("missed_late_wake")),
+                "host_stall": int(get("missed_host_stall"))}
+
     def lateness_stats(self, seconds: float = 1.0) -> dict:
         d = self.link.daemon
         end = d.sample_seq()
@@ -1101,7 +1108,8 @@ class Daemon:
             "controller": {"kind": self.cfg.controller.kind},
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
             "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,
-            "loop": {"ticks": st.heartbeat, "missed": st.missed, "max_lateness_us": st.late_max_us,
+            "loop": {"ticks": st.heartbeat, "missed": st.missed, "missed_by_class": self.missed_by_class(),
+                     "max_lateness_us": st.late_max_us,
                      "last_second": self.lateness_stats(), "pid": int(self.link.daemon.get("pid")),
                      "alive": not self.loop_dead},
             "run": None if run is None else {"run_id": run.run_id, "tick": st.run_i, "ticks": st.run_n,

@@ -9,14 +9,28 @@ clock's start). ``lateness_s`` is how late the tick started; ``missed`` counts s
   before the deadline, then spins (docs/science.md#timing-on-the-development-vm: plain sleep is
   ~100 µs late, pure spinning under SCHED_FIFO trips RT throttling). A deadline missed by more
   than a period is skipped, not caught up in a burst: the clock jumps to the next future deadline
-  and counts the ticks it skipped.
+  and counts the ticks it skipped; a wake more than a period late (the sleep overslept: preempted,
+  or the host stalled) runs the newest deadline due, so a tick's t is never more than a period
+  behind the wall clock, and the deadlines slept through are counted at once.
 * ``DriverClock``: paced by the driver's sample clock (``wait_tick()``), for hardware-timed DAQs.
+
+Every missed deadline of the real-time clock is put in one class (docs/daemon.md#missed-deadlines),
+from what the clock measures when it finds deadlines gone — the CPU time the previous tick's work
+took (the thread's own clock, CLOCK_THREAD_CPUTIME_ID) and how many deadlines went by:
+
+* ``overrun``: that work used more than a period of CPU — the tick's own work is too long;
+* ``host_stall``: no overrun, and more than ``STALL_PERIODS`` deadlines gone at once — the whole
+  process (a VM: the whole machine) was not running;
+* ``late_wake``: the rest — the loop was preempted, or woke late from its sleep, by up to
+  ``STALL_PERIODS`` periods.
 """
 
 from __future__ import annotations
 
 import math
 import time
+
+STALL_PERIODS = 10  # more deadlines than this gone at once, without an overrun: the host stalled
 
 
 def wall_minus_perf_s(tries: int = 8) -> float:
@@ -42,6 +56,7 @@ class SteppedClock:
         self.tick = 0
         self.lateness_s = 0.0
         self.missed = 0
+        self.missed_overrun = self.missed_late_wake = self.missed_host_stall = 0
 
     def wait(self) -> float:
         t = self.tick * self.dt_s
@@ -59,6 +74,8 @@ class RealTimeClock:
         self._t0 = time.perf_counter()
         self.t0_perf = self._t0  # perf_counter time of t = 0: tick k is due at t0_perf + k·dt
         self.t0_unix = time.time() - (time.perf_counter() - self._t0)  # unix time of t = 0
+        self.missed_overrun = self.missed_late_wake = self.missed_host_stall = 0  # by class (module docstring)
+        self._woke_cpu_s = time.thread_time()
 
     def wait(self) -> float:
         dt = self.dt_s
@@ -67,6 +84,12 @@ class RealTimeClock:
         if now - deadline > dt:  # missed: skip to the next deadline still ahead
             skip = int((now - deadline) / dt)
             self.missed += skip
+            if time.thread_time() - self._woke_cpu_s > dt:
+                self.missed_overrun += skip
+            elif skip > STALL_PERIODS:
+                self.missed_host_stall += skip
+            else:
+                self.missed_late_wake += skip
             self.tick += skip
             deadline += skip * dt
         sleep_for = deadline - now - self.spin_s
@@ -76,7 +99,17 @@ class RealTimeClock:
             now = time.perf_counter()
             if now >= deadline:
                 break
+        if now - deadline > dt:  # woke more than a period late: the deadlines slept through are
+            skip = int((now - deadline) / dt)  # missed now, and this tick is the newest one due
+            self.missed += skip
+            if skip > STALL_PERIODS:
+                self.missed_host_stall += skip
+            else:
+                self.missed_late_wake += skip
+            self.tick += skip
+            deadline += skip * dt
         self.lateness_s = now - deadline
+        self._woke_cpu_s = time.thread_time()
         t = self.tick * dt
         self.tick += 1
         return t
@@ -89,6 +122,7 @@ class DriverClock:
         self.t0_unix = time.time()
         self.lateness_s = 0.0
         self.missed = 0
+        self.missed_overrun = self.missed_late_wake = self.missed_host_stall = 0
 
     def wait(self) -> float:
         return self.driver.wait_tick()

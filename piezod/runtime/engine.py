@@ -321,10 +321,14 @@ class Engine:
             self._publish()  # the status first: whoever sees the acknowledgement sees its effect
             link.ack_estop()
         missed = clock.missed
-        if missed - self._missed_seen > self.max_gap_ticks:
-            gap_s = (missed - self._missed_seen + 1) * self.dt
-            self.decide(Ev.STALL, CAUSE_STALL, Fault.LOOP_STALL, arg=gap_s)
-        self._missed_seen = missed
+        if missed != self._missed_seen:
+            if missed - self._missed_seen > self.max_gap_ticks:
+                gap_s = (missed - self._missed_seen + 1) * self.dt
+                self.decide(Ev.STALL, CAUSE_STALL, Fault.LOOP_STALL, arg=gap_s)
+            self._missed_seen = missed
+            link.set("missed_overrun", clock.missed_overrun)  # only when a deadline was missed
+            link.set("missed_late_wake", clock.missed_late_wake)
+            link.set("missed_host_stall", clock.missed_host_stall)
         if self.armed is not None and self.armed.start_tick <= k:
             self.decide(Ev.START_TIME, CAUSE_ARMED_START)
         late_us = clock.lateness_s * 1e6

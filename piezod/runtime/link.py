@@ -79,6 +79,9 @@ FIELDS = (
     ("estop_ack", "L"),  # the last estop_seq acted on
     ("exited", "L"),  # 1 once the loop has closed the driver
     ("fault_axis", "L"),  # which axis the fault is on: its index + 1 (0: the stage as a whole, or none)
+    ("missed_overrun", "L"),  # missed deadlines by class (piezod.runtime.clock): the tick's own work overran
+    ("missed_late_wake", "L"),  # … the loop was preempted or woke late
+    ("missed_host_stall", "L"),  # … the host stalled (more than clock.STALL_PERIODS at once, no overrun)
     ("cmd_seq", "D"),  # command records posted
     ("cmd_kind", "D"),  # piezod.runtime.states.Command
     ("cmd_run", "D"),  # RUN: the run number
@@ -255,7 +258,8 @@ class LoopSide:
         self._i_sp_axis = tuple(N_FIELDS + a * N_AXIS_FIELDS + AXIS_INDEX["sp_nm"] for a in range(self.n_axes))
 
     def set(self, name: str, value: float) -> None:
-        """Set-up and exit fields (ready, pid, t0_unix, exited): not on the tick path."""
+        """Set-up and exit fields (ready, pid, t0_unix, exited), and the missed-deadline counters by
+        class (written only by a tick that found deadlines gone): not on the steady tick path."""
         if WRITER[name] != "L":
             raise LinkError(f"link field {name!r} is written by the daemon, not the loop")
         self.h[INDEX[name]] = value

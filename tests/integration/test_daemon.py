@@ -104,3 +104,24 @@ def test_a_bad_config_exits_2_naming_the_field(tmp_path, text, needle):
     r = subprocess.run([str(PIEZOD), "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert needle in r.stderr and str(cfg) in r.stderr
+
+
+def test_a_stopped_loop_process_counts_its_missed_deadlines_as_a_host_stall(daemon_factory):
+    """The loop process frozen for 0.5 s (SIGSTOP: it does not run, as when a host deschedules a
+    VM): the ~5000 deadlines it missed are a host stall, not an overrun or a late wake
+    (docs/daemon.md#missed-deadlines); and the classes add up to at least what status says missed."""
+    d = daemon_factory({"safety": {"max_gap_s": 5.0}, "supervision": {"loop_dead_s": 10.0}})
+    loop = d.status()["loop"]
+    before = loop["missed_by_class"]
+    assert set(before) == {"overrun", "late_wake", "host_stall"}
+    os.kill(loop["pid"], signal.SIGSTOP)
+    try:
+        time.sleep(0.5)  # the fault injected: half a second in which the loop does not run
+    finally:
+        os.kill(loop["pid"], signal.SIGCONT)
+    deadline = time.monotonic() + 30
+    while (cls := d.status()["loop"]["missed_by_class"])["host_stall"] - before["host_stall"] < 4000:
+        assert time.monotonic() < deadline, (before, cls)
+    st = d.status()["loop"]
+    assert sum(st["missed_by_class"].values()) >= st["missed"]
+    assert st["missed_by_class"]["overrun"] - before["overrun"] < 1000  # the stall was not the tick's own work

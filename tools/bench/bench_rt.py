@@ -27,6 +27,7 @@ from piezod.daemon import Daemon
 from piezod.runtime.ring import COLUMNS
 
 LATE = COLUMNS.index("lateness_us")
+CLASSES = ("overrun", "late_wake", "host_stall")  # piezod.runtime.clock: why each missed deadline was missed
 TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -59,8 +60,10 @@ def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
         link = d.link.daemon
         pid = int(link.get("pid"))
         seq0, missed0, cpu0, t0 = link.sample_seq(), link.get("missed"), cpu_s(pid), time.monotonic()
+        cls0 = [link.get(f"missed_{c}") for c in CLASSES]
         time.sleep(seconds)
         seq1, missed1, cpu1, t1 = link.sample_seq(), link.get("missed"), cpu_s(pid), time.monotonic()
+        cls1 = [link.get(f"missed_{c}") for c in CLASSES]
         late = link.rows(seq0, seq1)[:, LATE]
     finally:
         d.stop_event.set()
@@ -69,7 +72,8 @@ def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
     missed = missed1 - missed0
     return {"ticks": ticks, "missed": int(missed), "missed_pct": 100 * missed / max(1, ticks + missed),
             "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)), "max": float(late.max()),
-            "cpu_pct": 100 * (cpu1 - cpu0) / (t1 - t0)}
+            "cpu_pct": 100 * (cpu1 - cpu0) / (t1 - t0),
+            "classes": [int(b - a) for a, b in zip(cls0, cls1, strict=True)]}
 
 
 def _clock_only(rate_hz: float, seconds: float, realtime: dict, out) -> None:
@@ -83,7 +87,7 @@ def _clock_only(rate_hz: float, seconds: float, realtime: dict, out) -> None:
     for i in range(n):
         clock.wait()
         late[i] = clock.lateness_s * 1e6
-    out.put((late, clock.missed))
+    out.put((late, clock.missed, [clock.missed_overrun, clock.missed_late_wake, clock.missed_host_stall]))
 
 
 def clock_floor(rate_hz: float, seconds: float, realtime: dict) -> dict:
@@ -94,11 +98,11 @@ def clock_floor(rate_hz: float, seconds: float, realtime: dict) -> dict:
     q = ctx.Queue()
     p = ctx.Process(target=_clock_only, args=(rate_hz, seconds, realtime, q))
     p.start()
-    late, missed = q.get()
+    late, missed, classes = q.get()
     p.join()
     return {"ticks": late.size, "missed": int(missed), "missed_pct": 100 * missed / (late.size + missed),
             "p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)), "max": float(late.max()),
-            "cpu_pct": float("nan")}
+            "cpu_pct": float("nan"), "classes": classes}
 
 
 def main() -> None:
@@ -109,7 +113,7 @@ def main() -> None:
     print(f"bench_rt: the daemon's loop process, sim + FL running a trapezoid; {args.seconds:g} s windows "
           f"(baseline {args.baseline_seconds:g} s)")
     print(f"{'rate':>7} {'configuration':<34}{'ticks':>9}{'missed':>8}{'missed %':>10}{'p50 us':>8}{'p99 us':>8}"
-          f"{'max us':>9}{'CPU %':>7}")
+          f"{'max us':>9}{'CPU %':>7}  missed by class: overrun / late wake / host stall")
     port = 27400 + os.getpid() % 1000
     for rate in (1_000.0, 10_000.0):
         results = {}
@@ -118,11 +122,13 @@ def main() -> None:
             results[name] = r = measure(rate, secs, rt, port)
             port += 1
             print(f"{rate:>7g} {name:<34}{r['ticks']:>9}{r['missed']:>8}{r['missed_pct']:>10.4f}{r['p50']:>8.2f}"
-                  f"{r['p99']:>8.1f}{r['max']:>9.1f}{r['cpu_pct']:>7.1f}", flush=True)
+                  f"{r['p99']:>8.1f}{r['max']:>9.1f}{r['cpu_pct']:>7.1f}  {' / '.join(map(str, r['classes']))}",
+                  flush=True)
         for name in list(CONFIGS)[1:]:
             r = clock_floor(rate, args.baseline_seconds, CONFIGS[name])
             print(f"{rate:>7g} {'  clock alone, ' + name.split(',')[0]:<34}{r['ticks']:>9}{r['missed']:>8}"
-                  f"{r['missed_pct']:>10.4f}{r['p50']:>8.2f}{r['p99']:>8.1f}{r['max']:>9.1f}{'':>7}", flush=True)
+                  f"{r['missed_pct']:>10.4f}{r['p50']:>8.2f}{r['p99']:>8.1f}{r['max']:>9.1f}{'':>7}  "
+                  f"{' / '.join(map(str, r['classes']))}", flush=True)
         base = results["normal priority (baseline)"]
         for name in list(CONFIGS)[1:]:
             r = results[name]
