@@ -198,6 +198,7 @@ class Daemon:
         self.driver_cls = None
         self.driver_classes = []  # per axis: the recovery path's class
         self.notifier = Notifier()
+        self._cpu_warned: set[str] = set()
         self.stop_event = threading.Event()
         self.cmd_lock = threading.Lock()
         self.run_lock = threading.Lock()
@@ -245,6 +246,7 @@ class Daemon:
         from piezod.bus.server import BusServer
 
         self.samples = LoopSamples(self)
+        self._off_loop_cpu()  # before any thread starts: what they start inherits the mask
         self.bus = BusServer(self.cfg, self, self.samples)  # opens the session: a taken port fails here
         sys.setswitchinterval(0.0005)  # a busy thread of this process holds the GIL for 0.5 ms, not 5
         self.start_loop()
@@ -261,10 +263,23 @@ class Daemon:
         if self.cfg.rerun.enabled:
             # a crash's incomplete recordings get their footer in the background: READY does not wait
             self.repair = self.index.start_recovery(on_done=self._recovered)
+        self._off_loop_cpu()  # and again: threads a library started from a thread of its own
         self.notifier.send("READY=1", f"STATUS={self.status_line()}", f"MAINPID={os.getpid()}")
         log.info("piezod %s axis %s ready: driver %s, profile %s, %s at %g Hz, loop pid %d",
                  __version__, self.cfg.axis, self.cfg.driver, self.profile.name, self.cfg.controller.kind,
                  self.cfg.rate_hz, int(self.link.daemon.get("pid")))
+
+    def _off_loop_cpu(self) -> None:
+        """With a dedicated loop core (realtime.cpu), every thread of the daemon's process runs
+        elsewhere (docs/daemon.md#the-real-time-clock)."""
+        if self.cfg.realtime.cpu is None:
+            return
+        from piezod.runtime import rt
+
+        why = rt.keep_off_cpu(self.cfg.realtime.cpu)
+        if why is not None and why not in self._cpu_warned:
+            self._cpu_warned.add(why)
+            log.warning("%s", why)
 
     def abort(self) -> None:
         """Undo a start that failed part way (nothing is left running, the lock is released)."""

@@ -39,3 +39,22 @@ def apply(priority: int, cpu: int | None, lock_memory: bool) -> list[str]:
         warnings.append(f"realtime.lock_memory: mlockall failed ({os.strerror(ctypes.get_errno())}); "
                         "raise LimitMEMLOCK")
     return warnings
+
+
+def keep_off_cpu(cpu: int) -> str | None:
+    """Keep every thread of this process (and the threads and processes they start later, which
+    inherit the mask) off ``cpu``, the loop's own core: Zenoh's, Rerun's, the logger's, the
+    telemetry's. Linux sets affinity per thread, so each task in /proc/self/task is set. Returns a
+    warning when it cannot be done (this is the only CPU allowed, or the kernel refused)."""
+    allowed = os.sched_getaffinity(0)
+    rest = allowed - {cpu}
+    if not rest:
+        return f"realtime.cpu = {cpu}: no other CPU for the daemon's threads (allowed: {sorted(allowed)})"
+    failed = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), rest)
+        except OSError as exc:  # a thread that ended meanwhile, or a refusal
+            if exc.errno != 3:  # ESRCH: gone
+                failed.append(f"{tid}: {exc.strerror}")
+    return f"realtime.cpu = {cpu}: threads left on the loop's CPU: {', '.join(failed)}" if failed else None

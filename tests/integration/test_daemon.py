@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from piezod.client import Client
+
 PIEZOD = Path(sys.executable).parent / "piezod"
 
 
@@ -125,3 +127,30 @@ def test_a_stopped_loop_process_counts_its_missed_deadlines_as_a_host_stall(daem
     st = d.status()["loop"]
     assert sum(st["missed_by_class"].values()) >= st["missed"]
     assert st["missed_by_class"]["overrun"] - before["overrun"] < 1000  # the stall was not the tick's own work
+
+
+def cpus_allowed(pid: int) -> dict[int, str]:
+    """Each thread of a process → its Cpus_allowed_list (/proc/PID/task/TID/status)."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            text = open(f"/proc/{pid}/task/{tid}/status").read()
+        except FileNotFoundError:  # a thread that ended meanwhile
+            continue
+        out[int(tid)] = next(ln.split(":")[1].strip() for ln in text.splitlines() if ln.startswith("Cpus_allowed_list"))
+    return out
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs: one for the loop, one for the rest")
+def test_with_a_dedicated_loop_core_every_thread_of_the_daemon_runs_elsewhere(daemon_factory):
+    cpus = sorted(os.sched_getaffinity(0))
+    loop_cpu = cpus[-1]
+    rest = ",".join(map(str, cpus[:-1])) if len(cpus) > 2 else str(cpus[0])
+    d = daemon_factory({"realtime": {"cpu": loop_cpu}})
+    with Client(d.axis, connect=[d.endpoint]) as c:  # a run: the logger's and Rerun's threads are up
+        c.run_and_wait({"kind": "trapezoid", "duration_s": 0.05})
+    daemon_threads = cpus_allowed(d.proc.pid)
+    assert len(daemon_threads) > 5  # Zenoh's, the bus's, the logger's, Rerun's …
+    assert set(daemon_threads.values()) == {rest}, daemon_threads
+    loop = cpus_allowed(d.status()["loop"]["pid"])
+    assert set(loop.values()) == {str(loop_cpu)}, loop
