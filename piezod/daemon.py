@@ -1124,6 +1124,7 @@ class Daemon:
             "voltage_v": self.last_voltage_v if self.loop_dead else st.voltage_v,
             "position_nm": st.position_nm, "setpoint_nm": st.setpoint_nm,
             "loop": {"ticks": st.heartbeat, "missed": st.missed, "missed_by_class": self.missed_by_class(),
+                     "gc_runs": int(self.link.daemon.get("gc_runs")),
                      "max_lateness_us": st.late_max_us,
                      "last_second": self.lateness_stats(), "pid": int(self.link.daemon.get("pid")),
                      "alive": not self.loop_dead},

@@ -476,6 +476,10 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     engine = None
     drivers = []
 
+    def on_gc(phase: str, info: dict, link=link) -> None:
+        if phase == "start":
+            link.set("gc_runs", link.get("gc_runs") + 1)
+
     def note(text: str) -> None:
         try:
             conn.send(("warning", text))
@@ -506,6 +510,8 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
         gc.collect()
         gc.freeze()
         gc.disable()
+        # … and count any collection that runs anyway (status loop.gc_runs: a collection is a pause)
+        gc.callbacks.append(on_gc)
         engine.run(make_clock(cfg, drivers[0]))
     except BaseException as exc:  # noqa: BLE001 - report why the loop died, then let the daemon see it
         link.set("ready", -1.0)
@@ -523,5 +529,7 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
             except Exception:  # noqa: BLE001 - the set-up's error is the one reported
                 pass
         link.set("exited", 1.0)
-        del engine, link
+        if on_gc in gc.callbacks:
+            gc.callbacks.remove(on_gc)
+        del engine, link, on_gc
         blocks.close()

@@ -82,6 +82,7 @@ FIELDS = (
     ("missed_overrun", "L"),  # missed deadlines by class (piezod.runtime.clock): the tick's own work overran
     ("missed_late_wake", "L"),  # … the loop was preempted or woke late
     ("missed_host_stall", "L"),  # … the host stalled (more than clock.STALL_PERIODS at once, no overrun)
+    ("gc_runs", "L"),  # collections of Python's garbage collector in the loop process (it is disabled there: 0)
     ("cmd_seq", "D"),  # command records posted
     ("cmd_kind", "D"),  # piezod.runtime.states.Command
     ("cmd_run", "D"),  # RUN: the run number

@@ -149,6 +149,7 @@ def test_with_a_dedicated_loop_core_every_thread_of_the_daemon_runs_elsewhere(da
     d = daemon_factory({"realtime": {"cpu": loop_cpu}})
     with Client(d.axis, connect=[d.endpoint]) as c:  # a run: the logger's and Rerun's threads are up
         c.run_and_wait({"kind": "trapezoid", "duration_s": 0.05})
+    assert d.status()["loop"]["gc_runs"] == 0  # the collector never paused the loop during the run
     daemon_threads = cpus_allowed(d.proc.pid)
     assert len(daemon_threads) > 5  # Zenoh's, the bus's, the logger's, Rerun's …
     assert set(daemon_threads.values()) == {rest}, daemon_threads
