@@ -55,6 +55,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_export.py
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
+	$(BIN)/python tools/bench/bench_servo.py
 	$(BIN)/python tools/bench/bench_stage.py
 	$(BIN)/python tools/bench/bench_multihost.py
 	$(BIN)/python tools/bench/bench_faults.py

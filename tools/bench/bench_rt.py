@@ -109,7 +109,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=30.0, help="measured window per goal run")
     ap.add_argument("--baseline-seconds", type=float, default=10.0)
+    ap.add_argument("--json", action="store_true",
+                    help="the servo figures (bench_servo.py: 10 and 20 kHz, dedicated core, interleaved A/B) as JSON")
     args = ap.parse_args()
+    if args.json:  # one object keyed by rate, each with ratio_to_floor and p99_us (bench_servo.py's docstring)
+        import bench_servo
+
+        bench_servo.main(["--json"])
+        return
     print(f"bench_rt: the daemon's loop process, sim + FL running a trapezoid; {args.seconds:g} s windows "
           f"(baseline {args.baseline_seconds:g} s)")
     print(f"{'rate':>7} {'configuration':<34}{'ticks':>9}{'missed':>8}{'missed %':>10}{'p50 us':>8}{'p99 us':>8}"
