@@ -147,3 +147,24 @@ def test_piezoctl_replay_opens_the_file_in_rerun(daemon_factory):
 @pytest.fixture(autouse=True)
 def _no_rerun_analytics(monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
+
+
+def test_a_20_khz_run_keeps_every_tick_in_telemetry_and_recording(daemon_factory):
+    """Twice the default rate (issue 19): the telemetry the client gets (run_and_wait raises on a
+    sequence gap) and the .rrd hold the same ticks, each once, 50 µs apart (or a multiple of it:
+    a busy machine may skip a deadline, and a skipped deadline is no tick)."""
+    from piezod import runs
+
+    d = daemon_factory({"rate_hz": 20_000.0, "safety": {"max_gap_s": 2.0, "max_error_nm": None},
+                        "supervision": {"loop_dead_s": 10.0}})
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
+    assert res.finished
+    assert d.terminate(timeout_s=10) == 0
+    tab = runs.load(Path(res.run["file"]))
+    n = res.seq.size
+    np.testing.assert_array_equal(tab.column("tick").to_numpy(), np.arange(n))
+    np.testing.assert_array_equal(tab.column("setpoint_nm").to_numpy(), res.telemetry["setpoint_nm"])
+    steps = np.diff(res.telemetry["t_s"]) / 5e-5
+    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+    assert round(float(np.median(steps))) == 1 and n > 0.5 * 0.2 * 20_000
