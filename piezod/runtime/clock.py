@@ -82,16 +82,7 @@ class RealTimeClock:
         deadline = self._t0 + self.tick * dt
         now = time.perf_counter()
         if now - deadline > dt:  # missed: skip to the next deadline still ahead
-            skip = int((now - deadline) / dt)
-            self.missed += skip
-            if time.thread_time() - self._woke_cpu_s > dt:
-                self.missed_overrun += skip
-            elif skip > STALL_PERIODS:
-                self.missed_host_stall += skip
-            else:
-                self.missed_late_wake += skip
-            self.tick += skip
-            deadline += skip * dt
+            deadline = self._skip(now, deadline, overrun=time.thread_time() - self._woke_cpu_s > dt)
         sleep_for = deadline - now - self.spin_s
         if sleep_for > 0:
             time.sleep(sleep_for)
@@ -100,19 +91,26 @@ class RealTimeClock:
             if now >= deadline:
                 break
         if now - deadline > dt:  # woke more than a period late: the deadlines slept through are
-            skip = int((now - deadline) / dt)  # missed now, and this tick is the newest one due
-            self.missed += skip
-            if skip > STALL_PERIODS:
-                self.missed_host_stall += skip
-            else:
-                self.missed_late_wake += skip
-            self.tick += skip
-            deadline += skip * dt
+            deadline = self._skip(now, deadline, overrun=False)  # missed now, this tick the newest due
         self.lateness_s = now - deadline
         self._woke_cpu_s = time.thread_time()
         t = self.tick * dt
         self.tick += 1
         return t
+
+    def _skip(self, now: float, deadline: float, overrun: bool) -> float:
+        """Count the deadlines gone by ``now`` as missed, in their class (module docstring), skip
+        the ticks past them; the newest deadline due. Only on a tick that missed."""
+        skip = int((now - deadline) / self.dt_s)
+        self.missed += skip
+        if overrun:
+            self.missed_overrun += skip
+        elif skip > STALL_PERIODS:
+            self.missed_host_stall += skip
+        else:
+            self.missed_late_wake += skip
+        self.tick += skip
+        return deadline + skip * self.dt_s
 
 
 class DriverClock:

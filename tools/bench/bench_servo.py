@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shutil
 import statistics
@@ -46,28 +45,14 @@ REALTIME = {"cpu": CPU, "lock_memory": True, "spin_us": 10_000}  # a dedicated c
 SETTLE_S = 1.0
 
 
-def _clock_alone(rate_hz: float, seconds: float, out) -> None:
-    from piezod.runtime import rt
-    from piezod.runtime.clock import RealTimeClock
-
-    rt.apply(0, CPU, True)
-    clock = RealTimeClock(1.0 / rate_hz, REALTIME["spin_us"])
-    n = int(seconds * rate_hz)
-    late = np.empty(n)
-    for i in range(n):
-        clock.wait()
-        late[i] = clock.lateness_s * 1e6
-    out.put((late, clock.missed, [clock.missed_overrun, clock.missed_late_wake, clock.missed_host_stall]))
-
-
 def clock_alone(rate_hz: float, seconds: float) -> dict:
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=_clock_alone, args=(rate_hz, seconds, q))
-    p.start()
-    late, missed, classes = q.get()
-    p.join()
-    return figures(late, late.size, missed, classes, seconds)
+    """The floor: bench_rt's clock alone (empty ticks, its own process) on the dedicated core."""
+    from bench_rt import clock_floor
+
+    r = clock_floor(rate_hz, seconds, REALTIME)
+    return {"ticks": r["ticks"], "missed": r["missed"], "missed_pct": r["missed_pct"],
+            "classes": dict(zip(CLASSES, map(int, r["classes"]), strict=True)),
+            "p50_us": r["p50"], "p99_us": r["p99"], "max_us": r["max"], "seconds": seconds}
 
 
 def figures(late: np.ndarray, ticks: int, missed: int, classes: list[int], seconds: float) -> dict:
