@@ -146,6 +146,9 @@ class State(enum.Enum):
     STARTED = "started"
 
 
+_CLOSED, _STARTED = State.CLOSED, State.STARTED  # read per tick: an enum member read from its class makes an object
+
+
 class Driver(abc.ABC):
     """Base of every driver. Subclasses implement the ``_``-prefixed hooks; the public methods
     enforce the lifecycle around them."""
@@ -241,13 +244,13 @@ class Driver(abc.ABC):
     # -- per tick ---------------------------------------------------------------------------
     def read(self, t: float, dt: float) -> TickResult:
         """Sample the sensor at time t [s]; leaves position_nm [nm] and measured_at_s [s]."""
-        if self.state is State.CLOSED:
+        if self.state is _CLOSED:
             return error(Reason.NOT_STARTED)
         return self._read(t, dt)
 
     def write(self, t: float, dt: float, voltage_v: float) -> TickResult:
         """Drive voltage_v [V] from time t [s] on. Refused unless started, finite and in range."""
-        if self.state is not State.STARTED:
+        if self.state is not _STARTED:
             return error(Reason.NOT_STARTED)
         if not math.isfinite(voltage_v):
             return error(Reason.NON_FINITE_OUTPUT)

@@ -37,7 +37,7 @@ from piezod.errors import ParameterError, ProfileError
 from piezod.model import kernels
 from piezod.model.params import NormalizedParams
 from piezod.model.profile import Profile, load_profile, parse_mapping
-from piezod_sim import plate
+from piezod_sim import noise, plate
 from piezod_sim.config import RING_SAMPLES, FaultConfig, SimConfig, parse_config
 from piezod_sim.plate import (
     COUPLED_NM,
@@ -111,11 +111,14 @@ class SimDriver(Driver):
         self._change_s = math.inf  # the next instant a parameter_step changes the parameters [s]
         self._ramping = False  # a parameter_step ramp in progress: the parameters change on every call
         self._q_profile: NormalizedParams | None = None
-        self._rng = np.random.default_rng(cfg.sensor.seed)
+        self._noise_state = noise.seed_state(cfg.sensor.seed)  # drawn in compiled code: piezod_sim/noise.py
         self._noise = np.empty(NOISE_BLOCK)
-        self._rng.standard_normal(out=self._noise)
+        noise.fill_normal(self._noise_state, self._noise)
         self._ring = np.zeros((4, RING_SAMPLES))
         self._ps = np.zeros(plate.N_PS)
+        # the tick reads the plate's scalars through this view: Python floats, where indexing the
+        # array makes a numpy scalar object each time (the loop allocates nothing per tick)
+        self._psv = memoryview(self._ps).cast("B").cast("d")
         self._ps[plate.FS] = cfg.sensor.rate_hz
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
@@ -150,7 +153,7 @@ class SimDriver(Driver):
         if stage:  # at rest at the safe voltage's static displacement: Ȧ = pA + rF = 0
             self._C[plate.C_A] = -self._C[plate.C_RES] * self._ps[plate.F_NM] / self._C[plate.C_SLOPE]
         self._take_first_sample()
-        self.own_position_nm = self._ps[OUT_OWN]  # what the peers see before this axis's first read
+        self.own_position_nm = self._psv[OUT_OWN]  # what the peers see before this axis's first read
         return Capabilities(
             voltage_range_v=(lo, hi),
             max_tick_rate_hz=cfg.max_tick_rate_hz or cfg.sensor.rate_hz,
@@ -274,18 +277,18 @@ class SimDriver(Driver):
         if self._faults:
             self._update_force(t)
         else:
-            self._ps[plate.F_NM] = self._ky * voltage_v + self._kz * self._z
+            self._psv[plate.F_NM] = self._ky * voltage_v + self._kz * self._z
 
     def _update_force(self, t: float) -> None:
         gain, offset = self._drift(t) if self._faults else (1.0, 0.0)
-        self._ps[plate.F_NM] = gain * (self._ky * self._x_v + self._kz * self._z)
-        self._ps[plate.OFFSET_NM] = offset
+        self._psv[plate.F_NM] = gain * (self._ky * self._x_v + self._kz * self._z)
+        self._psv[plate.OFFSET_NM] = offset
 
     def _advance(self, t: float) -> None:
         """Run the plant to t [s] (no-op if already there) and refresh the output sample."""
         ps = self._ps
         if self._steps:
-            if ps[T_PLANT] < self._change_s < t:  # the parameters change inside: run the plant there first
+            if self._psv[T_PLANT] < self._change_s < t:  # the parameters change inside: run the plant there first
                 self._advance(self._change_s)
             self._retune(t)
         if self._faults:
@@ -298,8 +301,8 @@ class SimDriver(Driver):
                 status = plate.envelope_advance(self._C, ps, self._ring, self._noise, t)
             if status != NEED_NOISE:
                 return
-            self._rng.standard_normal(out=self._noise)
-            ps[NOISE_POS] = 0.0
+            noise.fill_normal(self._noise_state, self._noise)
+            self._psv[NOISE_POS] = 0.0
 
     def _take_first_sample(self) -> None:
         self._advance(1e-300)
@@ -310,7 +313,7 @@ class SimDriver(Driver):
 
     # -- per tick ------------------------------------------------------------------------------
     def _read(self, t: float, dt: float) -> TickResult:
-        ps = self._ps
+        ps = self._psv
         faults = self._faults
         if faults:
             latency = self._latency
@@ -321,8 +324,11 @@ class SimDriver(Driver):
         coupling = self._coupling
         if coupling:  # the peers' own displacement as of their most recent read, held until the next read
             c = 0.0
-            for peer, fraction in coupling:
+            j, n = 0, len(coupling)
+            while j < n:  # small ints, no iterator object: a tick allocates nothing
+                peer, fraction = coupling[j]
                 c += fraction * peer.own_position_nm
+                j += 1
             ps[COUPLED_NM] = c
         self._advance(t)
         result = OK
@@ -353,7 +359,7 @@ class SimDriver(Driver):
         return result
 
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
-        if t > self._ps[T_PLANT]:
+        if t > self._psv[T_PLANT]:
             self._advance(t)
         self._apply_drive(voltage_v, t)
         return OK

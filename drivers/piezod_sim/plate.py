@@ -52,6 +52,8 @@ import numba as nb
 import numpy as np
 from scipy.linalg import expm
 
+from piezod.model import kernels
+
 # ps: the scalar state shared by both kernels (float64 array)
 T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
     F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, N_PS = range(21)
@@ -163,7 +165,7 @@ def _env_step(C, h, h_std, F):
             C[C_A, i] = e * C[C_A, i] + (e - 1.0) / a * C[C_RES, i] * F
 
 
-@nb.njit(cache=True)
+@kernels.loop_kernel
 def envelope_advance(C, ps, ring, noise, t_to):
     """Advance the envelope plant to t_to [s], recording every sensor sample due on the way.
 
@@ -243,7 +245,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     return status
 
 
-@nb.njit(cache=True)
+@kernels.loop_kernel
 def carrier_advance(xi, phi, gam, rot, cs, lock, ps, ring, noise, t_to):
     """Advance the carrier-level plant to t_to [s] sample by sample, demodulating like a lock-in.
 

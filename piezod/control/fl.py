@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 
 from piezod.control.base import Controller
@@ -77,7 +76,7 @@ def noise_floor_nm(sensor_noise_nm: float, lambda_dt: float) -> float:
     return sensor_noise_nm * math.sqrt(lambda_dt / (2.0 - lambda_dt))
 
 
-@nb.njit(cache=True)
+@kernels.loop_kernel
 def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
     """One tick of the discrete FL law; returns Δx [V]. See the module docstring."""
     ky = c[C_KY]
@@ -169,6 +168,7 @@ class FeedbackLinearization(Controller):
         self._c[C_KY] = p.alpha * p.k
         self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
         self._s = np.zeros(N_S)
+        self._sv = memoryview(self._s).cast("B").cast("d")  # z read as a Python float, not a numpy scalar
         self._hist = np.zeros((2, int(m) + 2))
         self.mode = mode
         self._mode = None
@@ -204,8 +204,8 @@ class FeedbackLinearization(Controller):
     @property
     def z(self) -> float:
         if self._mode is not None:
-            return float(self._mode.s[MS_Z])
-        return float(self._s[S_Z])
+            return self._mode.s_floats[MS_Z]
+        return self._sv[S_Z]
 
     def describe(self) -> dict:
         d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,

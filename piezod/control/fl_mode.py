@@ -118,7 +118,7 @@ def damping_gains(phi: np.ndarray, gam: np.ndarray, omega_rad_s: float, zeta_clo
     return float(k[0]), float(k[1])
 
 
-@nb.njit(cache=True)
+@kernels.loop_kernel
 def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
     """One tick of the FL law with the mode compensated; returns Δx [V]. See the module docstring.
 
@@ -264,6 +264,7 @@ class ModeCompensation:
         self.vecs[V_GAMF] = gamf
         self.rest = disc.rest.copy()
         self.s = np.zeros(MS_N)
+        self.s_floats = memoryview(self.s).cast("B").cast("d")  # read per tick as Python floats
         self.hist = np.zeros((3, disc.m + 2))
 
     def reset(self, z0: float, x0_v: float, y0_nm: float) -> None:

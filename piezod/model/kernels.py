@@ -34,6 +34,13 @@ import numpy as np
 ESCAPE_FACTOR = 1e6
 MAX_SUBSTEPS_PER_SAMPLE = 200_000
 
+# The decorator of a kernel the servo loop calls from Python every tick. Numba's runtime (NRT)
+# wraps each array argument of a call in a 48-byte "meminfo" it mallocs and frees again, every
+# call; a kernel that allocates no array itself can be compiled without the runtime
+# (``_nrt=False``, numba's own flag for code that needs none), and then a call allocates nothing
+# (tests/unit/runtime/test_loop_allocations.py). Such a kernel cannot create arrays.
+loop_kernel = nb.njit(cache=True, _nrt=False)
+
 
 @nb.njit(cache=True, inline="always")
 def _phi1(a):
@@ -198,7 +205,7 @@ def simulate_batch_into(P, x, z_init, rtol, y_out, z_out, escape_out):
         escape_out[j] = simulate_into(P[j], x, z_init[j], rtol, y_out[j], z_out[j])
 
 
-@nb.njit(cache=True)
+@loop_kernel
 def advance(p, z, h, rtol):
     """One observer step: z after a voltage increment h [V]; NaN if z escapes."""
     D, A, beta, gamma, n = p[2], p[3], p[4], p[5], p[6]

@@ -2,6 +2,8 @@
 
 ``wait()`` blocks until the next tick is due and returns its time t [s] (t = k·dt from the
 clock's start). ``lateness_s`` is how late the tick started; ``missed`` counts skipped ticks.
+The tick counter is a float (exact to 2**53 ticks, 14 000 years at 20 kHz): a Python int above
+256 is a new object every increment, and the loop allocates nothing per tick.
 
 * ``SteppedClock``: tick k at k·dt, at once — lockstep simulation as fast as the CPU allows,
   through the same loop code.
@@ -53,14 +55,14 @@ class SteppedClock:
     def __init__(self, dt_s: float) -> None:
         self.t0_unix = time.time()
         self.dt_s = dt_s
-        self.tick = 0
+        self.tick = 0.0
         self.lateness_s = 0.0
         self.missed = 0
         self.missed_overrun = self.missed_late_wake = self.missed_host_stall = 0
 
     def wait(self) -> float:
         t = self.tick * self.dt_s
-        self.tick += 1
+        self.tick += 1.0
         return t
 
 
@@ -68,7 +70,7 @@ class RealTimeClock:
     def __init__(self, dt_s: float, spin_us: float = 60.0) -> None:
         self.dt_s = dt_s
         self.spin_s = spin_us * 1e-6
-        self.tick = 0
+        self.tick = 0.0
         self.lateness_s = 0.0
         self.missed = 0
         self._t0 = time.perf_counter()
@@ -95,7 +97,7 @@ class RealTimeClock:
         self.lateness_s = now - deadline
         self._woke_cpu_s = time.thread_time()
         t = self.tick * dt
-        self.tick += 1
+        self.tick += 1.0
         return t
 
     def _skip(self, now: float, deadline: float, overrun: bool) -> float:

@@ -38,7 +38,7 @@ from piezod.runtime import rt
 from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock, wall_minus_perf_s
 from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
 from piezod.runtime.loop import SAFE, LoopCore, SafetyLimits
-from piezod.runtime.ring import COLUMNS, N_COLUMNS
+from piezod.runtime.ring import finish_tick
 from piezod.runtime.states import Command, Event, Fault, Refusal, State
 from piezod.runtime.supervisor import Action, Decision, Ev, Situation, step
 
@@ -55,7 +55,9 @@ CAUSE_TEXT = {CAUSE_RUN_DONE: "trajectory finished", CAUSE_AT_SAFE: "output at t
               CAUSE_STALL: "loop stalled", CAUSE_LOOP_DIED: "loop process died"}
 
 SHUTDOWN_RAMP_S = 0.5
-_COMPUTE_COL = COLUMNS.index("compute_us")
+# states the tick compares with: an enum member read from its class makes an object each time
+_FAULT, _RUNNING, _STREAMING, _STOPPING = State.FAULT, State.RUNNING, State.STREAMING, State.STOPPING
+PARENT_CHECK_TICKS = 4096.0  # every this many ticks the loop checks that the daemon still lives
 
 
 class AxisSetupError(PiezodError, RuntimeError):
@@ -148,7 +150,8 @@ class Engine:
             drv.bind_stage(name, peers)  # the sim's cross-coupling; hardware needs nothing
         self.core = self.cores[0]
         self._many = len(self.cores) > 1
-        self._row_stride = len(self.cores) * N_COLUMNS
+        self._n_axes = len(self.cores)
+        self._ring_ticks = link.ring.ticks
         for c in self.cores:
             c.safe()
         self.fault_axis = 0  # the faulted axis's index + 1 (0: the stage as a whole, or none)
@@ -164,7 +167,8 @@ class Engine:
         self.k = 0
         self.t = 0.0
         self.late_max_us = 0.0
-        self.executed = 0
+        self.executed = 0.0
+        self._parent_check_at = PARENT_CHECK_TICKS
         self._missed_seen = 0
         self._parent = os.getppid()
         self.t0_unix = getattr(clock, "t0_unix", None) or time.time()  # the clock's t = 0 when given one
@@ -315,7 +319,7 @@ class Engine:
         t = clock.wait()
         start = time.perf_counter()
         self.t = t
-        self.k = k = int(t / self.dt + 0.5)
+        self.k = k = (t / self.dt + 0.5) // 1.0  # a float, as every counter of the tick (piezod.runtime.loop)
         if link.estop_requested():
             self.decide(Ev.ESTOP, CAUSE_COMMAND_BASE + Command.ESTOP, Fault.ESTOP)
             self._publish()  # the status first: whoever sees the acknowledgement sees its effect
@@ -334,17 +338,25 @@ class Engine:
         late_us = clock.lateness_s * 1e6
         if late_us > self.late_max_us:
             self.late_max_us = late_us
+        # the per-tick loops over the axes index with small ints: a `for` over a list makes an
+        # iterator object, and the tick allocates nothing (piezod.runtime.loop)
+        n = self._n_axes
         tripped = False
-        for core in cores:
+        a = 0
+        while a < n:
+            core = cores[a]
             core.sense(k, t)
             if core.fault:
                 tripped = True
+            a += 1
         if tripped:  # the stage is one mechanism: every axis to safe in this very tick
             for core in cores:
                 if core.mode != SAFE:
                     core.safe()
-        for core in cores:
-            core.act(k, t, late_us)
+        a = 0
+        while a < n:
+            cores[a].act(k, t, late_us)
+            a += 1
         self._after_tick(tripped)
         if link.command_posted():
             rec = link.take_command()
@@ -352,24 +364,22 @@ class Engine:
                 verdict = self.on_command(rec)
                 self._publish()  # the status first: whoever sees the acknowledgement sees its effect
                 link.ack_command(verdict)
-        self.executed += 1
+        self.executed += 1.0
         compute_us = (time.perf_counter() - start) * 1e6
         ring = link.ring
-        j = (ring.seq % ring.capacity) * self._row_stride + _COMPUTE_COL
-        flat = ring.flat
-        for _ in cores:  # each axis's row of this tick: its compute time (the tick's)
-            flat[j] = compute_us
-            j += N_COLUMNS
-        ring.seq += 1  # the tick, every axis of it, published at once
+        finish_tick(self._ring_ticks, ring.seq, compute_us)  # each axis's row of this tick: the tick's compute time
+        ring.seq += 1.0  # the tick, every axis of it, published at once
         self._publish()
-        if self.executed & 4095 == 0 and os.getppid() != self._parent and not self.sit.exiting:
-            self.decide(Ev.SHUTDOWN, CAUSE_COMMAND_BASE + Command.SHUTDOWN)  # the daemon died: output to safe
+        if self.executed >= self._parent_check_at:
+            self._parent_check_at += PARENT_CHECK_TICKS
+            if os.getppid() != self._parent and not self.sit.exiting:
+                self.decide(Ev.SHUTDOWN, CAUSE_COMMAND_BASE + Command.SHUTDOWN)  # the daemon died: output to safe
 
     def _after_tick(self, tripped: bool = True) -> None:
         """tripped: a core's check failed in this tick's sense (the only place a tick sets a fault)."""
         cores = self.cores
         st = self.sit.state
-        if tripped and st is not State.FAULT:
+        if tripped and st is not _FAULT:
             for a, core in enumerate(cores):
                 if core.fault != Fault.NONE:
                     text = core.driver.last_error
@@ -377,12 +387,12 @@ class Engine:
                         self._note(f"driver ({self.axis_names[a]}): {text}" if len(cores) > 1 else f"driver: {text}")
                     self.decide(Ev.TRIP, CAUSE_FAULT, core.fault, axis=a + 1)
                     break
-        if self.sit.state is State.FAULT:
+        if self.sit.state is _FAULT:
             pass
-        elif st is State.RUNNING:
+        elif st is _RUNNING:
             if cores[0].track_done:  # every axis's reference has the same length
                 self.decide(Ev.RUN_DONE, CAUSE_RUN_DONE)
-        elif st is State.STREAMING:
+        elif st is _STREAMING:
             sp = self.link.new_setpoint()
             if sp is not None:
                 self.sp_tick = self.k
@@ -391,11 +401,11 @@ class Engine:
                     cores[a].set_hold(self.link.setpoint(a))
             elif self.k - self.sp_tick > self.stream_timeout_ticks:
                 self.decide(Ev.TRIP, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
-        for core in cores:
-            if not core.at_safe:
-                break
-        else:  # every axis at its safe output
-            if self.sit.state is State.STOPPING or self.sit.exiting:
+        a, n = 0, self._n_axes
+        while a < n and cores[a].at_safe:
+            a += 1
+        if a == n:  # every axis at its safe output
+            if self.sit.state is _STOPPING or self.sit.exiting:
                 self.decide(Ev.AT_SAFE, CAUSE_AT_SAFE)
             if self.await_safe:
                 self.await_safe = False
@@ -405,19 +415,21 @@ class Engine:
 
     def _fault(self) -> int:
         """The stage's fault: the faulted axis's, else the first axis's with one (all share a stage fault)."""
+        cores = self.cores
         if self.fault_axis:
-            return int(self.cores[self.fault_axis - 1].fault)
-        for core in self.cores:
-            if core.fault:
-                return int(core.fault)
+            return int(cores[self.fault_axis - 1].fault)
+        a, n = 0, self._n_axes
+        while a < n:  # per tick on a stage: small ints, no iterator object
+            if cores[a].fault:
+                return int(cores[a].fault)
+            a += 1
         return 0
 
     def _publish(self) -> None:
         core = self.core
-        ref = core.ref
         self.link.publish(int(self.sit.state), self._fault() if self.fault_axis or self._many else int(core.fault),
                           self.run_num, core.ref_i if self.run_num else 0,
-                          ref.size - 1 if self.run_num else 0, self.armed.run if self.armed is not None else 0,
+                          core.ref_last if self.run_num else 0, self.armed.run if self.armed is not None else 0,
                           core.x_v, self.driver.position_nm, core.setpoint_nm, self.t,
                           self.clock.missed if self.clock is not None else 0,
                           self.late_max_us, self.executed, core.ring.seq, self.fault_axis, self.cores)

@@ -333,11 +333,14 @@ class LoopSide:
         h[i[12]] = fault_axis
         if self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
             j = self._axis0
-            for c in cores:
+            a, n = 0, self.n_axes
+            while a < n:  # small ints, no iterator object: nothing allocated per tick
+                c = cores[a]
                 h[j] = c.x_v
                 h[j + 1] = c.driver.position_nm
                 h[j + 2] = c.setpoint_nm
                 j += N_AXIS_FIELDS
+                a += 1
         h[self._i_hb] = heartbeat
         h[ss] = h[ss] + 1.0  # even: done
         h[self._i_sample] = sample_seq

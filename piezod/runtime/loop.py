@@ -2,8 +2,12 @@
 write → record (docs/architecture.md, "A tick").
 
 The same ``LoopCore.tick`` runs under every clock: the stepped clock in lockstep simulation and
-tests, the real-time clock in the daemon. It allocates nothing in steady state beyond Python's
-float objects, and never touches the network, the disk or a lock.
+tests, the real-time clock in the daemon. It never touches the network, the disk or a lock, and
+allocates nothing in steady state (tests/unit/runtime/test_loop_allocations.py): Python floats
+come from the interpreter's free list, but a Python int above 256 and a numpy scalar are new
+objects, so the tick's counters and indices (tick k, the reference index, ``ticks``) are floats,
+and arrays are indexed by compiled kernels (``ref_at``, ``piezod.runtime.ring.write_row``) or
+through float64 memoryviews, never from Python with ``a[i]``.
 
 Modes (set by the daemon's state machine between ticks):
 
@@ -31,7 +35,8 @@ import numpy as np
 
 from piezod.control.base import Controller
 from piezod.driver import Driver, Reason, Status
-from piezod.runtime.ring import N_COLUMNS, SampleRing
+from piezod.model.kernels import loop_kernel
+from piezod.runtime.ring import COLUMNS, SampleRing, write_row
 from piezod.runtime.states import Fault
 
 DEFAULT_SLEW_V_PER_S = 20_000.0  # 20 V/ms: a common piezo amplifier's small-signal slew
@@ -56,6 +61,17 @@ class SafetyLimits:
     max_jump_nm: float | None = None
 
 
+_OK = Status.OK  # an enum member read from its class makes an object: read once, here
+_STATUS_CODE = tuple(float(s) for s in Status)  # the ring's read_status column, by Status
+_COMPUTE_COL = COLUMNS.index("compute_us")
+
+
+@loop_kernel
+def ref_at(ref, i):
+    """ref[i] [nm] for a float index i (the loop's counters are floats: the module docstring)."""
+    return ref[int(i)]
+
+
 class LoopCore:
     """Binds a started driver, a controller, the reference and the safety limits."""
 
@@ -69,6 +85,7 @@ class LoopCore:
         self.dt_s = float(dt_s)
         self.limits = limits
         self.ring = ring
+        self._ring_ticks = ring.ticks
         self.x_v = float(x0_v)
         self._max_step = limits.slew_v_per_s * self.dt_s
         self._lo = limits.voltage_min_v
@@ -77,10 +94,11 @@ class LoopCore:
         pl = limits.position_limits_nm
         self._pmin, self._pmax = (-math.inf, math.inf) if pl is None else pl
         self._max_err = math.inf if limits.max_error_nm is None else limits.max_error_nm
+        self._grace = limits.grace_ticks
         self._max_bad = 1 << 62 if limits.max_bad_readings is None else limits.max_bad_readings
         self._stale_max = 1 << 62 if not limits.stale_ticks else limits.stale_ticks
         self._max_jump = math.inf if limits.max_jump_nm is None else limits.max_jump_nm
-        self.ticks = 0
+        self.ticks = 0.0
         self._k0 = None
         self.fault = Fault.NONE
         self.state_code = 0
@@ -104,7 +122,8 @@ class LoopCore:
         error is judged and the recorded setpoint is NaN)."""
         self._playback = playback
         self.ref = np.ascontiguousarray(setpoints_nm, dtype=np.float64)
-        self.ref_i = 0
+        self.ref_last = float(self.ref.size - 1)
+        self.ref_i = 0.0
         self._k0 = k0
         self._step = 1
         self._tracked = 0
@@ -113,7 +132,8 @@ class LoopCore:
     def hold(self, setpoint_nm: float, restart_grace: bool = True) -> None:
         self._hold[0] = self._hold[1] = setpoint_nm
         self.ref = self._hold
-        self.ref_i = 0
+        self.ref_last = 1.0
+        self.ref_i = 0.0
         self._step = 0
         if restart_grace:
             self._tracked = 0
@@ -137,13 +157,14 @@ class LoopCore:
     @property
     def track_done(self) -> bool:
         """True once the last reference sample has been the tick's reference."""
-        return self.mode == TRACK and self.ref_i >= self.ref.size - 1
+        return self.mode == TRACK and self.ref_i >= self.ref_last
 
     @property
     def setpoint_nm(self) -> float:
         if self.mode == TRACK and self._playback:
             return math.nan  # a voltage path has no position reference
-        return float(self.ref[min(self.ref_i, self.ref.size - 1)])
+        i = self.ref_i
+        return ref_at(self.ref, i if i < self.ref_last else self.ref_last)
 
     @property
     def last_reading_nm(self) -> float:
@@ -179,7 +200,7 @@ class LoopCore:
         res = drv.read(t, dt)
         status = res.status
         y = drv.position_nm
-        if status is not Status.OK or y - y != 0.0:  # a failed read, NaN or ±inf
+        if status is not _OK or y - y != 0.0:  # a failed read, NaN or ±inf
             if status is Status.FAULT:
                 self._set_fault(Fault.DRIVER_FAULT)
             elif res.reason is Reason.SENSOR_SATURATED:
@@ -202,25 +223,26 @@ class LoopCore:
                 self._set_fault(Fault.SENSOR_OUT_OF_RANGE)
             self._y_last = y
         mode = self.mode
-        ref = self.ref
         if mode == TRACK:
             if self._k0 is None:
                 self._k0 = k
             i = k - self._k0
-            if i >= ref.size:
-                i = ref.size - 1
+            if i > self.ref_last:
+                i = self.ref_last
         else:
             i = self.ref_i
-        ym = ref[i]
+        ym = ref_at(self.ref, i)
         if mode != SAFE and not (mode == TRACK and self._playback):
-            self._tracked += 1
-            if y == y and abs(y - ym) > self._max_err and self._tracked > self.limits.grace_ticks:
+            if self._tracked <= self._grace:  # counts to the end of the grace, no further
+                self._tracked += 1
+            if y == y and abs(y - ym) > self._max_err and self._tracked > self._grace:
                 self._err_run += 1
                 if self._err_run > self.limits.max_error_ticks:
                     self._set_fault(Fault.TRACKING_ERROR)
             else:
                 self._err_run = 0
         self._y = y
+        self._ym = ym
         self._i_tick = i
         self._status = status
 
@@ -232,16 +254,16 @@ class LoopCore:
         i = self._i_tick
         x = self.x_v
         mode = self.mode
-        ref = self.ref
-        ym = ref[i]
+        last = self.ref_last
+        ym = self._ym
         if mode == TRACK and self._playback:
             self.controller.update(t, dt, y, y, y, x)  # its observer follows the applied voltage
-            u = ((ref[i + 1] if i + 1 < ref.size else ym) - x) / dt
-            self.ref_i = i + 1 if i + 1 < ref.size else ref.size - 1
+            u = ((ref_at(self.ref, i + 1.0) if i < last else ym) - x) / dt
+            self.ref_i = i + 1.0 if i < last else last
             ym = math.nan  # a voltage path has no position reference
         elif mode != SAFE:
-            u = self.controller.update(t, dt, y, ym, ref[i + 1] if i + 1 < ref.size else ym, x)
-            self.ref_i = i + self._step if i + self._step < ref.size else ref.size - 1
+            u = self.controller.update(t, dt, y, ym, ref_at(self.ref, i + 1.0) if i < last else ym, x)
+            self.ref_i = i + self._step if i + self._step <= last else last
         else:
             # the controller still sees every tick (its observer follows the applied voltage);
             # the output ramps to the safe voltage whatever it asks
@@ -263,30 +285,16 @@ class LoopCore:
                 cmd, clamped = self._lo, clamped | 1
         else:
             cmd = x
-        if drv.write(t, dt, cmd).status is Status.OK:
+        if drv.write(t, dt, cmd).status is _OK:
             self.x_v = cmd
-        r = self.ring
-        f = r.flat
-        j = ((r.seq % r.capacity) * self._n_axes + self.axis) * N_COLUMNS  # columns: piezod.runtime.ring.COLUMNS
-        f[j] = k
-        f[j + 1] = t
-        f[j + 2] = drv.measured_at_s
-        f[j + 3] = ym
-        f[j + 4] = y
-        f[j + 5] = self.x_v
-        f[j + 6] = u
-        f[j + 7] = self.controller.z
-        f[j + 8] = self._status
-        f[j + 9] = clamped
-        f[j + 10] = lateness_us
-        f[j + 12] = self.state_code
-        f[j + 13] = self.run_code
-        self.ticks += 1
+        write_row(self._ring_ticks, self.ring.seq, self.axis, k, t, drv.measured_at_s, ym, y, self.x_v, u,
+                  self.controller.z, _STATUS_CODE[self._status], clamped, lateness_us, self.state_code, self.run_code)
+        self.ticks += 1.0
 
     def commit(self, compute_us: float = 0.0, publish: bool = True) -> None:
         """Finish the row written by ``tick`` (its compute time) and, unless a stage publishes the
         tick itself once every axis has its row, publish it (seq + 1)."""
         r = self.ring
-        r.flat[((r.seq % r.capacity) * self._n_axes + self.axis) * N_COLUMNS + 11] = compute_us
+        r.ticks[int(r.seq) % r.capacity, self.axis, _COMPUTE_COL] = compute_us
         if publish:
-            r.seq += 1
+            r.seq += 1.0

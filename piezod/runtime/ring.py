@@ -1,11 +1,14 @@
 """A preallocated ring of per-tick samples: the loop writes, consumers (telemetry, run log,
 metrics) read by sequence number. One float64 block of shape (capacity, columns), written by the
-loop through a flat memoryview (the cheapest per-item store Python has); nothing is allocated per
-push."""
+loop's compiled ``write_row`` and ``finish_tick`` (numba, without its runtime: a call allocates
+nothing); ``seq`` is a float (exact to 2**53 ticks) for the same reason: a Python int above 256
+is a new object every increment."""
 
 from __future__ import annotations
 
 import numpy as np
+
+from piezod.model.kernels import loop_kernel
 
 COLUMNS = (
     "tick",  # the tick number (exact in float64 up to 2**53)
@@ -38,7 +41,7 @@ class SampleRing:
         """buffer: memory to place the block in (shared memory between processes), or None."""
         self.capacity = int(capacity)
         self.n_axes = int(n_axes)
-        self.seq = 0
+        self.seq = 0.0  # ticks pushed since creation (a float: see the module docstring)
         shape = (self.capacity * self.n_axes, N_COLUMNS)
         if buffer is None:
             self.block = np.zeros(shape)
@@ -53,8 +56,38 @@ class SampleRing:
 
     def columns(self, start_seq: int | None = None, axis: int = 0) -> dict[str, np.ndarray]:
         """Copies of one axis's samples from start_seq (default: the oldest kept) to the newest."""
-        end = self.seq
+        end = int(self.seq)
         first = max(end - self.capacity, 0)
         start = first if start_seq is None else max(start_seq, first)
         rows = self.ticks[np.arange(start, end) % self.capacity, axis]
         return {name: rows[:, i].astype(_INTEGER.get(name, np.float64)) for i, name in enumerate(COLUMNS)}
+
+
+@loop_kernel
+def write_row(ticks, seq, axis, k, t_s, measured_at_s, setpoint_nm, position_nm, voltage_v, u_v_per_s, z,
+              read_status, clamped, lateness_us, state, run):
+    """Axis ``axis``'s sample of tick ``seq`` (not yet published), every column but compute_us.
+    ticks: ``SampleRing.ticks``."""
+    r = ticks[int(seq) % ticks.shape[0], axis]
+    r[0] = k
+    r[1] = t_s
+    r[2] = measured_at_s
+    r[3] = setpoint_nm
+    r[4] = position_nm
+    r[5] = voltage_v
+    r[6] = u_v_per_s
+    r[7] = z
+    r[8] = read_status
+    r[9] = clamped
+    r[10] = lateness_us
+    r[12] = state
+    r[13] = run
+
+
+@loop_kernel
+def finish_tick(ticks, seq, compute_us):
+    """The tick's compute time [µs] in every axis's row of tick ``seq``; the caller then publishes
+    the tick (seq + 1)."""
+    row = ticks[int(seq) % ticks.shape[0]]
+    for a in range(row.shape[0]):
+        row[a, 11] = compute_us

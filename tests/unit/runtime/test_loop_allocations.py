@@ -1,8 +1,15 @@
-"""The loop's steady state should allocate nothing (it does not yet: the mark below): the
-engine's tick (read, sensor checks, reference, FL, clamp, write, ring row, status) over the real
-sim driver, traced by tracemalloc for thousands of ticks of a run, leaves no memory behind and
-allocates no block per tick — so the collector, which the loop process disables after freezing
-what set-up made, has nothing to collect."""
+"""The loop's steady state allocates nothing: the engine's tick (read, sensor checks, reference,
+FL, clamp, write, ring row, status) over the real sim driver, traced by tracemalloc for
+thousands of ticks of a run, allocates no block — not even for the length of a tick — and leaves
+nothing behind, so the collector, which the loop process disables after freezing what set-up
+made, has nothing to collect. At 10 and 20 kHz, and on a two-axis stage whose sims are
+cross-coupled (its loops over the axes).
+
+What this needed (piezod.runtime.loop's docstring): the kernels compiled without numba's runtime
+(a call wrapped each array argument in a 48-byte record), the tick's counters as floats (an int
+above 256 is a new object), arrays read by kernels or float memoryviews (``a[i]`` makes a numpy
+scalar), no ``for`` over a list, ``min`` or enum member read from its class on the tick path,
+and the sim's noise drawn in compiled code (piezod_sim/noise.py)."""
 
 from __future__ import annotations
 
@@ -13,16 +20,13 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from piezod.config import DaemonConfig
+from piezod.config import DaemonConfig, axis_configs
 from piezod.driver import create_driver
 from piezod.model.profile import load_profile
 from piezod.runtime.clock import SteppedClock
 from piezod.runtime.engine import Engine, build_controller
 from piezod.runtime.link import CommandRecord, Link
 from piezod.runtime.states import Command, State
-
-RATE = 10_000.0
-DT = 1.0 / RATE
 
 
 def traced(tick, n: int) -> tuple[int, int]:
@@ -41,26 +45,51 @@ def traced(tick, n: int) -> tuple[int, int]:
     return memory()[0] - start, worst
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 19, open: a running tick holds ~290-340 B for a moment and leaves ~200 B per 20 000 ticks "
-    "(fl_step's boxed return and numba's dispatch, Python floats around the kernels); the whole tick as "
-    "one compiled call is the fix. strict: once it passes, this mark must go"))
-def test_a_running_tick_allocates_nothing_in_steady_state():
-    cfg = DaemonConfig(rate_hz=RATE, realtime={"clock": "stepped"}, safety={"max_error_nm": None})
-    profile = load_profile("lab-plate")
-    link = Link(1 << 14, in_process=True, ref_samples=100_000)
-    driver = create_driver("sim")
-    driver.open({"sensor": {"seed": 3}})
-    driver.start()
+def build(rate_hz: float, axes: dict | None):
+    """An engine over real sim drivers (one, or one per axis of a stage), stepped."""
+    data = {"rate_hz": rate_hz, "realtime": {"clock": "stepped"}, "safety": {"max_error_nm": None}}
+    if axes:
+        data.update(stage="st", axes=axes)
+    cfg = DaemonConfig.model_validate(data)
+    named = axis_configs(cfg)
+    link = Link(1 << 14, in_process=True, ref_samples=250_000, n_axes=len(named))
+    drivers, ctls, profiles = [], [], []
+    for _, acfg in named:
+        drv = create_driver("sim")
+        drv.open({"sensor": {"seed": 3}, **acfg.driver_config})
+        drv.start()
+        profile = load_profile("lab-plate")
+        drivers.append(drv)
+        profiles.append(profile)
+        ctls.append(build_controller(acfg, profile, 1.0 / rate_hz))
+    engine = Engine(cfg, link.loop_side(), drivers, ctls, profiles, SteppedClock(1.0 / rate_hz),
+                    notes=lambda text: None)
+    return engine, link, drivers
+
+
+STAGE = {"x": {"driver": "sim", "driver_config": {"coupling": {"y": 0.01}}},
+         "y": {"driver": "sim", "driver_config": {"coupling": {"x": -0.01}}}}
+
+
+@pytest.mark.parametrize(("rate_hz", "axes"), [(10_000.0, None), (20_000.0, None), (10_000.0, STAGE)],
+                         ids=["10kHz", "20kHz", "stage-of-2-coupled"])
+def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes):
+    engine, link, drivers = build(rate_hz, axes)
     try:
-        engine = Engine(cfg, link.loop_side(), driver, build_controller(cfg, profile, DT), profile,
-                        SteppedClock(DT), notes=lambda text: None)
-        ref = 40.0 + 30.0 * np.sin(2 * np.pi * 50.0 * np.arange(60_000) * DT)  # 6 s, a run in steady state
+        dt = 1.0 / rate_hz
+        n = int(12.0 * rate_hz)  # 12 s: a run in steady state for every window below
+        ref = 40.0 + 30.0 * np.sin(2 * np.pi * 50.0 * np.arange(n) * dt)
         d = link.daemon
-        seq = d.post(CommandRecord(Command.RUN, 1, d.write_reference(ref), ref.size))
+        half = d.write_reference(ref)
+        if axes:
+            d.write_reference(0.5 * ref, axis=1)
+        seq = d.post(CommandRecord(Command.RUN, 1, half, ref.size))
         while d.answered(seq) is None:
             engine.tick_once()
-        for _ in range(3000):  # warm up: numba's kernels compiled, every branch of the tick taken
+        # warm up: numba's kernels compiled, every branch of the tick taken, and the interpreter's free
+        # lists (the floats and argument tuples it keeps for reuse) grown to what the tick needs: without
+        # this a window still sees a tuple or two made once, that then stays on its free list
+        for _ in range(60_000):
             engine.tick_once()
         assert link.daemon.status().state == int(State.RUNNING)
         gc.collect()
@@ -73,17 +102,19 @@ def test_a_running_tick_allocates_nothing_in_steady_state():
                 engine.tick_once()
             # the measurement's own allocations (its tuples and ints) are measured on a tick that does nothing
             noop_left, noop_peak = traced(lambda: None, 2000)
+            first_left, first_peak = traced(engine.tick_once, 20_000)
             left, peak = traced(engine.tick_once, 20_000)
         finally:
             tracemalloc.stop()
             gc.callbacks.remove(cb)
             gc.unfreeze()
-        print(f"\ntraced over 20 000 ticks: {left} B left, {peak} B the most one tick held "
-              f"(a tick that does nothing: {noop_left} B, {noop_peak} B)")
+        print(f"\ntraced, 2 windows of 20 000 ticks: {first_left}/{left} B left, {first_peak}/{peak} B the most one "
+              f"tick held (a tick that does nothing: {noop_left} B, {noop_peak} B)")
         assert link.daemon.status().state == int(State.RUNNING)
-        assert left <= noop_left  # 20 000 ticks leave nothing behind
-        assert peak <= noop_peak  # and no tick allocates, even for a moment
-        assert collections == []  # nothing made garbage for the collector to collect
+        assert max(first_peak, peak) <= noop_peak  # no tick allocates, even for a moment
+        assert max(first_left, left) <= noop_left  # 20 000 ticks leave nothing behind
+        assert collections == []  # the collector (enabled here) never ran: nothing was made for it
     finally:
-        driver.close()
+        for drv in drivers:
+            drv.close()
         link.close()
