@@ -27,6 +27,10 @@ Each tick:
    exact model; g is floored at ½αk where it would approach zero (only possible outside class I).
    u = Δx/T.
 
+Missed ticks (the loop's clock skipped deadlines: G periods since the last call) are run through
+with the time that passed: the lag and the delay line over G periods, and the error against the
+displacement the last write aimed at (``fl_step``; docs/control.md#when-the-loop-misses-ticks).
+
 A profile with ``dynamics.mode`` (a stage's mechanical mode, spec 2) selects another kernel at
 construction, ``piezod.control.fl_mode.fl_mode_step``: the mode is compensated by an internal
 model (docs/control.md#a-stage-with-a-mechanical-mode). Without a mode this module's ``fl_step``
@@ -53,9 +57,10 @@ from piezod.model import kernels
 from piezod.model.profile import Profile
 
 # constants c[...]
-C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, N_C = range(9)
+C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, C_DT, N_C = range(10)
 # state s[...]
-S_Z, S_XOBS, S_ENV, S_HEAD, S_D, N_S = range(6)
+S_Z, S_XOBS, S_ENV, S_HEAD, S_D, S_TLAST, S_AIM, N_S = range(8)
+MAX_GAP_TICKS = 1_000_000.0  # a stall longer than this (100 s at 10 kHz): the lag has long settled
 
 DEFAULT_LAMBDA_DT = 0.5
 
@@ -77,8 +82,16 @@ def noise_floor_nm(sensor_noise_nm: float, lambda_dt: float) -> float:
 
 
 @kernels.loop_kernel
-def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
-    """One tick of the discrete FL law; returns Δx [V]. See the module docstring."""
+def fl_step(p, c, s, hist, y, ym, ym_next, x_applied, t_s):
+    """One tick of the discrete FL law at time t_s [s]; returns Δx [V]. See the module docstring.
+
+    Missed ticks (t_s − the last call's t_s = G periods, G > 1): the voltage written last was held
+    over them, so the lag model runs G periods under it (env = F + (env_prev − F)·a_T^G) and the
+    delay line gets an entry for each missed tick, so that "the reading of L ago" still means L
+    ago. The reference moved over the missed ticks without the law: the error is taken against
+    the displacement the last write aimed at (its y_m(t + T)), not against y_m now, so that the
+    law meets the reference's motion as the feed-forward it is on every other tick rather than as
+    an error to decay at λ — a missed tick costs its own sample, not the λT-decay after it."""
     ky = c[C_KY]
     kz = c[C_KZ]
     rtol = c[C_RTOL]
@@ -93,24 +106,44 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied):
     env_prev = s[S_ENV]
     R = hist.shape[1]
     head = int(s[S_HEAD])
+    a_t = c[C_AT]
+    b = c[C_AR]
+    gap = 1.0
+    t_last = s[S_TLAST]
+    if t_last == t_last:
+        g = math.floor((t_s - t_last) / c[C_DT] + 0.5)
+        if g > 1.0:
+            gap = min(g, MAX_GAP_TICKS)
+    s[S_TLAST] = t_s
+    if gap > 1.0:
+        pushes = int(min(gap - 1.0, float(R)))  # older entries than the delay line holds are overwritten anyway
+        skipped = gap - 1.0 - pushes
+        if skipped > 0.0:  # the lag over the missed ticks that leave no entry
+            env_prev = F + (env_prev - F) * a_t ** skipped
+        for _ in range(pushes):  # the missed ticks: F held, the lag moving on
+            hist[0, head % R] = F
+            hist[1, head % R] = env_prev
+            env_prev = F + (env_prev - F) * a_t
+            head += 1
     hist[0, head % R] = F
     hist[1, head % R] = env_prev
     j = (head - int(c[C_M])) % R
-    b = c[C_AR]
     pred = hist[0, j] + (hist[1, j] - hist[0, j]) * b  # what the sensor should read now
     now_r = F + (env_prev - F) * b  # the model's displacement at t − r
-    env = F + (env_prev - F) * c[C_AT]  # … and at t
+    env = F + (env_prev - F) * a_t  # … and at t
     if y == y:
         d = y - pred
         s[S_D] = d
     else:
         d = s[S_D]
-    e = now_r + d - ym
+    aim = s[S_AIM]
+    e = now_r + d - (aim if gap > 1.0 and aim == aim else ym)
     env_des = ym_next - d + (1.0 - c[C_LAMDT]) * e
     f_des = (env_des - b * env) / (1.0 - b)
     dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[C_GFLOOR], rtol)
     s[S_ENV] = env
     s[S_HEAD] = head + 1
+    s[S_AIM] = ym_next
     return dx
 
 
@@ -167,6 +200,7 @@ class FeedbackLinearization(Controller):
         self._c[C_RTOL] = 1e-8
         self._c[C_KY] = p.alpha * p.k
         self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
+        self._c[C_DT] = dt_s
         self._s = np.zeros(N_S)
         self._sv = memoryview(self._s).cast("B").cast("d")  # z read as a Python float, not a numpy scalar
         self._hist = np.zeros((2, int(m) + 2))
@@ -188,7 +222,7 @@ class FeedbackLinearization(Controller):
             raise ControllerConfigError(f"the controller was built for dt = {self.dt_s} s, the loop runs {dt_s} s")
         z0 = self.profile.z_init
         f0 = self._c[C_KY] * x0_v + self._c[C_KZ] * z0
-        self._s[:] = (z0, x0_v, f0, 0.0, (y0_nm - f0) if math.isfinite(y0_nm) else 0.0)
+        self._s[:] = (z0, x0_v, f0, 0.0, (y0_nm - f0) if math.isfinite(y0_nm) else 0.0, math.nan, math.nan)
         self._hist[0, :] = f0
         self._hist[1, :] = f0
         if self._mode is not None:
@@ -199,7 +233,7 @@ class FeedbackLinearization(Controller):
             m = self._mode
             return fl_mode_step(self._p, m.c, m.s, m.mats, m.vecs, m.hist, y_nm, ym_nm, ym_next_nm,
                                 x_applied_v, t_s) / dt_s
-        return fl_step(self._p, self._c, self._s, self._hist, y_nm, ym_nm, ym_next_nm, x_applied_v) / dt_s
+        return fl_step(self._p, self._c, self._s, self._hist, y_nm, ym_nm, ym_next_nm, x_applied_v, t_s) / dt_s
 
     @property
     def z(self) -> float:

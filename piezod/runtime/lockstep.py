@@ -7,6 +7,7 @@ under the real-time clock.
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 
 from piezod.control.base import Controller
 from piezod.control.record import RunRecord
@@ -42,9 +43,14 @@ def reference_offset_s(profile: Profile, dt_s: float) -> float:
 
 def run_lockstep(driver: Driver, controller: Controller, trajectory: Trajectory, profile: Profile,
                  rate_hz: float, slew_v_per_s: float = DEFAULT_SLEW_V_PER_S,
-                 position_limits_nm: tuple[float, float] | None = None) -> RunRecord:
+                 position_limits_nm: tuple[float, float] | None = None,
+                 skip_ticks: Collection[int] = ()) -> RunRecord:
     """Validate the trajectory, then run it on a started driver tick by tick: the reference is the
-    very array validation checked (sampled where the loop takes it, the profile's dynamics known)."""
+    very array validation checked (sampled where the loop takes it, the profile's dynamics known).
+
+    skip_ticks: ticks not run, as a deadline the daemon's real-time clock missed: the clock goes on,
+    the driver and the controller next see the tick after, the voltage held meanwhile, and the
+    record has no row for them (what a miss does to tracking, reproducibly)."""
     dt = 1.0 / rate_hz
     limits = trajectory_limits(profile, dt, slew_v_per_s, position_limits_nm)
     ym = validate(trajectory, limits)
@@ -58,7 +64,11 @@ def run_lockstep(driver: Driver, controller: Controller, trajectory: Trajectory,
     ring = SampleRing(n_ticks)
     core = LoopCore(driver, controller, ym, dt, safety, ring, x0_v=x0)
     clock = SteppedClock(dt)
+    skip = frozenset(skip_ticks)
     for k in range(n_ticks):
-        core.tick(k, clock.wait())
+        t = clock.wait()
+        if k in skip:
+            continue
+        core.tick(k, t)
         core.commit()
     return RunRecord(columns=ring.columns(), dt_s=dt, trajectory=trajectory, controller=controller.describe())

@@ -11,6 +11,13 @@ from round to round:
 * ``logging off``: the same without run logging;
 * ``no subscriber``: the same with logging on and nothing subscribed to telemetry.
 
+Tracking (per rate, after the windows): TRACK_ROUNDS runs of the trapezoid for TRACK_S in the daemon
+(all on, the same core), against the same trajectory in lockstep on the same sim (no deadline
+can be missed there): the run's RMS error from the run index (``metrics.rms_error_nm``, from
+20 ms on), the ratio to lockstep, the ticks missed in the run, and the error peaks of the
+sample right after a missed tick — the worst after a single missed tick, the worst after any
+gap, with the gap — next to the worst peak of any other sample.
+
 Figures: missed deadlines per window and by class (overrun / late wake / host stall, docs/daemon.md
 #missed-deadlines), p50/p99/max lateness of the ticks that ran; medians over the rounds, and the
 ratio of each case's missed-deadline rate to the clock alone's in the same round (median of the
@@ -43,6 +50,11 @@ CASES = ("clock alone", "loop, all on", "logging off", "no subscriber")
 CPU = max(os.sched_getaffinity(0))
 REALTIME = {"cpu": CPU, "lock_memory": True, "spin_us": 10_000}  # a dedicated core: spin the whole period
 SETTLE_S = 1.0
+TRACK_S = 4.0
+TRACK_ROUNDS = 3
+POS, SP, TICK = COLUMNS.index("position_nm"), COLUMNS.index("setpoint_nm"), COLUMNS.index("tick")
+RUN_COL = COLUMNS.index("run")
+TRAPEZOID = {"kind": "trapezoid"}
 
 
 def clock_alone(rate_hz: float, seconds: float) -> dict:
@@ -95,6 +107,80 @@ def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool,
     return figures(late, seq1 - seq0, missed1 - missed0, [b - a for a, b in zip(cls0, cls1, strict=True)], seconds)
 
 
+def lockstep_rms(rate_hz: float, seconds: float) -> float:
+    """The same trapezoid in lockstep on the daemon's sim (its default config): RMS from 20 ms on."""
+    from piezod.control import make_controller
+    from piezod.control.trajectory import from_spec
+    from piezod.model.profile import load_profile
+    from piezod.runtime.lockstep import run_lockstep
+    from piezod.testing import started
+    from piezod_sim import SimDriver
+
+    profile = load_profile("lab-plate")
+    c = run_lockstep(started(SimDriver(), {}), make_controller("fl", profile, 1 / rate_hz),
+                     from_spec({**TRAPEZOID, "duration_s": seconds}), profile, rate_hz).columns
+    m = c["t_s"] >= 0.02
+    return float(np.sqrt(np.mean((c["position_nm"][m] - c["setpoint_nm"][m]) ** 2)))
+
+
+def tracking_run(rate_hz: float, seconds: float, port: int, runs_dir: str) -> dict:
+    """One trapezoid run in the daemon (logging on, a subscriber): its index metrics and what the
+    missed ticks did to the samples right after them."""
+    from piezod.runs import runs
+
+    cfg = DaemonConfig.model_validate({
+        "axis": f"track{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 10,
+        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "runs_dir": runs_dir, "realtime": REALTIME,
+        "safety": {"max_error_nm": None, "max_gap_s": 5.0}, "supervision": {"loop_dead_s": 10.0},
+    })
+    d = Daemon(cfg)
+    d.start()
+    th = threading.Thread(target=d.serve, daemon=True)
+    th.start()
+    client = Client(cfg.axis, connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        client.on_telemetry(lambda b: None)
+        link = d.link.daemon
+        seq0 = link.sample_seq()
+        run_id = d.submit_run({**TRAPEZOID, "duration_s": seconds})["run_id"]
+        deadline = time.monotonic() + seconds + 30
+        entry = None
+        while time.monotonic() < deadline:  # a bench may poll: the run, then its figures in the index
+            got = [r for r in runs(cfg.axis, runs_dir) if r.get("run_id") == run_id and r.get("metrics")]
+            if got:
+                entry = got[0]
+                break
+            time.sleep(0.2)
+        rows = link.rows(seq0, link.sample_seq())
+    finally:
+        client.close()
+        d.stop_event.set()
+        th.join(timeout=10)
+    if entry is None:
+        raise RuntimeError(f"bench_servo: run {run_id} has no figures in the index after {seconds + 30:g} s")
+    run_num = rows[:, RUN_COL].max()
+    rows = rows[rows[:, RUN_COL] == run_num]
+    ticks = rows[:, TICK]
+    err = np.abs(rows[:, POS] - rows[:, SP])
+    t = (ticks - ticks[0]) / rate_hz
+    gaps = np.diff(ticks)  # 1: no tick missed before the next sample
+    after = np.nonzero(gaps > 1)[0] + 1  # samples right after missed ticks
+    settled = t >= 0.02
+    single = [i for i in after if gaps[i - 1] == 2 and settled[i]]
+    every = [i for i in after if settled[i]]
+    rest = np.ones(err.size, bool)
+    rest[after] = False
+    rest &= settled
+    worst_single = max(single, key=lambda i: err[i], default=None)
+    worst_any = max(every, key=lambda i: err[i], default=None)
+    return {"rms_nm": entry["metrics"]["rms_error_nm"], "ticks": int(ticks.size),
+            "missed": int((gaps - 1).sum()), "gaps": int(after.size),
+            "worst_after_single_miss_nm": None if worst_single is None else float(err[worst_single]),
+            "worst_after_any_miss_nm": None if worst_any is None else float(err[worst_any]),
+            "worst_gap_ticks": None if worst_any is None else int(gaps[worst_any - 1] - 1),
+            "worst_other_nm": float(err[rest].max()) if rest.any() else None}
+
+
 def med(xs) -> float:
     xs = list(xs)
     return statistics.median(xs) if xs else float("nan")
@@ -106,6 +192,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--window", type=float, default=4.0, help="seconds per window")
     ap.add_argument("--rates", default="10000,20000")
     ap.add_argument("--json", action="store_true", help="one JSON object keyed by rate")
+    ap.add_argument("--track-rounds", type=int, default=TRACK_ROUNDS, help="trapezoid runs per rate (0: none)")
+    ap.add_argument("--track-s", type=float, default=TRACK_S, help="seconds per trapezoid run")
     args = ap.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     port = 29400 + os.getpid() % 500
@@ -140,9 +228,29 @@ def main(argv: list[str] | None = None) -> None:
         logging_ratio = [a["missed_pct"] / b["missed_pct"] for a, b in
                          zip((g["loop, all on"] for g in rounds), (g["logging off"] for g in rounds), strict=True)
                          if b["missed_pct"] > 0]
+        tracking = None
+        if args.track_rounds > 0:
+            base = lockstep_rms(rate, args.track_s)
+            tr = []
+            for _ in range(args.track_rounds):
+                tr.append(tracking_run(rate, args.track_s, port, runs_dir))
+                port += 1
+
+            def worst(key, tr=tr):
+                vals = [x[key] for x in tr if x[key] is not None]
+                return max(vals) if vals else None
+
+            tracking = {"lockstep_rms_nm": base, "rms_nm": [x["rms_nm"] for x in tr],
+                        "rms_ratio_to_lockstep": med(x["rms_nm"] / base for x in tr),
+                        "missed": [x["missed"] for x in tr], "gaps": [x["gaps"] for x in tr],
+                        "worst_after_single_miss_nm": worst("worst_after_single_miss_nm"),
+                        "worst_after_any_miss_nm": worst("worst_after_any_miss_nm"),
+                        "worst_gap_ticks": worst("worst_gap_ticks"), "worst_other_nm": worst("worst_other_nm"),
+                        "runs": tr}
         out[str(int(rate))] = {"ratio_to_floor": on["ratio_to_floor"], "p99_us": on["p99_us"],
                                "logging_on_vs_off": med(logging_ratio) if logging_ratio else None,
-                               "cpu": CPU, "rounds": args.rounds, "window_s": args.window, "cases": summary}
+                               "cpu": CPU, "rounds": args.rounds, "window_s": args.window, "cases": summary,
+                               "tracking": tracking}
         if not args.json:
             print(f"bench_servo: {rate:g} Hz, dedicated CPU {CPU} (spinning), {args.rounds} rounds x "
                   f"{args.window:g} s windows per case, interleaved; medians over rounds")
@@ -157,6 +265,17 @@ def main(argv: list[str] | None = None) -> None:
             lr = out[str(int(rate))]["logging_on_vs_off"]
             print(f"  logging on vs off (per round, median): {lr:.2f}x" if lr is not None else
                   "  logging on vs off: no misses either way", flush=True)
+            if tracking is not None:
+                def nm(v):
+                    return "none" if v is None else f"{v:.2f} nm"
+                print(f"  tracking, trapezoid {args.track_s:g} s x {args.track_rounds} runs (all on): RMS "
+                      f"{', '.join(f'{x:.3f}' for x in tracking['rms_nm'])} nm (index metrics) vs lockstep "
+                      f"{tracking['lockstep_rms_nm']:.3f} nm: {tracking['rms_ratio_to_lockstep']:.2f}x (median); "
+                      f"missed ticks per run {tracking['missed']} in {tracking['gaps']} gaps")
+                print(f"  error right after a missed tick: worst after a single miss "
+                      f"{nm(tracking['worst_after_single_miss_nm'])}, after any gap "
+                      f"{nm(tracking['worst_after_any_miss_nm'])} (a gap of {tracking['worst_gap_ticks']} ticks); "
+                      f"worst of every other sample {nm(tracking['worst_other_nm'])}", flush=True)
     shutil.rmtree(runs_dir, ignore_errors=True)
     if args.json:
         print(json.dumps(out, indent=1))

@@ -102,7 +102,7 @@ def test_no_mode_runs_the_static_kernel_bit_for_bit():
         for _ in range(300):
             y, ym, ymn = rng.normal(0, 50, 3)
             u = c.update(0.0, 1e-4, y, ym, ymn, x)
-            assert u == fl_step(p, cc, s, h, y, ym, ymn, x) / 1e-4
+            assert u == fl_step(p, cc, s, h, y, ym, ymn, x, 0.0) / 1e-4
             x = float(np.clip(x + u * 1e-4, -10, 10))
         assert c.describe().get("mode") is None
 
