@@ -1,6 +1,6 @@
 """make bench: the servo loop against the machine's floor, A/B in interleaved windows — at 10 kHz
 and 20 kHz, on a dedicated core (the loop pinned to the last CPU at normal priority, spinning the
-whole period; every thread of the daemon kept off it).
+whole period; every thread of the daemon, the subscriber and this bench kept off it).
 
 Per rate, ROUNDS rounds; in each round, one WINDOW_S window of each case, in an order that rotates
 from round to round:
@@ -195,6 +195,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--track-rounds", type=int, default=TRACK_ROUNDS, help="trapezoid runs per rate (0: none)")
     ap.add_argument("--track-s", type=float, default=TRACK_S, help="seconds per trapezoid run")
     args = ap.parse_args(argv)
+    # a dedicated core has nothing else on it: this process (the daemon's threads, the subscriber, the
+    # bench itself) and everything it starts stays off it; the loop and the clock alone pin themselves there
+    others = set(os.sched_getaffinity(0)) - {CPU}
+    if others:
+        os.sched_setaffinity(0, others)
     rates = [float(r) for r in args.rates.split(",")]
     port = 29400 + os.getpid() % 500
     out: dict[str, dict] = {}
