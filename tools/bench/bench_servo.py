@@ -15,8 +15,9 @@ Tracking (per rate, after the windows): TRACK_ROUNDS runs of the trapezoid for T
 (all on, the same core), against the same trajectory in lockstep on the same sim (no deadline
 can be missed there): the run's RMS error from the run index (``metrics.rms_error_nm``, from
 20 ms on), the ratio to lockstep, the ticks missed in the run, and the error peaks of the
-sample right after a missed tick — the worst after a single missed tick, the worst after any
-gap, with the gap — next to the worst peak of any other sample.
+sample right after a missed tick — the worst after a single missed tick with no other gap in the
+ISOLATED_TICKS before it (shown: its tick, the reference's motion there, the samples after it),
+the worst after any gap, with the gap — next to the worst peak of any other sample.
 
 Figures: missed deadlines per window and by class (overrun / late wake / host stall, docs/daemon.md
 #missed-deadlines), p50/p99/max lateness of the ticks that ran; medians over the rounds, and the
@@ -52,6 +53,7 @@ REALTIME = {"cpu": CPU, "lock_memory": True, "spin_us": 10_000}  # a dedicated c
 SETTLE_S = 1.0
 TRACK_S = 4.0
 TRACK_ROUNDS = 3
+ISOLATED_TICKS = 20
 POS, SP, TICK = COLUMNS.index("position_nm"), COLUMNS.index("setpoint_nm"), COLUMNS.index("tick")
 RUN_COL = COLUMNS.index("run")
 TRAPEZOID = {"kind": "trapezoid"}
@@ -166,16 +168,27 @@ def tracking_run(rate_hz: float, seconds: float, port: int, runs_dir: str) -> di
     gaps = np.diff(ticks)  # 1: no tick missed before the next sample
     after = np.nonzero(gaps > 1)[0] + 1  # samples right after missed ticks
     settled = t >= 0.02
-    single = [i for i in after if gaps[i - 1] == 2 and settled[i]]
+    # a single missed tick on its own: no other gap in the ISOLATED_TICKS before it (the error then
+    # is that one tick's alone), and the run settled
+    prev_end = np.concatenate([[-np.inf], ticks[after][:-1]])
+    isolated = [i for i, pe in zip(after, prev_end, strict=True)
+                if gaps[i - 1] == 2 and settled[i] and ticks[i] - pe >= ISOLATED_TICKS]
     every = [i for i in after if settled[i]]
     rest = np.ones(err.size, bool)
     rest[after] = False
     rest &= settled
-    worst_single = max(single, key=lambda i: err[i], default=None)
+    worst_single = max(isolated, key=lambda i: err[i], default=None)
     worst_any = max(every, key=lambda i: err[i], default=None)
+    shown = None
+    if worst_single is not None:
+        i = worst_single
+        shown = {"tick": int(ticks[i]), "t_s": float(t[i]), "error_nm": float(rows[i, POS] - rows[i, SP]),
+                 "reference_step_nm": float(abs(rows[i, SP] - rows[i - 1, SP]) / 2),  # one tick's motion
+                 "next_errors_nm": [float(x) for x in (rows[i + 1:i + 4, POS] - rows[i + 1:i + 4, SP])]}
     return {"rms_nm": entry["metrics"]["rms_error_nm"], "ticks": int(ticks.size),
-            "missed": int((gaps - 1).sum()), "gaps": int(after.size),
+            "missed": int((gaps - 1).sum()), "gaps": int(after.size), "isolated_single_misses": len(isolated),
             "worst_after_single_miss_nm": None if worst_single is None else float(err[worst_single]),
+            "worst_single_miss": shown,
             "worst_after_any_miss_nm": None if worst_any is None else float(err[worst_any]),
             "worst_gap_ticks": None if worst_any is None else int(gaps[worst_any - 1] - 1),
             "worst_other_nm": float(err[rest].max()) if rest.any() else None}
@@ -249,6 +262,9 @@ def main(argv: list[str] | None = None) -> None:
                         "rms_ratio_to_lockstep": med(x["rms_nm"] / base for x in tr),
                         "missed": [x["missed"] for x in tr], "gaps": [x["gaps"] for x in tr],
                         "worst_after_single_miss_nm": worst("worst_after_single_miss_nm"),
+                        "isolated_single_misses": [x["isolated_single_misses"] for x in tr],
+                        "worst_single_miss": max((x["worst_single_miss"] for x in tr if x["worst_single_miss"]),
+                                                 key=lambda w: abs(w["error_nm"]), default=None),
                         "worst_after_any_miss_nm": worst("worst_after_any_miss_nm"),
                         "worst_gap_ticks": worst("worst_gap_ticks"), "worst_other_nm": worst("worst_other_nm"),
                         "runs": tr}
@@ -277,6 +293,13 @@ def main(argv: list[str] | None = None) -> None:
                       f"{', '.join(f'{x:.3f}' for x in tracking['rms_nm'])} nm (index metrics) vs lockstep "
                       f"{tracking['lockstep_rms_nm']:.3f} nm: {tracking['rms_ratio_to_lockstep']:.2f}x (median); "
                       f"missed ticks per run {tracking['missed']} in {tracking['gaps']} gaps")
+                w = tracking["worst_single_miss"]
+                if w is not None:
+                    print(f"  worst single missed tick (none other in the {ISOLATED_TICKS} ticks before; "
+                          f"{sum(tracking['isolated_single_misses'])} such): tick {w['tick']} ({w['t_s'] * 1e3:.2f} ms "
+                          f"into the run), error {w['error_nm']:+.2f} nm with the reference moving "
+                          f"{w['reference_step_nm']:.2f} nm a tick there; the next samples "
+                          f"{', '.join(f'{x:+.2f}' for x in w['next_errors_nm'])} nm")
                 print(f"  error right after a missed tick: worst after a single miss "
                       f"{nm(tracking['worst_after_single_miss_nm'])}, after any gap "
                       f"{nm(tracking['worst_after_any_miss_nm'])} (a gap of {tracking['worst_gap_ticks']} ticks); "
