@@ -30,6 +30,7 @@ per-round ratios). ``--json``: one object keyed by rate ("10000", "20000"), each
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import shutil
@@ -194,6 +195,36 @@ def tracking_run(rate_hz: float, seconds: float, port: int, runs_dir: str) -> di
             "worst_other_nm": float(err[rest].max()) if rest.any() else None}
 
 
+def irqs_off(cpu: int) -> dict[str, str]:
+    """Steer every interrupt that can be moved off ``cpu`` (what a lab does for a dedicated core:
+    the kernel's ``irqaffinity=`` or /proc/irq/*/smp_affinity_list); returns what to restore. On
+    this VM the disk's completions all land on the last CPU otherwise: run logging's writes then
+    interrupt the loop. Needs root; without it nothing changes."""
+    others = ",".join(str(c) for c in sorted(set(os.sched_getaffinity(0)) | {cpu}) if c != cpu)
+    saved = {}
+    for path in sorted(glob.glob("/proc/irq/*/smp_affinity_list")):
+        try:
+            with open(path) as f:
+                old = f.read().strip()
+            if old == others:
+                continue
+            with open(path, "w") as f:
+                f.write(others)
+            saved[path] = old
+        except OSError:
+            pass  # a per-CPU or managed interrupt, or no root: it stays
+    return saved
+
+
+def restore_irqs(saved: dict[str, str]) -> None:
+    for path, old in saved.items():
+        try:
+            with open(path, "w") as f:
+                f.write(old)
+        except OSError:
+            pass
+
+
 def med(xs) -> float:
     xs = list(xs)
     return statistics.median(xs) if xs else float("nan")
@@ -207,15 +238,26 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", action="store_true", help="one JSON object keyed by rate")
     ap.add_argument("--track-rounds", type=int, default=TRACK_ROUNDS, help="trapezoid runs per rate (0: none)")
     ap.add_argument("--track-s", type=float, default=TRACK_S, help="seconds per trapezoid run")
+    ap.add_argument("--irqs-off", action=argparse.BooleanOptionalAction, default=True,
+                    help="steer interrupts off the dedicated core for the measurement (restored after)")
     args = ap.parse_args(argv)
     # a dedicated core has nothing else on it: this process (the daemon's threads, the subscriber, the
     # bench itself) and everything it starts stays off it; the loop and the clock alone pin themselves there
     others = set(os.sched_getaffinity(0)) - {CPU}
     if others:
         os.sched_setaffinity(0, others)
+    saved_irqs = irqs_off(CPU) if args.irqs_off else {}
+    try:
+        _run(args, out := {})
+    finally:
+        restore_irqs(saved_irqs)
+    if args.json:
+        print(json.dumps(out, indent=1))
+
+
+def _run(args, out: dict) -> None:
     rates = [float(r) for r in args.rates.split(",")]
     port = 29400 + os.getpid() % 500
-    out: dict[str, dict] = {}
     runs_dir = tempfile.mkdtemp(prefix="bench-servo-")
     for rate in rates:
         rounds: list[dict[str, dict]] = []
@@ -305,8 +347,6 @@ def main(argv: list[str] | None = None) -> None:
                       f"{nm(tracking['worst_after_any_miss_nm'])} (a gap of {tracking['worst_gap_ticks']} ticks); "
                       f"worst of every other sample {nm(tracking['worst_other_nm'])}", flush=True)
     shutil.rmtree(runs_dir, ignore_errors=True)
-    if args.json:
-        print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
