@@ -310,8 +310,10 @@ def _run(args, out: dict) -> None:
                         "worst_after_any_miss_nm": worst("worst_after_any_miss_nm"),
                         "worst_gap_ticks": worst("worst_gap_ticks"), "worst_other_nm": worst("worst_other_nm"),
                         "runs": tr}
+        off = summary["logging off"]["missed_pct"]
         out[str(int(rate))] = {"ratio_to_floor": on["ratio_to_floor"], "p99_us": on["p99_us"],
                                "logging_on_vs_off": med(logging_ratio) if logging_ratio else None,
+                               "logging_on_vs_off_of_medians": on["missed_pct"] / off if off > 0 else None,
                                "cpu": CPU, "rounds": args.rounds, "window_s": args.window, "cases": summary,
                                "tracking": tracking}
         if not args.json:
@@ -326,7 +328,9 @@ def _run(args, out: dict) -> None:
                 print(f"  {case:<15}{s['missed_pct']:>10.4f}{vs:>10}{s['p50_us']:>8.2f}{s['p99_us']:>8.1f}"
                       f"{s['max_us']:>8.1f}  {by_class}   {s['missed']}")
             lr = out[str(int(rate))]["logging_on_vs_off"]
-            print(f"  logging on vs off (per round, median): {lr:.2f}x" if lr is not None else
+            lm = out[str(int(rate))]["logging_on_vs_off_of_medians"]
+            print(f"  logging on vs off: {lr:.2f}x (median of the per-round ratios), "
+                  f"{lm:.2f}x (ratio of the medians)" if lr is not None and lm is not None else
                   "  logging on vs off: no misses either way", flush=True)
             if tracking is not None:
                 def nm(v):
