@@ -32,5 +32,5 @@ def test_fl_at_20_khz_tracks_the_trapezoid_at_least_as_well_as_at_10_khz():
     np.testing.assert_array_equal(c20["tick"], np.arange(c20["t_s"].size))  # every tick, once
     np.testing.assert_allclose(np.diff(c20["t_s"]), 5e-5, rtol=1e-9)
     rms10, rms20 = rms_from_settle(c10), rms_from_settle(c20)
-    assert rms20 <= rms10, (rms10, rms20)  # 0.392 nm against 0.414 nm when written
+    assert rms20 <= rms10, (rms10, rms20)  # 0.388 nm against 0.405 nm (0.392 vs 0.414 with numpy's noise stream)
     assert rms20 < 1.0  # and FL's sub-nanometre tracking holds (README: 0.41 nm at 10 kHz)
