@@ -48,8 +48,8 @@ def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
     assert np.all(np.round(steps) >= 1)
     err = res.telemetry["error_nm"]
     # FL through the daemon is lockstep's FL wherever the clock did not skip: a missed tick is a
-    # reference step the law recovers from in a few ticks, but 20 ticks after the last skip (and
-    # 20 ms after the start) the error is back at the noise floor — lockstep's 0.395 nm rms
+    # reference step the law meets in the next tick (docs/control.md), and 20 ticks after the last skip (and
+    # 20 ms after the start) the error is at the noise floor — lockstep's 0.401 nm rms
     # (README "Tracking"), bounded here at 0.6 nm, which no missed tick excuses
     settled = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 20) & (t >= t[0] + 0.02)
     assert settled.sum() >= 100
