@@ -171,7 +171,7 @@ def tracking_run(rate_hz: float, seconds: float, port: int, runs_dir: str) -> di
     settled = t >= 0.02
     # a single missed tick on its own: no other gap in the ISOLATED_TICKS before it (the error then
     # is that one tick's alone), and the run settled
-    prev_end = np.concatenate([[-np.inf], ticks[after][:-1]])
+    prev_end = np.concatenate([[-np.inf], ticks[after]])[:after.size]  # the previous gap's first sample
     isolated = [i for i, pe in zip(after, prev_end, strict=True)
                 if gaps[i - 1] == 2 and settled[i] and ticks[i] - pe >= ISOLATED_TICKS]
     every = [i for i in after if settled[i]]
