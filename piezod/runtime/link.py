@@ -215,7 +215,6 @@ class _Blocks:
 
     def close(self) -> None:
         self.h.release()
-        self.ring.flat.release()
         self.ring.block = self.ring.ticks = None  # the roles share this ring: no view of the buffer may remain
         del self.header, self.events, self.refs, self.ring
         for m in self._maps:

@@ -33,9 +33,9 @@ _INTEGER = {"tick": np.int64, "read_status": np.int8, "clamped": np.int8, "state
 
 class SampleRing:
     """capacity ticks of n_axes samples each; ``seq`` counts every tick pushed since creation. The
-    loop writes axis a's sample of tick ``seq`` at ``flat[((seq % capacity) * n_axes + a) * N_COLUMNS
-    + column]`` for every axis, then increments ``seq`` once: a tick is published with all its axes
-    or not at all."""
+    loop writes axis a's sample of tick ``seq`` at ``ticks[seq % capacity, a, column]`` (``write_row``)
+    for every axis, then increments ``seq`` once: a tick is published with all its axes or not at
+    all."""
 
     def __init__(self, capacity: int, buffer=None, n_axes: int = 1) -> None:
         """buffer: memory to place the block in (shared memory between processes), or None."""
@@ -48,7 +48,6 @@ class SampleRing:
         else:
             self.block = np.ndarray(shape, dtype=np.float64, buffer=buffer)
         self.ticks = self.block.reshape(self.capacity, self.n_axes, N_COLUMNS)  # a view: [tick row, axis, column]
-        self.flat = memoryview(self.block).cast("B").cast("d")
 
     def column(self, name: str, axis: int = 0) -> np.ndarray:
         """The raw column of one axis (a view, in ring order)."""
