@@ -51,6 +51,7 @@ from piezod.control.fl_mode import (
     ModeCompensation,
     fl_mode_step,
     invert_hysteresis,
+    periods_since,
 )
 from piezod.errors import PiezodError
 from piezod.model import kernels
@@ -60,7 +61,6 @@ from piezod.model.profile import Profile
 C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, C_DT, N_C = range(10)
 # state s[...]
 S_Z, S_XOBS, S_ENV, S_HEAD, S_D, S_TLAST, S_AIM, N_S = range(8)
-MAX_GAP_TICKS = 1_000_000.0  # a stall longer than this (100 s at 10 kHz): the lag has long settled
 
 DEFAULT_LAMBDA_DT = 0.5
 
@@ -108,12 +108,7 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied, t_s):
     head = int(s[S_HEAD])
     a_t = c[C_AT]
     b = c[C_AR]
-    gap = 1.0
-    t_last = s[S_TLAST]
-    if t_last == t_last:
-        g = math.floor((t_s - t_last) / c[C_DT] + 0.5)
-        if g > 1.0:
-            gap = min(g, MAX_GAP_TICKS)
+    gap = periods_since(s[S_TLAST], t_s, c[C_DT])
     s[S_TLAST] = t_s
     if gap > 1.0:
         pushes = int(min(gap - 1.0, float(R)))  # older entries than the delay line holds are overwritten anyway

@@ -62,6 +62,17 @@ V_GAM, V_GAMR, V_C, V_GAMF = range(4)
 
 NEWTON_STEPS = 4
 MAX_CATCHUP_TICKS = 1_000_000  # a stall longer than this (100 s at 10 kHz): the mode has long settled
+
+
+@nb.njit(cache=True, inline="always")
+def periods_since(t_last, t_s, dt):
+    """The loop's periods from the last call's tick time t_last to this one's t_s [s]: 1 when
+    there was no last call (t_last NaN) or no tick was missed, at most MAX_CATCHUP_TICKS (a float)."""
+    if t_last == t_last:
+        g = math.floor((t_s - t_last) / dt + 0.5)
+        if g > 1.0:
+            return min(g, float(MAX_CATCHUP_TICKS))
+    return 1.0
 DEFAULT_LAMBDA_OVER_OMEGA = 0.5  # λ = ω_n/2: |𝓛(jω_n)| = 1/5 (docs/control.md)
 DEFAULT_MODE_DAMPING_RATIO = 0.7  # the internal model's mode, damped about the reference
 
@@ -138,12 +149,7 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
     z = s[MS_Z]
     F = ky * x_applied + kz * z
     R = hist.shape[1]
-    gap = 1
-    t_last = s[MS_TLAST]
-    if t_last == t_last:
-        g = math.floor((t_s - t_last) / c[M_DT] + 0.5)
-        if g > 1.0:
-            gap = int(min(g, MAX_CATCHUP_TICKS))
+    gap = int(periods_since(s[MS_TLAST], t_s, c[M_DT]))
     s[MS_TLAST] = t_s
     s0 = s[MS_S0]
     s1 = s[MS_S1]
