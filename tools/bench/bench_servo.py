@@ -30,6 +30,7 @@ per-round ratios). ``--json``: one object keyed by rate ("10000", "20000"), each
 from __future__ import annotations
 
 import argparse
+import contextlib
 import glob
 import json
 import os
@@ -77,9 +78,12 @@ def figures(late: np.ndarray, ticks: int, missed: int, classes: list[int], secon
             "max_us": float(late.max()), "seconds": seconds}
 
 
-def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool, port: int, runs_dir: str) -> dict:
+@contextlib.contextmanager
+def serving(name: str, rate_hz: float, seconds: float, port: int, runs_dir: str, logging: bool = True,
+            subscriber: bool = True):
+    """A daemon on the dedicated core serving in this process (and a telemetry subscriber): the daemon."""
     cfg = DaemonConfig.model_validate({
-        "axis": f"servo{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 10,
+        "axis": f"{name}{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 10,
         "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "runs_dir": runs_dir,
         "realtime": REALTIME, "rerun": {"enabled": logging},
         "safety": {"max_error_nm": None, "max_gap_s": 5.0}, "supervision": {"loop_dead_s": 10.0},
@@ -93,6 +97,16 @@ def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool,
         if subscriber:
             client = Client(cfg.axis, connect=[f"tcp/127.0.0.1:{port}"])
             client.on_telemetry(lambda b: None)
+        yield d
+    finally:
+        if client is not None:
+            client.close()
+        d.stop_event.set()
+        th.join(timeout=10)
+
+
+def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool, port: int, runs_dir: str) -> dict:
+    with serving("servo", rate_hz, seconds, port, runs_dir, logging, subscriber) as d:
         d.submit_run({"kind": "trapezoid", "duration_s": seconds + SETTLE_S + 5})
         time.sleep(SETTLE_S)
         link = d.link.daemon
@@ -102,11 +116,6 @@ def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool,
         seq1, missed1 = link.sample_seq(), link.get("missed")
         cls1 = [link.get(f"missed_{c}") for c in CLASSES]
         late = link.rows(seq0, seq1)[:, LATE]
-    finally:
-        if client is not None:
-            client.close()
-        d.stop_event.set()
-        th.join(timeout=10)
     return figures(late, seq1 - seq0, missed1 - missed0, [b - a for a, b in zip(cls0, cls1, strict=True)], seconds)
 
 
@@ -131,34 +140,19 @@ def tracking_run(rate_hz: float, seconds: float, port: int, runs_dir: str) -> di
     missed ticks did to the samples right after them."""
     from piezod.runs import runs
 
-    cfg = DaemonConfig.model_validate({
-        "axis": f"track{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 10,
-        "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "runs_dir": runs_dir, "realtime": REALTIME,
-        "safety": {"max_error_nm": None, "max_gap_s": 5.0}, "supervision": {"loop_dead_s": 10.0},
-    })
-    d = Daemon(cfg)
-    d.start()
-    th = threading.Thread(target=d.serve, daemon=True)
-    th.start()
-    client = Client(cfg.axis, connect=[f"tcp/127.0.0.1:{port}"])
-    try:
-        client.on_telemetry(lambda b: None)
+    with serving("track", rate_hz, seconds, port, runs_dir) as d:
         link = d.link.daemon
         seq0 = link.sample_seq()
         run_id = d.submit_run({**TRAPEZOID, "duration_s": seconds})["run_id"]
         deadline = time.monotonic() + seconds + 30
         entry = None
         while time.monotonic() < deadline:  # a bench may poll: the run, then its figures in the index
-            got = [r for r in runs(cfg.axis, runs_dir) if r.get("run_id") == run_id and r.get("metrics")]
+            got = [r for r in runs(d.cfg.axis, runs_dir) if r.get("run_id") == run_id and r.get("metrics")]
             if got:
                 entry = got[0]
                 break
             time.sleep(0.2)
         rows = link.rows(seq0, link.sample_seq())
-    finally:
-        client.close()
-        d.stop_event.set()
-        th.join(timeout=10)
     if entry is None:
         raise RuntimeError(f"bench_servo: run {run_id} has no figures in the index after {seconds + 30:g} s")
     run_num = rows[:, RUN_COL].max()
