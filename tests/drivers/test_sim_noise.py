@@ -4,7 +4,6 @@ seed, independent streams from others, and a refill that allocates nothing."""
 
 from __future__ import annotations
 
-import itertools
 import tracemalloc
 
 import numpy as np
@@ -70,21 +69,14 @@ def test_same_seed_same_stream_other_seed_other_stream():
     assert np.array_equal(odd, even[:5])
 
 
-def test_a_refill_allocates_nothing():
+def test_a_refill_allocates_nothing(traced_allocations):
     s, out = seed_state(1), np.empty(2048)
     for _ in range(10):
         fill_normal(s, out)
     tracemalloc.start()
     try:
-        reset, memory = tracemalloc.reset_peak, tracemalloc.get_traced_memory
-        worst = {}
-        for name, call in (("nothing", lambda: None), ("refill", lambda: fill_normal(s, out))):
-            worst[name] = 0
-            for _ in itertools.repeat(None, 500):
-                before = memory()[0]
-                reset()
-                call()
-                worst[name] = max(worst[name], memory()[1] - before)
+        _, nothing = traced_allocations(lambda: None, 500)
+        _, refill = traced_allocations(lambda: fill_normal(s, out), 500)
     finally:
         tracemalloc.stop()
-    assert worst["refill"] <= worst["nothing"]
+    assert refill <= nothing

@@ -14,7 +14,6 @@ and the sim's noise drawn in compiled code (piezod_sim/noise.py)."""
 from __future__ import annotations
 
 import gc
-import itertools
 import tracemalloc
 
 import numpy as np
@@ -27,22 +26,6 @@ from piezod.runtime.clock import SteppedClock
 from piezod.runtime.engine import Engine, build_controller
 from piezod.runtime.link import CommandRecord, Link
 from piezod.runtime.states import Command, State
-
-
-def traced(tick, n: int) -> tuple[int, int]:
-    """Bytes still allocated after n calls of tick, and the most any one call held above what was
-    allocated before it (tracemalloc's peak, reset before each call)."""
-    reset, memory = tracemalloc.reset_peak, tracemalloc.get_traced_memory
-    start = memory()[0]
-    worst = 0
-    for _ in itertools.repeat(None, n):
-        before = memory()[0]
-        reset()
-        tick()
-        held = memory()[1] - before
-        if held > worst:
-            worst = held
-    return memory()[0] - start, worst
 
 
 def build(rate_hz: float, axes: dict | None):
@@ -73,7 +56,8 @@ STAGE = {"x": {"driver": "sim", "driver_config": {"coupling": {"y": 0.01}}},
 
 @pytest.mark.parametrize(("rate_hz", "axes"), [(10_000.0, None), (20_000.0, None), (10_000.0, STAGE)],
                          ids=["10kHz", "20kHz", "stage-of-2-coupled"])
-def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes):
+def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes, traced_allocations):
+    traced = traced_allocations
     engine, link, drivers = build(rate_hz, axes)
     try:
         dt = 1.0 / rate_hz
