@@ -686,7 +686,7 @@ class Daemon:
         from piezod.runlog.drift import Watch
         from piezod.runlog.logger import SETTLE_S
 
-        if self.cfg.controller.kind != "fl" or self.profile.dynamics.mode is not None:
+        if self.cfg.controller.kind != "fl" or self.profile.dynamics.modes:
             return None
         return Watch(self.profile, self.dt, SETTLE_S)
 

@@ -4,10 +4,11 @@ A 215 kHz-excited piezo plate (Bouc–Wen hysteresis from drive amplitude to dis
 response over 0–500 kHz, envelope dynamics) measured by an emulated MSN-400 vibrometer (noise,
 resolution, sample rate, latency, range), with faults on demand. It advances only on the (t, dt)
 it is given — never on the wall clock — so a lockstep loop runs it as fast as the CPU allows.
-With ``stage`` set it is instead a DC-driven stage: the hysteresis output drives one mechanical
-mode directly (no carrier, no sweep). On a multi-axis stage, ``coupling`` adds a fraction of the other
-axes' displacement to this one's (``bind_stage``, docs/sim.md#cross-coupling-between-axes). See plate.py
-for the physics and config.py for every setting.
+With ``stage`` set it is instead a DC-driven stage: the hysteresis output drives the stage's linear
+part directly — an optional first-order lag, then 1 to 4 mechanical modes of unit static gain in all,
+read through a sensor latency of any length (no carrier, no sweep). On a multi-axis stage,
+``coupling`` adds a fraction of the other axes' displacement to this one's (``bind_stage``,
+docs/sim.md#cross-coupling-between-axes). See plate.py for the physics and config.py for every setting.
 """
 
 from __future__ import annotations
@@ -123,11 +124,14 @@ class SimDriver(Driver):
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
         stage = cfg.stage is not None
-        # a stage is its one mode seen at DC: excitation frequency 0, INV_GAIN = 1/|H(0)| = 1
-        self._modes = [cfg.stage.mode()] if stage else list(cfg.modes)
-        f_cal = 0.0 if stage else cfg.modes[0].frequency_hz
-        self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(f_cal, self._modes))
-        self._poles, residues = plate.poles_residues(self._modes)
+        if stage:  # its modes (and lag) seen at DC: excitation frequency 0, the residues as given, scale 1
+            self._modes = cfg.stage.plate_modes()
+            self._ps[plate.INV_GAIN] = 1.0
+            self._poles, residues = plate.stage_poles_residues(self._modes, cfg.stage.lag_s)
+        else:
+            self._modes = list(cfg.modes)
+            self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(cfg.modes[0].frequency_hz, self._modes))
+            self._poles, residues = plate.poles_residues(self._modes)
         self._C = np.zeros((5, self._poles.size), dtype=np.complex128)
         self._C[plate.C_RES] = residues
         self._carrier = cfg.fidelity == "carrier"
@@ -140,7 +144,10 @@ class SimDriver(Driver):
         for i, f in enumerate(cfg.faults):
             self._add_fault(f, f"faults[{i}]")
         self._stuck_value = math.nan
-        self._latency = cfg.sensor.latency_samples
+        # the latency L = m/f_s + r: m whole sensor samples, and (a stage's latency_s) the remainder r [s]
+        # as the sensor's sampling phase, the samples at k/f_s − r: a read at t = K/f_s returns the
+        # one taken at exactly t − L (plate._output)
+        self._latency, self._ps[plate.PHASE_S] = cfg.sensor_latency()
         self._ps[plate.LATENCY] = self._latency
         self._range_nm = cfg.sensor.range_nm
         if cfg.state_file:
@@ -161,7 +168,8 @@ class SimDriver(Driver):
             hardware_clock=False,
             sweep=not stage,
             acquire=True,
-            sensor_delay_s=cfg.sensor.latency_samples / cfg.sensor.rate_hz,
+            sensor_delay_s=(cfg.stage.latency_s if stage and cfg.stage.latency_s is not None
+                            else cfg.sensor.latency_samples / cfg.sensor.rate_hz),
         )
 
     def _start(self) -> None:
@@ -523,7 +531,9 @@ class SimDriver(Driver):
         DAQ whose output updates and input samples on one sample clock would. Goes through the
         same write/read path as the loop. The drive stays at the last sample. The reading is the
         sensor's: the newest sensor sample at or before t_i, ``latency_samples`` sensor samples
-        back (docs/sim.md#a-stage-with-a-mechanical-mode).
+        back; on a stage with ``latency_s`` L the sensor samples at k/f_s − (L mod 1/f_s) and the
+        reading is the newest sample taken at or before t_i − L: the displacement at exactly t_i − L
+        when t_i lies on the sensor grid k/f_s (docs/sim.md#a-stage-with-a-mechanical-mode).
         """
         self._require_started("acquire")
         v = np.asarray(waveform_v, dtype=np.float64)

@@ -27,9 +27,20 @@ Two fidelities compute the same thing:
   carrier oscillator, so F·Γ·[cos, sin] is exact), and a lock-in that averages 2 d e^{−jωt} over
   exactly one carrier cycle (a boxcar that nulls the 2ω term).
 
-A stage (``stage:`` in the config) is the ``envelope`` kernel at excitation frequency ω = 0 with
-one mode of Q = 1/(2ζ), gain 1, u_ref = 1 and the scale 1/|H(0)| = 1: then Ȧ_i = p_i A_i + r_i F
-is the partial-fraction form of ÿ + 2ζω_n ẏ + ω_n² y = ω_n² F, Σ A_i = y, exact for F held.
+A stage (``stage:`` in the config) is the ``envelope`` kernel at excitation frequency ω = 0, u_ref = 1
+and the scale 1 (``stage_poles_residues``): its linear part
+
+.. math::
+
+    G(s) = \frac{1}{1 + s\tau} \sum_i \frac{r_i \omega_i^2}{s^2 + 2\zeta_i\omega_i s + \omega_i^2}
+         = \sum_j \frac{R_j}{s - p_j}
+
+in partial fractions — each mode's two poles (Q_i = 1/(2ζ_i), gain r_i) with their residues
+divided by 1 + p_jτ, and with τ > 0 the lag's real pole −1/τ — so that Ȧ_j = p_j A_j + R_j F and
+Σ A_j = y, exact for F held. The poles are distinct whatever τ: a mode's are complex (ζ < 1), the
+lag's is real. The sensor's latency L = m/f_s + r is m whole samples of the ring (``LATENCY``) and
+a sampling phase: ps[PHASE_S] = r, the sensor samples at s_k = k/f_s − r, so that at a time t on
+the grid k/f_s the sample m back was taken at exactly t − L (docs/sim.md#a-stage-with-a-mechanical-mode).
 
 Both write MSN-400 samples at the sensor rate into one ring: noisy in-phase, noisy quadrature,
 sample time, and the noise-free in-phase value (for tests). Noise is N(0, σ²) per quadrature,
@@ -56,7 +67,7 @@ from piezod.model import kernels
 
 # ps: the scalar state shared by both kernels (float64 array)
 T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
-    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, N_PS = range(21)
+    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, PHASE_S, N_PS = range(22)
 # ring rows
 R_X, R_Y, R_T, R_TRUE = range(4)
 
@@ -83,6 +94,27 @@ def poles_residues(modes: Sequence) -> tuple[np.ndarray, np.ndarray]:
         p += [pole, pole.conjugate()]
         r += [res, -res]
     return np.array(p), np.array(r)
+
+
+def stage_poles_residues(modes: Sequence, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poles p_j and residues R_j of a stage's G(s) = 1/(1 + sτ) · Σ_i g_i ω_i²/(s² + (ω_i/Q_i)s + ω_i²)
+    (module docstring), shape (2M,) without a lag (τ = lag_s = 0: ``poles_residues``, unchanged),
+    (2M + 1,) with one, its pole last.
+
+    With τ > 0 a mode's pole p keeps its pole and has the residue R/(1 + pτ); the lag's pole
+    a = −1/τ has lim (s − a)G(s) = (1/τ) Σ_i g_i ω_i²/(a² + (ω_i/Q_i)a + ω_i²) =
+    Σ_i g_i ω_i² τ/(1 − ω_iτ/Q_i + ω_i²τ²) (the second form, multiplied through by τ², stays finite
+    for a small τ; its denominator is (1 − ζω_iτ)² + (1 − ζ²)ω_i²τ² > 0)."""
+    p, r = poles_residues(modes)
+    if lag_s == 0.0:
+        return p, r
+    tau = float(lag_s)
+    r = r / (1.0 + p * tau)
+    r_lag = 0.0
+    for m in modes:
+        wm = 2 * np.pi * m.frequency_hz
+        r_lag += m.gain * wm**2 * tau / (1.0 - wm * tau / m.q + (wm * tau) ** 2)
+    return np.append(p, -1.0 / tau + 0j), np.append(r, r_lag + 0j)
 
 
 def envelope_tau_s(modes: Sequence) -> np.ndarray:
@@ -144,10 +176,19 @@ C_A, C_SLOPE, C_RES, C_E, C_G = range(5)
 
 @nb.njit(cache=True, inline="always")
 def _output(ps, ring):
-    """Leave the sample ``LATENCY`` samples before the newest in OUT_X, OUT_TRUE, OUT_T."""
+    """Leave the sample ``LATENCY`` samples before the newest arrived one in OUT_X, OUT_TRUE, OUT_T.
+
+    With a sampling phase r = ps[PHASE_S] > 0 (a stage's fractional latency L = m/f_s + r), sample k
+    is taken at k/f_s − r and arrives at (k + m)/f_s, L later: the newest sample taken may not have
+    arrived yet (a read off the sensor grid), and then the reading is one sample older. So a
+    reading is always the newest sample taken at or before t − L (in (t − L − 1/f_s, t − L],
+    exactly t − L on the grid)."""
     R = ring.shape[1]
     head = int(ps[HEAD]) - 1
-    j = max(head - int(ps[LATENCY]), head - R + 1, 0) % R
+    lat = int(ps[LATENCY])
+    if ps[PHASE_S] > 0.0 and (ps[NEXT_K] - 1.0) / ps[FS] > ps[T_PLANT] + 1e-6 / ps[FS]:
+        lat += 1
+    j = max(head - lat, head - R + 1, 0) % R
     ps[OUT_X] = ring[R_X, j]
     ps[OUT_TRUE] = ring[R_TRUE, j]
     ps[OUT_T] = ring[R_T, j]
@@ -170,12 +211,14 @@ def envelope_advance(C, ps, ring, noise, t_to):
     """Advance the envelope plant to t_to [s], recording every sensor sample due on the way.
 
     C rows: A the pole envelopes (updated), a = p − jω, r the residues, and the exact
-    one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Returns NEED_NOISE if the noise
+    one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Sensor sample k is taken at
+    k/f_s − ps[PHASE_S] (0 but for a stage's fractional latency). Returns NEED_NOISE if the noise
     buffer ran out (refill and call again), else 0. The hot loop keeps the ring head and noise
     cursor in locals and writes them back once (same samples as ``_record``, fewer stores).
     """
     fs = ps[FS]
     h_std = 1.0 / fs
+    phase = ps[PHASE_S]
     F = ps[F_NM]
     t = ps[T_PLANT]
     npoles = C.shape[1]
@@ -193,7 +236,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     n_noise = noise.shape[0]
     status = 0
     while True:
-        ts = k * h_std
+        ts = k * h_std - phase
         if ts > t_to + slack:
             break
         if pos + 2 > n_noise:
@@ -212,7 +255,9 @@ def envelope_advance(C, ps, ring, noise, t_to):
                     acc += C[C_A, i]
             t = ts
         else:
-            ts = t
+            if ts >= t - slack:  # due with the plant's time on paper: taken then
+                ts = t
+            # else the rest sample s_0 = −phase < 0 before the first write: its own time
             for i in range(npoles):
                 acc += C[C_A, i]
         m = rot * acc

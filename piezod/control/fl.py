@@ -31,10 +31,11 @@ Missed ticks (the loop's clock skipped deadlines: G periods since the last call)
 with the time that passed: the lag and the delay line over G periods, and the error against the
 displacement the last write aimed at (``fl_step``; docs/control.md#when-the-loop-misses-ticks).
 
-A profile with ``dynamics.mode`` (a stage's mechanical mode, spec 2) selects another kernel at
-construction, ``piezod.control.fl_mode.fl_mode_step``: the mode is compensated by an internal
-model (docs/control.md#a-stage-with-a-mechanical-mode). Without a mode this module's ``fl_step``
-runs, unchanged.
+A profile with ``dynamics.modes`` (a stage's mechanical modes: one in spec 2, up to four in spec 3)
+selects another kernel at construction, ``piezod.control.fl_mode.fl_mode_step``: the linear part
+(the lag, if any, and the modes) is compensated by an internal model
+(docs/control.md#a-stage-with-a-mechanical-mode). Without a mode this module's ``fl_step`` runs,
+unchanged.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from piezod.control.fl_mode import (
     DEFAULT_MODE_DAMPING_RATIO,
     MS_Z,
     ModeCompensation,
+    dominant_mode,
     fl_mode_step,
     invert_hysteresis,
     periods_since,
@@ -146,9 +148,11 @@ class FeedbackLinearization(Controller):
     """The seed's feedback-linearization controller (eq. 5–8), discrete, observer-based.
 
     lambda_per_s [1/s]: the error decay rate λ; default 0.5/dt. compensate_dynamics: use the
-    profile's ``dynamics`` (lag, delay, mode) if it has them. With a mode, λ is the rate of the
-    mismatch filter (default ω_n/2, ``piezod.control.fl_mode``) and mode_damping_ratio the damping
-    the internal model is given about the reference (default 0.7).
+    profile's ``dynamics`` (lag, delay, modes) if it has them. With modes, λ is the rate of the
+    mismatch filter (default ω/2 of the dominant mode, ``piezod.control.fl_mode.dominant_mode``,
+    at most 0.5/dt) and mode_damping_ratio the damping the internal model's dominant mode is given
+    about the reference (default 0.7). ``modes``: the modes compensated (() without);
+    ``mode``: the dominant one (None without modes).
     """
 
     name = "fl"
@@ -158,7 +162,8 @@ class FeedbackLinearization(Controller):
                  mode_damping_ratio: float = DEFAULT_MODE_DAMPING_RATIO) -> None:
         if not (math.isfinite(dt_s) and dt_s > 0):
             raise ControllerConfigError(f"dt_s = {dt_s!r} must be > 0")
-        mode = profile.dynamics.mode if compensate_dynamics else None
+        modes = tuple(profile.dynamics.modes) if compensate_dynamics else ()
+        mode = modes[dominant_mode(modes)] if modes else None
         if lambda_per_s is not None:
             lam = float(lambda_per_s)
         elif mode is not None:
@@ -199,17 +204,19 @@ class FeedbackLinearization(Controller):
         self._s = np.zeros(N_S)
         self._sv = memoryview(self._s).cast("B").cast("d")  # z read as a Python float, not a numpy scalar
         self._hist = np.zeros((2, int(m) + 2))
+        self.modes = modes
         self.mode = mode
         self._mode = None
-        if mode is not None:
-            if self.lag_s > 0:
-                raise ControllerConfigError(f"profile {profile.name!r}: dynamics has both lag_s and mode; the "
-                                            "mode compensation models the mode alone (set lag_s: 0)")
+        if modes:
             if not (math.isfinite(mode_damping_ratio) and 0 < mode_damping_ratio <= 2):
                 raise ControllerConfigError(f"mode_damping_ratio = {mode_damping_ratio!r} must be in (0, 2]")
             self.mode_damping_ratio = float(mode_damping_ratio)
-            self._mode = ModeCompensation(self._p, self._c[C_KY], self._c[C_KZ], self._c[C_GFLOOR], mode,
-                                          self.delay_s, dt_s, lam, damping_ratio_closed=mode_damping_ratio)
+            try:
+                self._mode = ModeCompensation(self._p, self._c[C_KY], self._c[C_KZ], self._c[C_GFLOOR], modes,
+                                              self.delay_s, dt_s, lam, damping_ratio_closed=mode_damping_ratio,
+                                              lag_s=self.lag_s)
+            except ValueError as exc:
+                raise ControllerConfigError(f"profile {profile.name!r}: {exc}") from None
         self.reset(0.0, math.nan, dt_s)
 
     def reset(self, x0_v: float, y0_nm: float, dt_s: float) -> None:
@@ -239,9 +246,15 @@ class FeedbackLinearization(Controller):
     def describe(self) -> dict:
         d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,
              "lag_s": self.lag_s, "delay_s": self.delay_s, "profile": self.profile.name}
-        if self.mode is not None:
-            d["mode"] = self.mode.as_dict()
+        if self._mode is not None:
+            m = self._mode
+            d["modes"] = [{**mode.as_dict(), "residue": mode.residue} for mode in self.modes]
+            if len(self.modes) == 1:
+                d["mode"] = self.modes[0].as_dict()
+            d["dominant_mode"] = m.dominant
             d["mode_damping_ratio"] = self.mode_damping_ratio
+            d["inverse_a1_s"] = m.a1
+            d["inverse_a2_s2"] = m.a2
             d["compensation"] = "internal model (fl_mode)"
         if self.lambda_dt > 1.0:
             d["warning"] = f"lambda*dt = {self.lambda_dt:g} > 1: the error overshoots"

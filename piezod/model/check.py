@@ -31,16 +31,19 @@ class ProfileCheck:
 
     @property
     def dynamics(self) -> dict:
-        """The profile's linear dynamics: lag_s, delay_s, and its mechanical mode (f_n [Hz], ζ, the
-        resonance's peak gain 1/(2ζ√(1−ζ²)) at f_n√(1−2ζ²) for ζ < 1/√2), or mode None."""
+        """The profile's linear dynamics: lag_s, delay_s, and its mechanical modes (each f_n [Hz], ζ,
+        residue r, and the resonance's peak gain |r|/(2ζ√(1−ζ²)) at f_n√(1−2ζ²) for ζ < 1/√2);
+        ``mode``: the one mode of a one-mode stage (None otherwise)."""
         d = self.profile.dynamics
-        mode = None
-        if d.mode is not None:
-            z = d.mode.damping_ratio
-            mode = {**d.mode.as_dict(),
-                    "peak_gain": 1.0 / (2 * z * math.sqrt(1 - z * z)) if z < 1 / math.sqrt(2) else 1.0,
-                    "peak_hz": d.mode.frequency_hz * math.sqrt(1 - 2 * z * z) if z < 1 / math.sqrt(2) else 0.0}
-        return {"lag_s": d.lag_s, "delay_s": d.delay_s, "mode": mode}
+        modes = []
+        for m in d.modes:
+            z = m.damping_ratio
+            under = z < 1 / math.sqrt(2)
+            modes.append({**m.as_dict(), "residue": m.residue,
+                          "peak_gain": abs(m.residue) / (2 * z * math.sqrt(1 - z * z)) if under else abs(m.residue),
+                          "peak_hz": m.frequency_hz * math.sqrt(1 - 2 * z * z) if under else 0.0})
+        return {"lag_s": d.lag_s, "delay_s": d.delay_s, "mode": modes[0] if len(modes) == 1 else None,
+                "modes": modes}
 
     @property
     def verdict(self) -> str:

@@ -11,8 +11,18 @@ static gain before the sensor reads it. The linear part is, in series (each opti
 
 * a first-order lag τ [s] (``dynamics.lag_s``: a resonantly driven plate's envelope),
   τ ḟ + f = F;
-* one mechanical mode f_n [Hz], ζ [-] (``dynamics.mode``), ω_n = 2π f_n:
-  ÿ + 2ζω_n ẏ + ω_n² y = ω_n² f;
+* the stage's mechanical modes (``dynamics.modes``, 1 to ``MAX_MODES``), a modal sum of unit
+  static gain: mode i of natural frequency f_i [Hz], damping ratio ζ_i [-] and residue r_i [-]
+  (its share of the static gain, Σ r_i = 1), ω_i = 2π f_i, each driven by f:
+  ÿ_i + 2ζ_iω_i ẏ_i + ω_i² y_i = ω_i² f, y = Σ r_i y_i; in the Laplace domain
+
+  .. math::
+
+      G(s) = \frac{e^{-sL}}{1 + s\tau} \sum_i \frac{r_i \omega_i^2}{s^2 + 2\zeta_i\omega_i s + \omega_i^2},
+      \qquad \sum_i r_i = 1
+
+  (the usual form of a piezo stage's dynamics: Devasia, Eleftheriou & Moheimani, "A survey of
+  control issues in nanopositioning", IEEE TCST 15(5), 2007); one mode is r = 1;
 * the sensor's latency L [s] (``dynamics.delay_s``).
 
 **Zero-order hold and the reading convention** (as a DAQ's sample clock, and as the simulator's
@@ -48,18 +58,23 @@ from piezod.model.params import BoucWenParams
 from piezod.model.simulate import simulate
 
 MAX_DAMPING_RATIO = 10.0
+MAX_MODES = 4
+MAX_RESIDUE = 10.0  # |r_i|: a mode may carry more than the whole static gain (cancelled by another), not 10x
+RESIDUE_SUM_TOL = 1e-6
 
 
 @dataclass(frozen=True, slots=True)
 class StageMode:
-    """One mechanical mode of the stage: natural frequency f_n [Hz] and damping ratio ζ [-],
-    ÿ + 2ζω_n ẏ + ω_n² y = ω_n² F with ω_n = 2π f_n (unit static gain)."""
+    """One mechanical mode of the stage: natural frequency f_n [Hz], damping ratio ζ [-] and
+    residue r [-], r·(ÿ + 2ζω_n ẏ + ω_n² y = ω_n² F) with ω_n = 2π f_n: its share of the static
+    gain (1 for a stage of one mode; the residues of a stage's modes sum to 1)."""
 
     frequency_hz: float
     damping_ratio: float
+    residue: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("frequency_hz", "damping_ratio"):
+        for name in ("frequency_hz", "damping_ratio", "residue"):
             v = getattr(self, name)
             try:
                 v = float(v)
@@ -70,45 +85,64 @@ class StageMode:
             raise ParameterError("frequency_hz", "0 < frequency_hz < inf", self.frequency_hz)
         if not (math.isfinite(self.damping_ratio) and 0 < self.damping_ratio <= MAX_DAMPING_RATIO):
             raise ParameterError("damping_ratio", f"0 < damping_ratio <= {MAX_DAMPING_RATIO:g}", self.damping_ratio)
+        if not (math.isfinite(self.residue) and self.residue != 0 and abs(self.residue) <= MAX_RESIDUE):
+            raise ParameterError("residue", f"0 < |residue| <= {MAX_RESIDUE:g}", self.residue)
 
     @property
     def omega_rad_s(self) -> float:
         return 2.0 * math.pi * self.frequency_hz
 
     def as_dict(self) -> dict[str, float]:
-        return {"frequency_hz": self.frequency_hz, "damping_ratio": self.damping_ratio}
+        """The mode's numbers; ``residue`` only when it is not 1 (a spec-2 profile's one mode)."""
+        d = {"frequency_hz": self.frequency_hz, "damping_ratio": self.damping_ratio}
+        if self.residue != 1.0:
+            d["residue"] = self.residue
+        return d
 
 
-def continuous(lag_s: float = 0.0, mode: StageMode | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(A, B, C) of the linear part, unit static gain; states [f] for the lag, then [y, ẏ/ω_n] for
-    the mode (scaled so that the matrices stay of order ω_n). Zero states: A, B, C of shape
+def as_modes(mode: StageMode | None = None, modes=()) -> tuple[StageMode, ...]:
+    """The modes of a linear part given either as one ``mode`` or as ``modes`` (not both), checked:
+    at most ``MAX_MODES``, residues summing to 1 (unit static gain). ParameterError otherwise."""
+    if mode is not None and len(modes):
+        raise ParameterError("modes", "either mode or modes, not both", (mode, modes))
+    out = (mode,) if mode is not None else tuple(modes)
+    if len(out) > MAX_MODES:
+        raise ParameterError("modes", f"at most {MAX_MODES} modes", len(out))
+    if out:
+        total = math.fsum(m.residue for m in out)
+        if abs(total - 1.0) > RESIDUE_SUM_TOL:
+            raise ParameterError("modes[].residue", f"the residues sum to 1 (unit static gain), they sum to "
+                                 f"{total:.9g}", [m.residue for m in out])
+    return out
+
+
+def continuous(lag_s: float = 0.0, mode: StageMode | None = None,
+               modes=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of the linear part, unit static gain (module docstring): states [f] for the lag,
+    then [y_i, ẏ_i/ω_i] for each mode (scaled so that the matrices stay of order ω_i), each mode
+    driven by f (or by F without a lag), the reading Σ r_i y_i. Zero states: A, B, C of shape
     (0, 0), (0,), (0,) (the reading is F itself)."""
-    blocks_a, blocks_b, n = [], [], 0
-    if lag_s > 0:
-        blocks_a.append(np.array([[-1.0 / lag_s]]))
-        blocks_b.append(np.array([1.0 / lag_s]))
-        n += 1
-    if mode is not None:
-        w, z = mode.omega_rad_s, mode.damping_ratio
-        blocks_a.append(w * np.array([[0.0, 1.0], [-1.0, -2.0 * z]]))
-        blocks_b.append(w * np.array([0.0, 1.0]))
-        n += 2
+    ms = as_modes(mode, modes)
+    n = (1 if lag_s > 0 else 0) + 2 * len(ms)
     A = np.zeros((n, n))
     B = np.zeros(n)
     C = np.zeros(n)
     i = 0
-    prev_out = None  # the index whose value drives the next block
-    for a, b in zip(blocks_a, blocks_b, strict=True):
-        k = a.shape[0]
-        A[i:i + k, i:i + k] = a
-        if prev_out is None:
-            B[i:i + k] = b
+    if lag_s > 0:
+        A[0, 0] = -1.0 / lag_s
+        B[0] = 1.0 / lag_s
+        i = 1
+    for m in ms:
+        w, z = m.omega_rad_s, m.damping_ratio
+        A[i:i + 2, i:i + 2] = w * np.array([[0.0, 1.0], [-1.0, -2.0 * z]])
+        if lag_s > 0:
+            A[i + 1, 0] = w
         else:
-            A[i:i + k, prev_out] += b
-        prev_out = i
-        i += k
-    if n:
-        C[prev_out] = 1.0
+            B[i + 1] = w
+        C[i] = m.residue
+        i += 2
+    if lag_s > 0 and not ms:
+        C[0] = 1.0
     return A, B, C
 
 
@@ -137,13 +171,14 @@ def _phi_gamma(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.n
     return np.ascontiguousarray(E[:n, :n]), np.ascontiguousarray(E[:n, n])
 
 
-def discretize(dt_s: float, lag_s: float = 0.0, mode: StageMode | None = None, delay_s: float = 0.0) -> Discrete:
-    """The linear part at sample period dt_s [s] (module docstring)."""
+def discretize(dt_s: float, lag_s: float = 0.0, mode: StageMode | None = None, delay_s: float = 0.0,
+               modes=()) -> Discrete:
+    """The linear part at sample period dt_s [s] (module docstring); one ``mode`` or ``modes``."""
     if not (math.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s = {dt_s!r}: the sample period must be > 0")
     if not (math.isfinite(delay_s) and delay_s >= 0):
         raise ValueError(f"delay_s = {delay_s!r}: the sensor latency must be >= 0")
-    A, B, C = continuous(lag_s, mode)
+    A, B, C = continuous(lag_s, mode, modes)
     m_f, r = divmod(delay_s, dt_s)
     m = int(m_f)
     if r > dt_s * (1 - 1e-9):  # a latency of whole samples that rounding put just below
@@ -215,12 +250,13 @@ class DynamicPrediction:
 
 
 def predict(params: BoucWenParams, x_v, dt_s: float, lag_s: float = 0.0, mode: StageMode | None = None,
-            delay_s: float = 0.0, z_init: float = 0.0) -> DynamicPrediction:
+            delay_s: float = 0.0, z_init: float = 0.0, modes=()) -> DynamicPrediction:
     """The open-loop reading for the voltage path x_v [V] sampled at dt_s [s], from rest (z = z_init,
     the stage still at the first sample's voltage). With no lag, mode or delay: seed eq. (1)."""
+    ms = as_modes(mode, modes)
     sim = simulate(params, x_v, z_init=z_init).require_bounded()
     F = sim.y_nm
-    if lag_s == 0.0 and mode is None and delay_s == 0.0:
+    if lag_s == 0.0 and not ms and delay_s == 0.0:
         return DynamicPrediction(x_v=sim.x_v, force_nm=F, z=sim.z, y_nm=F.copy())
-    y = filter_zoh(discretize(dt_s, lag_s, mode, delay_s), F)
+    y = filter_zoh(discretize(dt_s, lag_s, delay_s=delay_s, modes=ms), F)
     return DynamicPrediction(x_v=sim.x_v, force_nm=F, z=sim.z, y_nm=y)

@@ -18,6 +18,13 @@ optional field, and is written only by a profile that has it, so a static profil
 
     dynamics: {lag_s: 0.0, delay_s: 2.0e-5, mode: {frequency_hz: 2500.0, damping_ratio: 0.03}}
 
+``spec: 3`` (several modes, docs/profiles.md#spec-3-several-modes) lets ``dynamics`` hold a list
+instead, each mode with its residue (its share of the static gain; the residues sum to 1), and is
+written only by a profile with two modes or more::
+
+    dynamics: {lag_s: 1.0e-5, delay_s: 6.5e-5, modes: [{frequency_hz: 2400.0, damping_ratio: 0.02,
+               residue: 0.8}, {frequency_hz: 6100.0, damping_ratio: 0.04, residue: 0.2}]}
+
 Errors name the file, the line and the field (``profiles/x.yaml:12: bouc_wen.D: D = -1.0
 violates D > 0``). A file with a newer ``spec`` than this version knows is refused, not guessed.
 """
@@ -32,12 +39,13 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, create_model, field_validator
 
 from piezod.errors import ParameterError, ProfileError
-from piezod.model.dynamic import MAX_DAMPING_RATIO, StageMode
+from piezod.model.dynamic import MAX_DAMPING_RATIO, MAX_MODES, MAX_RESIDUE, StageMode, as_modes
 from piezod.model.params import PAPER_FIELDS, BoucWenParams
 from piezod.yamlfile import line_of, parse_yaml, read_text
 
-SPEC_VERSION = 2
+SPEC_VERSION = 3
 MODE_SPEC = 2  # the first spec with dynamics.mode
+MODES_SPEC = 3  # the first spec with dynamics.modes (several modes, each with its residue)
 PROFILES_DIR = Path(__file__).resolve().parents[2] / "profiles"
 
 
@@ -60,10 +68,31 @@ class _Mode(_Strict):
     damping_ratio: float = Field(gt=0, le=MAX_DAMPING_RATIO, allow_inf_nan=False)
 
 
+class _ModeOfMany(_Mode):
+    residue: float = Field(ge=-MAX_RESIDUE, le=MAX_RESIDUE, allow_inf_nan=False)
+
+    @field_validator("residue")
+    @classmethod
+    def _nonzero(cls, v: float) -> float:
+        if v == 0:
+            raise ValueError("a mode's residue must not be 0 (leave the mode out)")
+        return v
+
+
 class _Dynamics(_Strict):
-    lag_s: float = Field(default=0.0, ge=0, le=1.0)
-    delay_s: float = Field(default=0.0, ge=0, le=1.0)
+    lag_s: float = Field(default=0.0, ge=0, le=1.0, allow_inf_nan=False)
+    delay_s: float = Field(default=0.0, ge=0, le=1.0, allow_inf_nan=False)
     mode: _Mode | None = None
+    modes: list[_ModeOfMany] | None = Field(default=None, min_length=1, max_length=MAX_MODES)
+
+    @field_validator("modes")
+    @classmethod
+    def _unit_gain(cls, v: list[_ModeOfMany] | None) -> list[_ModeOfMany] | None:
+        if v is not None:
+            total = sum(m.residue for m in v)
+            if abs(total - 1.0) > 1e-6:
+                raise ValueError(f"the residues sum to {total:.9g}; they must sum to 1 (unit static gain)")
+        return v
 
 
 class _ProfileFile(_Strict):
@@ -93,6 +122,10 @@ class _ProfileFile(_Strict):
         spec = info.data.get("spec", SPEC_VERSION)
         if v.mode is not None and spec < MODE_SPEC:
             raise ValueError(f"mode needs spec: {MODE_SPEC} (this file says spec: {spec})")
+        if v.modes is not None and spec < MODES_SPEC:
+            raise ValueError(f"modes needs spec: {MODES_SPEC} (this file says spec: {spec})")
+        if v.mode is not None and v.modes is not None:
+            raise ValueError("either mode (one) or modes (a list), not both")
         return v
 
     @field_validator("voltage_range_v")
@@ -109,14 +142,26 @@ class Dynamics:
     """What lies between the hysteresis and the sensor reading, for controllers that compensate it.
 
     lag_s [s]: first-order lag of the displacement behind the Bouc–Wen output (a resonantly driven
-    plate's envelope time constant τ = Q/(π f0)); delay_s [s]: the sensor's latency; mode: the
-    stage's mechanical mode (spec 2; ``piezod.model.dynamic``). All absent by default: the seed's
-    static model.
+    plate's envelope time constant τ = Q/(π f0)); delay_s [s]: the sensor's latency; modes: the
+    stage's mechanical modes (spec 2: one, spec 3: several with residues summing to 1;
+    ``piezod.model.dynamic``). All absent by default: the seed's static model. The third
+    argument may be one ``StageMode`` (or None) as it was in spec 2.
     """
 
     lag_s: float = 0.0
     delay_s: float = 0.0
-    mode: StageMode | None = None
+    modes: tuple[StageMode, ...] = ()
+
+    def __post_init__(self) -> None:
+        m = self.modes
+        object.__setattr__(self, "modes", as_modes(m) if isinstance(m, StageMode) else as_modes(None, m or ()))
+
+    @property
+    def mode(self) -> StageMode | None:
+        """The one mode of a one-mode stage, None without modes; ValueError for several (use ``modes``)."""
+        if len(self.modes) > 1:
+            raise ValueError(f"the stage has {len(self.modes)} modes: read dynamics.modes")
+        return self.modes[0] if self.modes else None
 
 
 @dataclass(frozen=True)
@@ -137,11 +182,16 @@ class Profile:
 def profile_mapping(profile: Profile) -> dict:
     """The profile as the mapping its YAML file holds (``parse_mapping`` reads it back)."""
     dyn = profile.dynamics
-    dynamics = {"lag_s": dyn.lag_s, "delay_s": dyn.delay_s}
-    if dyn.mode is not None:
-        dynamics["mode"] = dyn.mode.as_dict()
+    dynamics: dict[str, Any] = {"lag_s": dyn.lag_s, "delay_s": dyn.delay_s}
+    spec = 1
+    if len(dyn.modes) == 1:
+        dynamics["mode"] = dyn.modes[0].as_dict()
+        spec = MODE_SPEC
+    elif dyn.modes:
+        dynamics["modes"] = [{**m.as_dict(), "residue": m.residue} for m in dyn.modes]
+        spec = MODES_SPEC
     return {
-        "spec": MODE_SPEC if dyn.mode is not None else 1, "name": profile.name, "description": profile.description,
+        "spec": spec, "name": profile.name, "description": profile.description,
         "source": profile.source,
         "units": {"voltage": "V", "position": "nm"}, "voltage_range_v": list(profile.voltage_range_v),
         "z_init": profile.z_init, "bouc_wen": profile.params.as_dict(),
@@ -195,10 +245,20 @@ def parse_profile(text: str, path: str = "<string>") -> Profile:
         name=raw.name, description=raw.description, source=raw.source, params=params,
         voltage_range_v=(float(raw.voltage_range_v[0]), float(raw.voltage_range_v[1])),
         z_init=raw.z_init, path=None if path == "<string>" else Path(path),
-        dynamics=Dynamics(lag_s=raw.dynamics.lag_s, delay_s=raw.dynamics.delay_s,
-                          mode=None if raw.dynamics.mode is None else StageMode(**raw.dynamics.mode.model_dump())),
+        dynamics=_dynamics(raw.dynamics, path, lines),
         provenance=raw.provenance,
     )
+
+
+def _dynamics(raw: _Dynamics, path: str, lines) -> Dynamics:
+    if raw.modes is not None:
+        modes = tuple(StageMode(**m.model_dump()) for m in raw.modes)
+    else:
+        modes = () if raw.mode is None else (StageMode(**raw.mode.model_dump()),)
+    try:
+        return Dynamics(lag_s=raw.lag_s, delay_s=raw.delay_s, modes=modes)
+    except ParameterError as exc:
+        raise ProfileError(path, str(exc), field="dynamics.modes", line=line_of(lines, ("dynamics",))) from None
 
 
 def resolve_profile_path(name_or_path: str | Path) -> Path:

@@ -52,7 +52,8 @@ class StoredProfile:
         if p is not None:
             prov = p.provenance or {}
             doc.update({"profile": p.name, "source": p.source, "date": prov.get("date"), "fit": prov.get("fit"),
-                        "mode": None if p.dynamics.mode is None else p.dynamics.mode.as_dict()})
+                        "mode": p.dynamics.modes[0].as_dict() if len(p.dynamics.modes) == 1 else None,
+                        "modes": [{**m.as_dict(), "residue": m.residue} for m in p.dynamics.modes]})
         return doc
 
 

@@ -112,9 +112,10 @@ def test_a_mode_selects_the_mode_kernel_and_says_so():
     d = c.describe()
     assert d["mode"] == {"frequency_hz": F_N, "damping_ratio": ZETA}
     assert d["lambda_per_s"] == pytest.approx(0.5 * 2 * math.pi * F_N)  # default ω_n/2
-    with pytest.raises(ControllerConfigError, match="both lag_s and mode"):
-        FeedbackLinearization(dataclasses.replace(stage_profile(TRUE_MODE),
-                                                  dynamics=Dynamics(1e-5, 2e-5, TRUE_MODE)), DT)
+    # a lag and a mode: compensated together since the n-state model (tests/unit/control/test_fl_modes.py)
+    with_lag = FeedbackLinearization(dataclasses.replace(stage_profile(TRUE_MODE),
+                                                         dynamics=Dynamics(1e-5, 2e-5, TRUE_MODE)), DT)
+    assert with_lag._mode.n == 3 and with_lag.describe()["lag_s"] == 1e-5
     with pytest.raises(ControllerConfigError, match="mode_damping_ratio"):
         FeedbackLinearization(stage_profile(TRUE_MODE), DT, mode_damping_ratio=0.0)
 

@@ -79,7 +79,7 @@ def test_bad_yaml_names_the_line(tmp_path):
         (("  k: 18.0", "  k: .inf"), "bouc_wen.k", "k: .inf"),
         (("z_init: 0.0", "z_init: .inf"), "z_init", "z_init"),
         (("[-10.0, 10.0]", "[-10.0, .nan]"), "voltage_range_v.1", "voltage_range_v"),
-        (("spec: 1", "spec: 3"), "spec", "spec: 3"),
+        (("spec: 1", "spec: 4"), "spec", "spec: 4"),
         (("[-10.0, 10.0]", "[10.0, -10.0]"), "voltage_range_v", "voltage_range_v"),
         (("position: nm", "position: um"), "units.position", "units:"),
     ],
@@ -103,8 +103,8 @@ def test_a_non_finite_parameter_is_refused_by_the_parameters_own_check(tmp_path)
 
 
 def test_newer_spec_is_refused_not_guessed(tmp_path):
-    with pytest.raises(ProfileError, match="spec 3 is newer than this piezod understands"):
-        load_profile(write(tmp_path, LAB_TEXT.replace("spec: 1", "spec: 3")))
+    with pytest.raises(ProfileError, match="spec 4 is newer than this piezod understands"):
+        load_profile(write(tmp_path, LAB_TEXT.replace("spec: 1", "spec: 4")))
 
 
 def test_missing_field_is_named():
