@@ -46,12 +46,16 @@ def _print_check(c: ProfileCheck) -> None:
         print(f"  reach       {y_lo:.6g} .. {y_hi:.6g} nm over {lo:g} .. {hi:g} V")
     else:
         print(f"  hysteresis  - (z escapes at x = {_fmt(c.escape_voltage_v, 'V')})")
-    mode = c.dynamics["mode"]
-    if mode is not None:
-        print(f"  mode        f_n = {mode['frequency_hz']:.6g} Hz, zeta = {mode['damping_ratio']:.4g} "
+    dyn = c.dynamics
+    for i, mode in enumerate(dyn["modes"]):
+        share = "" if len(dyn["modes"]) == 1 else f", residue {mode['residue']:.4g}"
+        label = "mode       " if len(dyn["modes"]) == 1 else f"mode {i + 1}     "
+        print(f"  {label} f_n = {mode['frequency_hz']:.6g} Hz, zeta = {mode['damping_ratio']:.4g}{share} "
               f"(resonance x{mode['peak_gain']:.3g} at {mode['peak_hz']:.6g} Hz)")
-    else:
+    if not dyn["modes"]:
         print("  mode        none (static model)")
+    if dyn["modes"] or dyn["lag_s"] or dyn["delay_s"]:
+        print(f"  latency     {1e6 * dyn['delay_s']:.4g} us, lag {1e6 * dyn['lag_s']:.4g} us")
     print(f"  verdict     {c.verdict}")
 
 
@@ -321,14 +325,29 @@ def cmd_identify(args: argparse.Namespace) -> int:
             data = read_csv(args.data)
     except DataError as exc:
         return _fail("identify", str(exc))
-    if args.particles < 2 or args.iters < 1:
+    if (args.particles is not None and args.particles < 2) or (args.iters is not None and args.iters < 1):
         return _fail("identify", "--particles must be >= 2 and --iters >= 1")
+    dynamic_only = [f for f, v in (("--delay-s", args.delay_s), ("--lag-s", args.lag_s), ("--modes", args.modes),
+                                   ("--max-delay-s", args.max_delay_s)) if v is not None]
+    if dynamic_only and args.model != "dynamic":
+        return _fail("identify", f"{', '.join(dynamic_only)}: only with --model dynamic")
+    for flag, v in (("--delay-s", args.delay_s), ("--lag-s", args.lag_s)):
+        if v is not None and not (math.isfinite(v) and 0 <= v <= 1.0):
+            return _fail("identify", f"{flag} {v}: a time in seconds, 0 <= {flag[2:]} <= 1")
+    if args.max_delay_s is not None and not (math.isfinite(args.max_delay_s) and 0 < args.max_delay_s <= 1.0):
+        return _fail("identify", f"--max-delay-s {args.max_delay_s}: 0 < max-delay-s <= 1")
+    if args.modes is not None and not 1 <= args.modes <= 4:
+        return _fail("identify", f"--modes {args.modes}: 1 to 4 modes")
+    if args.starts < 1:
+        return _fail("identify", f"--starts {args.starts}: at least 1")
     if args.n_fixed is not None and not (math.isfinite(args.n_fixed) and args.n_fixed >= 1):
         return _fail("identify", f"--n-fixed {args.n_fixed}: n >= 1")
     try:
         ident = identify_dataset(data, space=args.space, n_fixed=args.n_fixed, particles=args.particles,
-                                 iters=args.iters, seed=args.seed, verbose=not args.json, model=args.model)
-    except ValueError as exc:  # not uniformly sampled, the data cannot show the mode (ExcitationError)
+                                 iters=args.iters, seed=args.seed, verbose=not args.json, model=args.model,
+                                 delay_s=args.delay_s, lag_s=args.lag_s, modes=args.modes, starts=args.starts,
+                                 max_delay_s=args.max_delay_s)
+    except ValueError as exc:  # not uniformly sampled, too short, a mode not excited, a latency beyond the range
         return _fail("identify", f"{args.data}: {exc}" if not str(exc).startswith(args.data) else str(exc))
     name = args.name or Path(args.out).stem
     try:
@@ -347,8 +366,9 @@ def cmd_identify(args: argparse.Namespace) -> int:
         from piezod.model.dynamic import predict
 
         dyn = profile.dynamics
-        fitted = predict(params, x, float(np.median(np.diff(data.t_s))), dyn.lag_s if ident.mode else 0.0, ident.mode,
-                         dyn.delay_s if ident.mode else 0.0)
+        dynamic = bool(ident.modes)
+        fitted = predict(params, x, float(np.median(np.diff(data.t_s))), dyn.lag_s if dynamic else 0.0,
+                         delay_s=dyn.delay_s if dynamic else 0.0, modes=ident.modes)
     if args.plot:
         from piezod.plotting import plot_identification
 
@@ -398,12 +418,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise DataError(args.data, f"sample {out[0]} (t = {t[out[0]]:g} s): voltage {v[out[0]]:g} V is outside the "
                             f"profile's range [{lo:g}, {hi:g}] V")
         dyn = profile.dynamics
-        dynamic = dyn.mode is not None
+        dynamic = bool(dyn.modes)
         if dynamic and t.size < 2:
             raise DataError(args.data, "one sample: a dynamic profile needs a sample period")
         dt = sample_period_s(t, args.data) if dynamic else 1.0
-        pred = predict(profile.params, v, dt, dyn.lag_s if dynamic else 0.0, dyn.mode, dyn.delay_s if dynamic else 0.0,
-                       z_init=0.0)
+        pred = predict(profile.params, v, dt, dyn.lag_s if dynamic else 0.0, delay_s=dyn.delay_s if dynamic else 0.0,
+                       z_init=0.0, modes=dyn.modes)
     except (ProfileError, DataError, ValueError) as exc:
         return _fail("predict", str(exc))
     except FiniteEscapeError as exc:
@@ -417,7 +437,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
     doc = {"out": args.out, "samples": int(t.size), "model": "dynamic" if dynamic else "static",
            "profile": profile.name, "displacement_nm": [float(pred.y_nm.min()), float(pred.y_nm.max())]}
     if dynamic:
-        doc["mode"] = dyn.mode.as_dict()
+        if len(dyn.modes) == 1:
+            doc["mode"] = dyn.modes[0].as_dict()
+        doc["modes"] = [{**m.as_dict(), "residue": m.residue} for m in dyn.modes]
+        doc["delay_s"], doc["lag_s"] = dyn.delay_s, dyn.lag_s
         doc["sample_period_s"] = dt
     print(json.dumps(doc, indent=2) if args.json else
           f"wrote {args.out}: {t.size} samples, {doc['model']} model, displacement "
@@ -427,8 +450,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def _print_identification(args: argparse.Namespace, ident) -> None:
     q, rmse, ratio = ident.normalized, ident.rmse_nm, ident.hysteresis_ratio
+    st = ident.settings
     print(f"\nidentified {args.out} in {ident.wall_s:.2f} s ({args.model} model, {args.space} space, "
-          f"{args.particles} particles x {args.iters})")
+          f"{st['particles']} particles x {st['iters']})")
     print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {ident.nrmse:.3g}; noise floor in the data "
           f"{ident.noise_floor_nm:.4g} nm")
     if args.space != "paper":
@@ -437,11 +461,28 @@ def _print_identification(args: argparse.Namespace, ident) -> None:
                                            for k, v in q.as_dict().items() if k in ident.std_errors or k == "n"))
         if ident.weak:
             print(f"  weakly identified by this excitation: {', '.join(ident.weak)}")
-    if ident.mode is not None:
-        se = ident.std_errors
-        print(f"  mode         f_n = {ident.mode.frequency_hz:.6g} Hz (+-{100 * se.get('frequency_hz', 0):.2g} %), "
-              f"zeta = {ident.mode.damping_ratio:.6g} (+-{100 * se.get('damping_ratio', 0):.2g} %); "
-              f"{100 * ident.report['band_power_near_mode']:.3g} % of the drive's power within an octave of f_n")
+    if ident.modes:
+        se, rep = ident.std_errors, ident.report
+        orders = ", ".join(f"{o['modes']}: {o['rmse_nm']:.4g} nm (BIC {o['bic']:.6g})" for o in rep["orders"])
+        print(f"  modes        {len(ident.modes)}, chosen by Schwarz's criterion over {orders}")
+        for i, m in enumerate(ident.modes):
+            print(f"  mode {i + 1}       f_n = {m.frequency_hz:.6g} Hz (+-{100 * se.get(f'f{i}', 0):.2g} %), "
+                  f"zeta = {m.damping_ratio:.6g} (+-{100 * se.get(f'zeta{i}', 0):.2g} %), residue {m.residue:.4g}; "
+                  f"{100 * rep['band_power_near_modes'][i]:.3g} % of the drive's power within an octave")
+        lag_note = " (insignificant, set to 0)" if rep["lag_dropped"] else ""
+        print(f"  latency      {1e6 * ident.delay_s:.4g} us (+-{1e6 * se.get('delay_s', 0):.2g}), "
+              f"lag {1e6 * (ident.lag_s or 0.0):.4g} us (+-{1e6 * se.get('lag_s', 0):.2g}){lag_note}")
+        print(f"  noise        {ident.noise_floor_nm:.4g} nm (second difference "
+              f"{rep['noise_estimates_nm']['second_difference']:.4g}, residual spectrum "
+              f"{rep['noise_estimates_nm']['residual_spectrum']:.4g})")
+        if rep["at_bound"]:
+            print(f"  at a search bound (range widened once): {', '.join(rep['at_bound'])}")
+        if len(rep["starts"]) > 1:
+            worst = max(((k, v) for k, v in rep["spread"].items() if not k.endswith("_s")), key=lambda kv: kv[1],
+                        default=("-", 0.0))
+            rmses = ", ".join(f"{s['rmse_nm']:.5g}" for s in rep["starts"])
+            print(f"  starts       {len(rep['starts'])}: RMSE {rmses} nm; largest spread {worst[0]} "
+                  f"{100 * worst[1]:.2g} %, latency {1e6 * rep['spread'].get('delay_s', 0):.2g} us")
     print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in ident.params.as_dict().items()))
     bw_class = ident.stability.bw_class
     print(f"  class        {bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else f"  class        {bw_class}")
@@ -538,14 +579,25 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--out", required=True, metavar="PROFILE.yaml")
     idf.add_argument("--name", help="the profile's name (default: the file's stem)")
     idf.add_argument("--n-fixed", type=float, metavar="N", help="fix the Bouc-Wen exponent n")
-    idf.add_argument("--particles", type=int, default=30)
-    idf.add_argument("--iters", type=int, default=40)
+    idf.add_argument("--particles", type=int, help="the swarm's particles (default 30; dynamic 16)")
+    idf.add_argument("--iters", type=int, help="the swarm's iterations (default 40; dynamic 20)")
     idf.add_argument("--seed", type=int, default=0)
     idf.add_argument("--space", choices=["normalized", "paper"], default="normalized",
                      help="search the 5 identifiable numbers (default) or the seed's 7")
     idf.add_argument("--model", choices=["static", "dynamic"], default="static",
-                     help="static: seed eq. 1, rate independent (default); dynamic: hysteresis then one mechanical "
-                     "mode (f_n, zeta), for data that excites it (piezocal collect --chirp-to)")
+                     help="static: seed eq. 1, rate independent (default); dynamic: hysteresis, then the sensor's "
+                     "latency, a lag and 1-4 mechanical modes, all from the data, for a uniformly sampled record "
+                     "that excites them (docs/identify.md#dynamic-identification)")
+    idf.add_argument("--delay-s", type=float, metavar="S", help="dynamic: fix the latency [s] (default: identified; "
+                     "a latency the data file states is only a start)")
+    idf.add_argument("--lag-s", type=float, metavar="S", help="dynamic: fix the first-order lag [s] (default: "
+                     "identified)")
+    idf.add_argument("--modes", type=int, metavar="M", help="dynamic: fix the number of modes, 1-4 (default: chosen "
+                     "from the data by Schwarz's criterion)")
+    idf.add_argument("--max-delay-s", type=float, metavar="S", help="dynamic: the latency's search range (default 8 "
+                     "samples, widened once to 16 if the fit ends there)")
+    idf.add_argument("--starts", type=int, default=3, help="dynamic: the swarm's starts; the best is kept and their "
+                     "spread reported (default 3)")
     idf.add_argument("--plot", metavar="FILE.png", help="measured vs fitted loop and the residual")
     idf.add_argument("--rrd", metavar="FILE.rrd", help="record data, model and residual for the Rerun viewer")
     idf.add_argument("--json", action="store_true")

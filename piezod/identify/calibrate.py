@@ -58,7 +58,14 @@ class Identification:
     wall_s: float
     settings: dict
     report: dict = field(default_factory=dict)
-    mode: StageMode | None = None  # the mechanical mode (--model dynamic)
+    modes: tuple[StageMode, ...] = ()  # the mechanical modes (--model dynamic)
+    delay_s: float | None = None  # the identified latency [s] (--model dynamic)
+    lag_s: float | None = None  # the identified lag [s] (--model dynamic)
+
+    @property
+    def mode(self) -> StageMode | None:
+        """The one mode of a one-mode fit (None for a static one or several modes)."""
+        return self.modes[0] if len(self.modes) == 1 else None
 
     @property
     def fit(self) -> dict:
@@ -80,58 +87,62 @@ class Identification:
         return self.report.get("weakly_identified", [])
 
 
-NOISE_BLOCK = 512
-
-
-def quiet_noise_floor_nm(y_nm: np.ndarray) -> float:
-    """The sensor noise of a record whose signal is fast in places (a chirp through a mode, whose
-    second difference is no longer small): ``noise_floor_nm`` over blocks of 512 samples, the
-    quietest quarter's (25th percentile) taken."""
-    y = np.asarray(y_nm, dtype=np.float64)
-    if y.size < 4 * NOISE_BLOCK:
-        return noise_floor_nm(y)
-    blocks = [noise_floor_nm(y[i:i + NOISE_BLOCK]) for i in range(0, y.size - NOISE_BLOCK + 1, NOISE_BLOCK)]
-    return float(np.percentile(blocks, 25))
+DYNAMIC_PARTICLES, DYNAMIC_ITERS = 16, 20  # the dynamic swarm's defaults: 3 numbers, held linear part, 3 starts
 
 
 def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float | None = None,
-                     particles: int = 30, iters: int = 40, seed: int = 0, verbose: bool = False,
-                     model: str = "static", progress=None) -> Identification:
+                     particles: int | None = None, iters: int | None = None, seed: int = 0, verbose: bool = False,
+                     model: str = "static", progress=None, delay_s: float | None = None, lag_s: float | None = None,
+                     modes: int | None = None, starts: int = 3, max_delay_s: float | None = None) -> Identification:
     """Identify a Bouc–Wen parameter set from ``data`` (x: voltage_v [V], y: displacement_nm [nm]).
 
-    model: "static" (seed eq. 1, rate independent) or "dynamic" (hysteresis then one mechanical
-    mode, ``piezod.identify.dynamic``; needs uniformly sampled data that excites the mode, else
-    ValueError / ``ExcitationError``). space (static only): "normalized" (the default: PSO over
-    (ρ, σ, n) with (κx, κw) solved exactly, then the polish) or "paper" (PSO over the seed's seven
-    numbers); n_fixed: fix the exponent n.
+    model: "static" (seed eq. 1, rate independent) or "dynamic" (hysteresis, latency, lag and 1–4
+    mechanical modes, ``piezod.identify.dynamic``; needs uniformly sampled data that excites the
+    modes, else ValueError / ``ExcitationError`` / ``DelayRangeError``). space (static only):
+    "normalized" (the default: PSO over (ρ, σ, n) with (κx, κw) solved exactly, then the polish) or
+    "paper" (PSO over the seed's seven numbers); n_fixed: fix the exponent n. Dynamic only:
+    delay_s, lag_s, modes fix the latency [s], the lag [s], the number of modes (None: identified;
+    a latency or lag the data file states is only a start), starts the swarm's starts,
+    max_delay_s the latency's search range.
     """
     x, y = data.voltage_v, data.displacement_nm
     noise = noise_floor_nm(y)
     t0 = time.perf_counter()
-    mode = None
+    found: dict = {}
     if model == "dynamic":
-        noise = quiet_noise_floor_nm(y)
         if space != "normalized":
             raise ValueError("--model dynamic searches the normalized space only")
         dt = sample_period_s(data.t_s, data.path)
-        lag, delay = float(data.settings.get("lag_s", 0.0)), float(data.settings.get("delay_s", 0.0))
-        res = identify_dynamic(x, y, dt, lag_s=lag, delay_s=delay, n_fixed=n_fixed, particles=particles,
-                               iters=iters, seed=seed, verbose=verbose)
-        q, mode = res.polished.params, res.polished.mode
+        particles, iters = particles or DYNAMIC_PARTICLES, iters or DYNAMIC_ITERS
+        hints = {k: float(v) for k in ("delay_s", "lag_s") if isinstance(v := data.settings.get(k), int | float)}
+        res = identify_dynamic(x, y, dt, lag_s=lag_s, delay_s=delay_s, modes=modes, n_fixed=n_fixed,
+                               particles=particles, iters=iters, seed=seed, verbose=verbose, starts=starts,
+                               max_delay_s=max_delay_s, delay_hint_s=hints.get("delay_s"))
+        fit = res.polished
+        q = fit.params
+        found = {"modes": fit.modes, "delay_s": fit.delay_s, "lag_s": fit.lag_s}
         params = q.paper()
-        rmse = res.polished.rmse_nm
-        report = {"space": "normalized", "model": "dynamic", "pso_rmse_nm": res.pso.rmse_nm,
-                  "pso": {**res.pso.params.as_dict(), **res.pso.mode.as_dict()}, "polished_rmse_nm": rmse,
+        rmse = fit.rmse_nm
+        noise = res.noise_floor_nm
+        report = {"space": "normalized", "model": "dynamic", "pso_rmse_nm": res.pso.rmse_nm, "pso": res.pso.as_dict(),
+                  "polished_rmse_nm": rmse, "delay_s": fit.delay_s, "lag_s": fit.lag_s,
+                  "modes": [{**m.as_dict(), "residue": m.residue} for m in fit.modes],
                   "relative_std_errors": res.std_errors, "weakly_identified": res.weak,
                   "evaluations": res.evaluations, "history_rmse_nm": res.history, "sample_period_s": dt,
-                  "known_lag_s": lag, "known_delay_s": delay, "band_power_near_mode": res.band_power}
+                  "fixed": {"delay_s": delay_s, "lag_s": lag_s, "modes": modes}, "file_hints": hints,
+                  "orders": [{"modes": t.order, "rmse_nm": t.fit.rmse_nm, "bic": t.bic} for t in res.orders],
+                  "starts": [{"rmse_nm": f.rmse_nm, **f.as_dict()} for f in res.starts], "spread": res.spread,
+                  "at_bound": res.at_bound, "lag_dropped": res.lag_dropped,
+                  "noise_estimates_nm": res.noise_estimates_nm, "band_power_near_modes": res.band_power}
     elif model != "static":
         raise ValueError(f"model = {model!r}: needs 'static' or 'dynamic'")
     elif space == "paper":
+        particles, iters = particles or 30, iters or 40
         params, rmse, hist = identify_paper(x, y, particles, iters, seed, verbose=verbose)
         q = params.normalized()
         report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
     elif space == "normalized":
+        particles, iters = particles or 30, iters or 40
         res = identify(x, y, n_fixed, particles, iters, seed, verbose=verbose, progress=progress)
         q = res.polished.params
         params = q.paper()
@@ -148,14 +159,21 @@ def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float
         nrmse=rmse / float(np.ptp(y)), samples=int(x.size), range_v=(float(lo), float(hi)),
         stability=classify(params), hysteresis_ratio=hysteresis_ratio(params, lo, hi), wall_s=wall,
         settings={"model": model, "space": space, "particles": particles, "iters": iters, "seed": seed,
+                  **({"starts": starts, "delay_s": delay_s, "lag_s": lag_s, "modes": modes, "max_delay_s": max_delay_s}
+                     if model == "dynamic" else {}),
                   "n_fixed": n_fixed},
-        report=report, mode=mode)
+        report=report, **found)
 
 
 def identified_profile(data: Dataset, ident: Identification, name: str, where: str = "<identified>") -> Profile:
     """The profile of ``ident``, with its provenance, validated by the profile loader (errors
-    name ``where``). Its dynamics come from the collect settings: ``lag_s`` (the base mode's
-    envelope) and ``delay_s`` (the sensor's latency), 0 where the data does not say."""
+    name ``where``). A dynamic identification's dynamics are what it found (latency, lag, modes);
+    a static one's come from the collect settings: ``lag_s`` (the base mode's envelope) and
+    ``delay_s`` (the sensor's latency), 0 where the data does not say."""
+    if ident.delay_s is not None:
+        dynamics = Dynamics(lag_s=float(ident.lag_s or 0.0), delay_s=ident.delay_s, modes=ident.modes)
+    else:
+        dynamics = Dynamics(lag_s=_setting(data, "lag_s"), delay_s=_setting(data, "delay_s"))
     profile = Profile(
         name=name,
         description=f"identified by piezocal identify from {Path(data.path).name}",
@@ -163,11 +181,15 @@ def identified_profile(data: Dataset, ident: Identification, name: str, where: s
         params=ident.params,
         voltage_range_v=ident.range_v,
         z_init=0.0,
-        dynamics=Dynamics(lag_s=float(data.settings.get("lag_s", 0.0)),
-                          delay_s=float(data.settings.get("delay_s", 0.0)), mode=ident.mode),
+        dynamics=dynamics,
         provenance={"data_file": data.path, "data_sha256": data.sha256, "collect": data.settings,
                     "identify": ident.settings, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fit": ident.fit,
                     "normalized": ident.normalized.as_dict()},
     )
     parse_mapping(profile_mapping(profile), where)  # as the daemon and piezocal check will load it
     return profile
+
+
+def _setting(data: Dataset, key: str) -> float:
+    v = data.settings.get(key, 0.0)
+    return float(v) if isinstance(v, int | float) else 0.0
