@@ -49,6 +49,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_scan.py
 	$(BIN)/python tools/bench/bench_identify.py
 	$(BIN)/python tools/bench/bench_identify_dynamic.py
+	$(BIN)/python tools/bench/bench_identify_fl.py
 	$(BIN)/python tools/bench/bench_bus.py
 	$(BIN)/python tools/bench/bench_telemetry.py --live
 	$(BIN)/python tools/bench/bench_runlog.py

@@ -58,6 +58,7 @@ class ZooStage:
     seed: int = 0
     hysteresis: tuple[float, float, float, float, float] = (0.05833, 0.6, 1.0, 12.6, 25.7)
     range_v: tuple[float, float] = (-10.0, 10.0)
+    fast_to_hz: float | None = None  # the fast part's upper frequency [Hz] (default 0.4·rate)
     meta: dict = field(default_factory=dict)
 
     @property
@@ -75,7 +76,7 @@ class ZooStage:
         return NormalizedParams(rho=rho, sigma=sigma, n=n, kappa_x=kx, kappa_w=kw).paper()
 
     def excite(self) -> np.ndarray:
-        return excitation(self.excitation, self.samples, self.rate_hz, self.range_v, self.seed)
+        return excitation(self.excitation, self.samples, self.rate_hz, self.range_v, self.seed, self.fast_to_hz)
 
     def record(self, x_v: np.ndarray | None = None, noise: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(t [s], x [V], y [nm]) of the stage driven by x_v (default: its excitation)."""
@@ -127,12 +128,15 @@ def respond(stage: ZooStage, x_v: np.ndarray) -> np.ndarray:
     return np.where(idx >= 0, fine[np.clip(idx, 0, None)], F0)
 
 
-def excitation(kind: str, n: int, rate_hz: float, range_v: tuple[float, float], seed: int) -> np.ndarray:
+def excitation(kind: str, n: int, rate_hz: float, range_v: tuple[float, float], seed: int,
+               fast_to_hz: float | None = None) -> np.ndarray:
     """Voltage records [V] of shape (n,) that are not piezocal's: a slow full-range carrier (two
     periods over the record, so the major loop and the minor loops show) with a fast part that
     reaches the modes. kind: multisine (random-phase, 50 Hz … 0.4·rate, flat), noise (band-limited
     Gaussian), steps (a random staircase), chirp (a linear chirp to 0.4·rate, repeated), prbs
-    (a pseudo-random binary sequence of 2-sample bits)."""
+    (a pseudo-random binary sequence of 2-sample bits). fast_to_hz: the multisine's and the noise's
+    upper frequency (default 0.4·rate)."""
+    top = 0.4 * rate_hz if fast_to_hz is None else fast_to_hz
     rng = np.random.default_rng(seed)
     lo, hi = range_v
     mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
@@ -140,15 +144,15 @@ def excitation(kind: str, n: int, rate_hz: float, range_v: tuple[float, float], 
     slow = np.sin(2 * math.pi * 2.0 * t / (n / rate_hz) - math.pi / 2)  # two periods, starting at the bottom
     fast_amp = 0.06 * half
     if kind == "multisine":
-        f = np.arange(50.0, 0.4 * rate_hz, rate_hz / n * 7)
+        f = np.arange(50.0, top, rate_hz / n * 7)
         ph = rng.uniform(0, 2 * math.pi, f.size)
         fast = np.sum(np.sin(2 * math.pi * f[:, None] * t[None, :] + ph[:, None]), axis=0) if f.size < 800 else \
-            _multisine_fft(n, rate_hz, 50.0, 0.4 * rate_hz, rng)
+            _multisine_fft(n, rate_hz, 50.0, top, rng)
         fast /= np.max(np.abs(fast))
     elif kind == "noise":
         spec = np.fft.rfft(rng.normal(size=n))
         fr = np.fft.rfftfreq(n, 1 / rate_hz)
-        spec[(fr < 30.0) | (fr > 0.4 * rate_hz)] = 0.0
+        spec[(fr < 30.0) | (fr > top)] = 0.0
         fast = np.fft.irfft(spec, n)
         fast /= 3 * np.std(fast)
         fast = np.clip(fast, -1, 1)
@@ -207,7 +211,8 @@ ZOO = (
                                                          (7600.0, 0.08, 0.1)),
              delay_s=2.7 / 50_000.0, lag_s=5.0e-6, noise_nm=0.3, excitation="chirp", samples=40_000, seed=3),
     ZooStage("slow-rate-low-mode", rate_hz=10_000.0, modes=((520.0, 0.01, 1.0),), delay_s=0.45 / 10_000.0,
-             lag_s=5.0e-5, noise_nm=0.5, excitation="steps", seed=4, hysteresis=(0.04, 0.55, 2.0, 14.0, 20.0)),
+             lag_s=5.0e-5, noise_nm=0.5, excitation="steps", samples=60_000, seed=4,
+             hysteresis=(0.04, 0.55, 2.0, 14.0, 20.0)),
     ZooStage("two-modes-prbs", rate_hz=25_000.0, modes=((1300.0, 0.1, 0.55), (4100.0, 0.025, 0.45)),
              delay_s=3.0 / 25_000.0, noise_nm=0.4, excitation="prbs", seed=5),
     ZooStage("two-modes-before-lag", rate_hz=40_000.0, modes=((2900.0, 0.03, 0.85), (7900.0, 0.06, 0.15)),

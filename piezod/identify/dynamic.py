@@ -344,6 +344,14 @@ def lin_row(part: LinearPart) -> np.ndarray:
 
 
 def make_fit(rsn, kx: float, kw: float, part: LinearPart, sse: float, n: int) -> DynamicFit:
+    """The fit of these numbers; a residue outside ±MAX_RESIDUE (or 0) is clipped into the domain and
+    the fit marked invalid (SSE inf): a start of the frequency response's fit can be that wild."""
+    r = np.clip(np.asarray(part.residues, dtype=np.float64), -MAX_RESIDUE, MAX_RESIDUE)
+    r = np.where(r == 0.0, 1e-9, r)
+    if not np.array_equal(r, part.residues):
+        sse = math.inf
+        part = LinearPart(delay_s=part.delay_s, lag_s=part.lag_s, freqs_hz=part.freqs_hz, zetas=part.zetas,
+                          residues=r)
     modes = tuple(StageMode(float(f), float(z), float(r))
                   for f, z, r in zip(part.freqs_hz, part.zetas, part.residues, strict=True))
     if not (kx > 0 and kw > 0 and math.isfinite(kx) and math.isfinite(kw)):  # no hysteresis this shape explains
@@ -651,7 +659,12 @@ def identify_dynamic(x_v, y_nm, dt_s: float, *, lag_s: float | None = None, dela
                        delay_s=delay_s, lag_s=lag_s, delay_hint_s=delay_hint_s)
     orders = [modes] if modes is not None else list(range(1, MAX_MODES + 1))
     # steps 1-2: the swarm's hysteresis under the frequency response's linear part, from each seed
-    part = fitter.fit(orders[0]).part
+    try:
+        part = fitter.fit(orders[0]).part
+    except ValueError as exc:
+        raise ExcitationError(f"the data cannot show the mode: {exc}; the record must excite the stage's dynamics "
+                              f"— record a chirp, multisine or noise that reaches its modes (piezocal collect "
+                              f"--chirp-to F at a rate of at least 10 F)") from None
     swarms = [prob.swarm_hysteresis(part, particles, iters, seed + k, verbose and k == 0)
               for k in range(max(1, starts))]
     pso_fits = [prob.fit_of(rsn_k, part) for rsn_k, _ in swarms]
@@ -705,6 +718,20 @@ def identify_dynamic(x_v, y_nm, dt_s: float, *, lag_s: float | None = None, dela
         again, rel2 = polish(prob, final, R2)
         if again.sse <= final.sse:
             final, result.std_errors = again, rel2
+        if "delay_s" in reached:
+            # the coarse search again over the widened range: each whole-sample latency a start
+            wide = FrfFitter(frf, delay_range_s=R2.delay_s, lag_range_s=R2.lag_s, f_range_hz=R2.f_hz,
+                             zeta_range=R2.zeta, delay_s=delay_s, lag_s=lag_s).fit(len(final.modes)).part
+            q = final.params
+            again, rel2 = polish(prob, prob.fit_of(np.array([q.rho, q.sigma, q.n]), wide), R2)
+            if again.sse < final.sse:
+                final, result.std_errors = again, rel2
+            if wide.delay_s >= R2.delay_s[1] - 0.5 * prob.dt_s:  # the coarse search ends at its bound too
+                raise DelayRangeError(
+                    f"the latency fits at {wide.delay_s:.6g} s ({wide.delay_s / prob.dt_s:.3g} samples) in the "
+                    f"frequency "
+                    f"response, the end of its search range 0 .. {R2.delay_s[1]:.6g} s even widened: the stage's "
+                    f"latency lies beyond it; give a larger --max-delay-s, or --delay-s if it is known")
         still = at_bounds(prob, final, R2)
         result.at_bound = sorted(set(reached) | set(still))
         if "delay_s" in still:

@@ -206,7 +206,8 @@ class FrfFitter:
         if order in self.fits:
             return self.fits[order]
         if self.f.size < 3 * order + 3:
-            raise ValueError(f"{self.f.size} frequency lines with coherence: too few for {order} mode(s)")
+            raise ValueError(f"{self.f.size} frequency lines have a coherence of at least {COHERENCE_MIN:g} between "
+                             f"drive and reading: too few for {order} mode(s)")
         T = self.frf.dt_s
         lo, hi = self._bounds(order)
         starts = []

@@ -1,6 +1,7 @@
 """piezocal collect --chirp-to → identify --model dynamic → predict → check, end to end on the
 simulated stage (driver sim with ``stage``: a DC-driven stage whose first mechanical mode is at
-2.5 kHz, ζ = 0.03, read by the MSN-400 emulator with its 20 µs latency)."""
+2.5 kHz, ζ = 0.03, read by the MSN-400 emulator with its 20 µs latency). The latency, the lag and
+the number of modes are identified (the collect file's latency is only a start)."""
 
 import json
 import subprocess
@@ -63,7 +64,7 @@ def test_identify_recovers_all_seven_numbers_within_one_percent(chain):
     assert doc["rmse_nm"] <= 1.1 * SIGMA  # the model leaves the sensor's noise and nothing else
     p = load_profile(prof)
     assert p.dynamics.mode.frequency_hz == pytest.approx(2500.0, rel=0.01)
-    assert p.dynamics.delay_s == pytest.approx(2e-5)
+    assert p.dynamics.delay_s == pytest.approx(2e-5, abs=2e-6)  # identified, not taken from the collect settings
     assert yaml.safe_load(prof.read_text())["spec"] == 2
 
 

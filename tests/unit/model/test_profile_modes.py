@@ -1,4 +1,5 @@
-"""Spec 3 profiles: several modes with residues; every older file keeps loading (docs/profiles.md#spec-3-several-modes)."""
+"""Spec 3 profiles: several modes with residues; every older file keeps loading
+(docs/profiles.md#spec-3-several-modes)."""
 
 import dataclasses
 
