@@ -134,7 +134,7 @@ def excitation(kind: str, n: int, rate_hz: float, range_v: tuple[float, float], 
     periods over the record, so the major loop and the minor loops show) with a fast part that
     reaches the modes. kind: multisine (random-phase, 50 Hz … 0.4·rate, flat), noise (band-limited
     Gaussian), steps (a random staircase), chirp (a linear chirp to 0.4·rate, repeated), prbs
-    (a pseudo-random binary sequence of 2-sample bits). fast_to_hz: the multisine's and the noise's
+    (a pseudo-random binary sequence of 3-sample bits). fast_to_hz: the multisine's and the noise's
     upper frequency (default 0.4·rate)."""
     top = 0.4 * rate_hz if fast_to_hz is None else fast_to_hz
     rng = np.random.default_rng(seed)
@@ -172,8 +172,8 @@ def excitation(kind: str, n: int, rate_hz: float, range_v: tuple[float, float], 
         f0, f1 = 20.0, 0.4 * rate_hz
         fast = np.sin(2 * math.pi * (f0 * tc + 0.5 * (f1 - f0) / T * tc * tc))
     elif kind == "prbs":
-        bits = rng.integers(0, 2, n // 2 + 1) * 2.0 - 1.0
-        fast = np.repeat(bits, 2)[:n]
+        bits = rng.integers(0, 2, n // 3 + 1) * 2.0 - 1.0
+        fast = np.repeat(bits, 3)[:n]
     else:
         raise ValueError(f"excitation {kind!r}")
     return np.clip(mid + half * (0.9 * slow) + fast_amp * fast, lo, hi)

@@ -72,6 +72,7 @@ MAX_DELAY_SAMPLES = 8.0  # the latency's search range: 0 … 8 samples (widened 
 MAX_LAG_SAMPLES = 10.0  # the lag's: 0 … 10 samples
 POLISH_DIFF_STEP = 1e-5  # the polish's forward-difference step in θ (the linear part's numbers)
 HYSTERESIS_DIFF_STEP = 1e-3  # … in (log ρ, σ, n): 1000x the polish's hysteresis tolerance
+SWARM_RTOL = 1e-5  # the swarm's hysteresis tolerance (n > 1): a start only, w within 5e-5
 POLISH_FTOL = 1e-7  # a step that lowers the SSE by less than 1e-7 of it ends the polish (far below Δχ² = 1)
 POLISH_RTOL = 1e-6  # the polish's hysteresis tolerance (n > 1): w within 5e-6, 1e-4 nm on a 300 nm loop
 DEFAULT_STARTS = 3
@@ -300,6 +301,7 @@ class DynamicProblem:
             x, y = _slow(x, D), _slow(y, D)
         static = Problem(x, y, self.n_fixed)
         static.log_rho, static.sigma, static.n = self.ranges.log_rho, self.ranges.sigma, self.ranges.n
+        static.rtol = SWARM_RTOL
 
         def cost(u):
             sse = static.cost(u)

@@ -34,7 +34,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from piezod.model.params import BoucWenParams, NormalizedParams
-from piezod.model.simulate import simulate_batch
+from piezod.model.simulate import DEFAULT_RTOL, simulate_batch
 
 log = logging.getLogger("piezod.identify")
 LOG_CFG = "LOG_CFG"  # the environment variable pyswarms' Reporter reads its logging configuration from
@@ -99,6 +99,7 @@ class Problem:
         self.sigma = (0.5, 1.5)
         self.n = (1.0, 3.0)
         self.evaluations = 0
+        self.rtol = DEFAULT_RTOL  # the hysteresis kernel's tolerance (n > 1)
 
     @property
     def dims(self) -> int:
@@ -119,7 +120,7 @@ class Problem:
         rn = rho**n
         P = np.column_stack([np.full_like(rho, 0.5), np.ones_like(rho), np.ones_like(rho), np.ones_like(rho),
                              sigma * rn, (1.0 - sigma) * rn, n])
-        sim = simulate_batch(P, self.x_all)
+        sim = simulate_batch(P, self.x_all, rtol=self.rtol)
         self.evaluations += rsn.shape[0]
         w = sim.z[:, self.k0:] * rho[:, None]
         w[sim.escaped] = np.nan
