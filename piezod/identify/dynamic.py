@@ -59,10 +59,10 @@ from scipy.signal import welch
 
 from piezod.errors import PiezodError
 from piezod.identify.linear import FrfFitter, LinearPart, branch_matrices, filter_rows, frequency_response
-from piezod.identify.pso import WEAK_REL_SE, Fit, Problem, _pso, noise_floor_nm
+from piezod.identify.pso import WEAK_REL_SE, Fit, Problem, _pso, noise_floor_nm, w_rows
 from piezod.model.dynamic import MAX_MODES, MAX_RESIDUE, StageMode
 from piezod.model.params import NormalizedParams
-from piezod.model.simulate import DEFAULT_RTOL, simulate_batch
+from piezod.model.simulate import DEFAULT_RTOL
 
 MIN_BAND_POWER = 1e-4
 MIN_PEAK = 0.02  # a mode's resonance |r|/(2ζ) of at least 2 % of the static gain
@@ -238,22 +238,13 @@ class DynamicProblem:
             f_hz=(F_RANGE_OF_RATE[0] * rate, F_RANGE_OF_RATE[1] * rate), zeta=ZETA_RANGE,
             log_rho=(math.log(0.01 / span), math.log(1000.0 / span)))
         self.evaluations = 0
-        self._xrow = self.x[None, :]
 
     # -- the pieces of the model --------------------------------------------------------------------
     def w_rows(self, rsn: np.ndarray, rtol: float = DEFAULT_RTOL) -> np.ndarray:
-        """w(t) for each (ρ, σ, n) row, shape (P, N), via the A = D = 1 representative (z0 = 1/ρ);
-        NaN rows where z escaped."""
+        """w(t) over the whole record for each (ρ, σ, n) row, shape (P, N) (``piezod.identify.pso.w_rows``)."""
         rsn = np.atleast_2d(rsn)
-        rho, sigma, n = rsn[:, 0], rsn[:, 1], rsn[:, 2]
-        rn = rho**n
-        P = np.column_stack([np.full_like(rho, 0.5), np.ones_like(rho), np.ones_like(rho), np.ones_like(rho),
-                             sigma * rn, (1.0 - sigma) * rn, n])
-        sim = simulate_batch(P, self.x, rtol=rtol)
-        w = sim.z * rho[:, None]
-        w[sim.escaped] = np.nan
         self.evaluations += rsn.shape[0]
-        return w
+        return w_rows(rsn, self.x, rtol)
 
     def filtered(self, lin_rows: np.ndarray, order: int, inputs: np.ndarray, which: np.ndarray) -> np.ndarray:
         """Row j: inputs[which[j]] through linear part lin_rows[j] (L, τ, f_i, ζ_i, r_i), from the
@@ -552,7 +543,7 @@ def at_bounds(prob: DynamicProblem, fit: DynamicFit, ranges: Ranges) -> list[str
     return out
 
 
-def widened(ranges: Ranges, names: list[str], dt_s: float) -> Ranges:
+def widened(ranges: Ranges, names: list[str]) -> Ranges:
     """The ranges with each bound ``names`` reached widened (ρ 10×, n to 5, σ to 3, latency and lag 2×)."""
     import dataclasses
 
@@ -716,7 +707,7 @@ def identify_dynamic(x_v, y_nm, dt_s: float, *, lag_s: float | None = None, dela
     reached = at_bounds(prob, final, R)
     result.at_bound = list(reached)
     if reached:
-        R2 = widened(R, reached, prob.dt_s)
+        R2 = widened(R, reached)
         again, rel2 = polish(prob, final, R2)
         if again.sse <= final.sse:
             final, result.std_errors = again, rel2

@@ -82,6 +82,21 @@ def warmup_index(x_v: np.ndarray) -> int:
     return int(later_hi[0]) if later_hi.size else int(first_lo)
 
 
+def w_rows(rsn: np.ndarray, x_v: np.ndarray, rtol: float = DEFAULT_RTOL) -> np.ndarray:
+    """The normalized state w(t) along the voltage path x_v [V] for each (ρ, σ, n) row, shape (M, N),
+    via the A = D = 1 representative (z0 = 1/ρ, β + γ = ρⁿ, docs/science.md#the-normalized-
+    identifiable-form); NaN rows where z escaped. rtol: the kernel's tolerance for n > 1."""
+    rsn = np.atleast_2d(rsn)
+    rho, sigma, n = rsn[:, 0], rsn[:, 1], rsn[:, 2]
+    rn = rho**n
+    P = np.column_stack([np.full_like(rho, 0.5), np.ones_like(rho), np.ones_like(rho), np.ones_like(rho),
+                         sigma * rn, (1.0 - sigma) * rn, n])
+    sim = simulate_batch(P, x_v, rtol=rtol)
+    w = sim.z * rho[:, None]
+    w[sim.escaped] = np.nan
+    return w
+
+
 class Problem:
     """The data and the bounds. x_v, y_nm: shape (N,); the cost counts from ``k0`` (warm-up)."""
 
@@ -115,16 +130,9 @@ class Problem:
         return np.column_stack([rho, sigma, n])
 
     def w_batch(self, rsn: np.ndarray) -> np.ndarray:
-        """w(t) for each (ρ, σ, n) row, shape (M, N), via the A = D = 1 representative: z0 = 1/ρ."""
-        rho, sigma, n = rsn.T
-        rn = rho**n
-        P = np.column_stack([np.full_like(rho, 0.5), np.ones_like(rho), np.ones_like(rho), np.ones_like(rho),
-                             sigma * rn, (1.0 - sigma) * rn, n])
-        sim = simulate_batch(P, self.x_all, rtol=self.rtol)
+        """w(t) for each (ρ, σ, n) row, shape (M, N − k0) (``w_rows``)."""
         self.evaluations += rsn.shape[0]
-        w = sim.z[:, self.k0:] * rho[:, None]
-        w[sim.escaped] = np.nan
-        return w
+        return w_rows(rsn, self.x_all, self.rtol)[:, self.k0:]
 
     def project(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Least-squares κx, κw for every row of w (M, N); returns (κx, κw, SSE)."""

@@ -223,13 +223,6 @@ def zoh_filter_into(phi, gam, phi_r, gam_r, c, m, rest, u, out):
         out[k] = u0  # the reading of a time before sample 0: the stage at rest at u_0
 
 
-@nb.njit(cache=True, parallel=True)
-def zoh_filter_batch(phis, gams, phirs, gamrs, c, ms, rests, U, out):
-    """Row j of U (M, N) through the linear part j (phis (M, n, n), …); parallel over M."""
-    for j in nb.prange(U.shape[0]):
-        zoh_filter_into(phis[j], gams[j], phirs[j], gamrs[j], c, ms[j], rests[j], U[j], out[j])
-
-
 def filter_zoh(d: Discrete, u: np.ndarray) -> np.ndarray:
     """The reading series of input u (N,) through the discretized linear part ``d``."""
     u = np.ascontiguousarray(u, dtype=np.float64)
