@@ -87,6 +87,8 @@ class Identification:
         return self.report.get("weakly_identified", [])
 
 
+DYNAMIC_PROVENANCE = ("orders", "spread", "at_bound", "lag_dropped", "noise_estimates_nm", "relative_std_errors",
+                      "weakly_identified", "file_hints")  # what a dynamic profile keeps of its report
 DYNAMIC_PARTICLES, DYNAMIC_ITERS = 16, 20  # the dynamic swarm's defaults: 3 numbers, held linear part, 3 starts
 
 
@@ -184,7 +186,8 @@ def identified_profile(data: Dataset, ident: Identification, name: str, where: s
         dynamics=dynamics,
         provenance={"data_file": data.path, "data_sha256": data.sha256, "collect": data.settings,
                     "identify": ident.settings, "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fit": ident.fit,
-                    "normalized": ident.normalized.as_dict()},
+                    "normalized": ident.normalized.as_dict(),
+                    **({"dynamic": {k: ident.report[k] for k in DYNAMIC_PROVENANCE}} if ident.modes else {})},
     )
     parse_mapping(profile_mapping(profile), where)  # as the daemon and piezocal check will load it
     return profile
