@@ -76,3 +76,34 @@ def test_the_modal_sum_has_unit_static_gain_and_its_residues_at_the_peaks():
         w = m.omega_rad_s
         lag = abs(1 / (1 + 1j * w * 2e-5))
         assert abs(G(w)) == pytest.approx(lag * m.residue / (2 * m.damping_ratio), rel=0.08)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_junk = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
+                  st.text(max_size=8), st.lists(st.integers(), max_size=3))
+_mode = st.dictionaries(st.sampled_from(["frequency_hz", "damping_ratio", "residue", "q", "gain"]), _junk,
+                        max_size=5)
+
+
+@settings(max_examples=300, deadline=None)
+@given(modes=st.one_of(_junk, st.lists(_mode, max_size=6)), lag=_junk, delay=_junk)
+def test_any_dynamics_mapping_loads_or_is_refused_by_name(modes, lag, delay):
+    """A careless or hostile profile's dynamics: either a profile whose modes hold every constraint
+    (none — ``modes: null`` is a static profile — or 1–4, residues non-zero, |r| ≤ 10, summing to 1,
+    f > 0, 0 < ζ ≤ 10) or a ProfileError naming the file — never another exception."""
+    m = profile_mapping(LAB)
+    m["spec"] = 3
+    m["dynamics"] = {"lag_s": lag, "delay_s": delay, "modes": modes}
+    try:
+        p = parse_mapping(m, "hostile.yaml")
+    except ProfileError as exc:
+        assert "hostile.yaml" in str(exc)
+        return
+    ms = p.dynamics.modes
+    assert len(ms) <= 4 and (modes is None) == (not ms)
+    assert not ms or abs(sum(x.residue for x in ms) - 1.0) <= 1e-6
+    assert all(x.frequency_hz > 0 and 0 < x.damping_ratio <= 10 and x.residue != 0 and abs(x.residue) <= 10
+               for x in ms)
+    assert 0 <= p.dynamics.lag_s <= 1 and 0 <= p.dynamics.delay_s <= 1
