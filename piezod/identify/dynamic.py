@@ -317,7 +317,7 @@ class DynamicProblem:
 def slow_factor(dt_s: float, lowest_mode_hz: float, n: int) -> int:
     """D for the swarm's slow record: the band kept, 0.4/(D·T), at most a quarter of the lowest mode,
     and at least 2000 samples left (``swarm_hysteresis``)."""
-    D = int(math.floor(0.4 / (dt_s * 0.25 * lowest_mode_hz)))
+    D = int(math.ceil(0.4 / (dt_s * 0.25 * lowest_mode_hz)))
     return max(1, min(D, n // 2000))
 
 

@@ -20,7 +20,8 @@ sampled response is G(jω)·(e^{jωT} − 1)/(jωT) (the hold, half a sample ear
 (K: the hysteresis's effective gain), solved by least squares (variable projection); scipy
 ``least_squares`` moves the 2M + 2 nonlinear numbers from several starts and the best is kept: for
 one mode, each whole-sample latency 0 … L_max (the coarse search) with the most prominent peaks
-of |H|; for M + 1 modes, the fit of M plus a mode where it errs most. The error of each frequency
+of |H|; for M + 1 modes, the fit of M plus a mode where it errs most, and the M + 1 most
+prominent peaks afresh. The error of each frequency
 line is relative (a mode's peak and its anti-resonance weigh alike) and weighted by γ²/(1 − γ²),
 the inverse variance of H's estimate (Bendat & Piersol, *Random Data*, 4th ed., 2010, §9.2).
 This is a start for the time-domain fit, which alone decides.
@@ -202,6 +203,18 @@ class FrfFitter:
             p += [math.log(f), math.log(z)]
         return np.clip(np.array(p, dtype=np.float64), lo + 1e-9, hi - 1e-9)
 
+    def _latencies(self, lo: np.ndarray, hi: np.ndarray) -> list[float | None]:
+        """The coarse search's starts [samples]: each whole sample of the range (and a latency the
+        file states: one start more, not a constraint); [None] when the latency is fixed."""
+        if self.delay_s is not None:
+            return [None]
+        T = self.frf.dt_s
+        lats: list[float | None] = [m + 0.25 for m in range(math.floor(self.delay_range_s[0] / T),
+                                                           math.floor(self.delay_range_s[1] / T) + 1)]
+        if self.delay_hint_s is not None and lo[0] <= self.delay_hint_s / T <= hi[0]:
+            lats.append(self.delay_hint_s / T)
+        return lats
+
     def fit(self, order: int) -> FrfFit:
         if order in self.fits:
             return self.fits[order]
@@ -215,12 +228,7 @@ class FrfFitter:
             peaks = mode_candidates(self.frf, 3)
             if not peaks.size:
                 peaks = np.array([math.sqrt(self.f_range_hz[0] * self.f_range_hz[1])])
-            first = math.floor(self.delay_range_s[0] / T)
-            last = math.floor(self.delay_range_s[1] / T)
-            lats = [m + 0.25 for m in range(first, last + 1)]
-            if self.delay_hint_s is not None and lo[0] <= self.delay_hint_s / T <= hi[0]:
-                lats.append(self.delay_hint_s / T)  # a latency the file states: one start more, not a constraint
-            for lat in lats:
+            for lat in self._latencies(lo, hi):
                 for fp in peaks[:2]:
                     starts.append(self._start(lat, 0.0, [fp], [0.03], lo, hi))
         else:
@@ -236,6 +244,10 @@ class FrfFitter:
                 for z0 in self.starts_zeta:
                     starts.append(self._start(pp.delay_s / T, pp.lag_s / T, [*pp.freqs_hz, fn], [*pp.zetas, z0],
                                               lo, hi))
+            peaks = np.sort(mode_candidates(self.frf, order))
+            if peaks.size == order:  # afresh: the ``order`` most prominent peaks (the greedy chain can stray)
+                for lat in self._latencies(lo, hi):
+                    starts.append(self._start(lat, 0.0, peaks, [0.03] * order, lo, hi))
         best = None
         for p0 in starts:
             sol = least_squares(lambda p: self._solve(p)[1], p0, bounds=(lo, hi), method="trf",
