@@ -163,11 +163,6 @@ class DynamicFit(Fit):
     delay_s: float = 0.0
     lag_s: float = 0.0
 
-    @property
-    def mode(self) -> StageMode:
-        """The first mode (the lowest)."""
-        return self.modes[0]
-
     def as_dict(self) -> dict:
         return {**self.params.as_dict(), "delay_s": self.delay_s, "lag_s": self.lag_s,
                 "modes": [{**m.as_dict(), "residue": m.residue} for m in self.modes]}
@@ -438,6 +433,7 @@ def polish(prob: DynamicProblem, start: DynamicFit, ranges: Ranges, max_nfev: in
     th = _Theta(prob, order, ranges, None if hysteresis else np.array([q0.rho, q0.sigma, q0.n]))
     theta0 = th.pack(start)
     cache: dict = {}
+    held_w: dict = {}
 
     base_step = np.full(len(th.names), POLISH_DIFF_STEP)
     base_step[th.hyst] = HYSTERESIS_DIFF_STEP
@@ -456,7 +452,12 @@ def polish(prob: DynamicProblem, start: DynamicFit, ranges: Ranges, max_nfev: in
         unpacked = [th.unpack(t) for t in thetas]
         # the hysteresis of the base and of its three perturbations; every other row shares the base's w
         hyst_rows = [0] + [1 + i for i in th.hyst]
-        w = prob.w_rows(np.array([unpacked[j][0] for j in hyst_rows]), POLISH_RTOL)
+        if th.held is None:
+            w = prob.w_rows(np.array([unpacked[j][0] for j in hyst_rows]), POLISH_RTOL)
+        else:  # the hysteresis held: one simulation for the whole polish
+            if "w" not in held_w:
+                held_w["w"] = prob.w_rows(th.held[None, :], POLISH_RTOL)
+            w = held_w["w"]
         inputs = np.vstack([prob.x, w])
         w_of = {j: 1 + k for k, j in enumerate(hyst_rows)}
         P = thetas.shape[0]
