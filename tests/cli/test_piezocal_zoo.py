@@ -106,7 +106,7 @@ def _identify(path: Path, out: Path, *extra):
 def test_a_latency_beyond_the_search_range_is_refused_with_what_would_fix_it(tmp_path):
     """20 samples of latency: beyond 0 … 8 samples, and beyond the range widened once (16)."""
     base = BY_NAME["one-mode-daq-before"]
-    stage = dataclasses.replace(base, convention="after", delay_s=20 * base.dt_s, samples=12_000)
+    stage = dataclasses.replace(base, convention="after", delay_s=20 * base.dt_s, samples=20_000)
     stage.write_csv(tmp_path / "late.csv")
     r = _identify(tmp_path / "late.csv", tmp_path / "p.yaml")
     assert r.returncode == 2, r.stderr[-2000:]
