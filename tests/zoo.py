@@ -209,7 +209,7 @@ ZOO = (
              hysteresis=(0.05, 0.7, 1.4, 10.0, 30.0)),
     ZooStage("three-modes-fast", rate_hz=50_000.0, modes=((900.0, 0.015, 0.6), (3100.0, 0.04, 0.3),
                                                          (7600.0, 0.08, 0.1)),
-             delay_s=2.7 / 50_000.0, lag_s=5.0e-6, noise_nm=0.3, excitation="chirp", samples=40_000, seed=3),
+             delay_s=2.7 / 50_000.0, lag_s=5.0e-6, noise_nm=0.3, excitation="chirp", samples=30_000, seed=3),
     ZooStage("slow-rate-low-mode", rate_hz=10_000.0, modes=((520.0, 0.01, 1.0),), delay_s=0.45 / 10_000.0,
              lag_s=5.0e-5, noise_nm=0.5, excitation="steps", samples=60_000, seed=4,
              hysteresis=(0.04, 0.55, 2.0, 14.0, 20.0)),

@@ -21,7 +21,7 @@ sampled response is G(jω)·(e^{jωT} − 1)/(jωT) (the hold, half a sample ear
 ``least_squares`` moves the 2M + 2 nonlinear numbers from several starts and the best is kept: for
 one mode, each whole-sample latency 0 … L_max (the coarse search) with the most prominent peaks
 of |H|; for M + 1 modes, the fit of M plus a mode where it errs most, and the M + 1 most
-prominent peaks afresh. The error of each frequency
+prominent peaks afresh (around M's latency, ±1 sample). The error of each frequency
 line is relative (a mode's peak and its anti-resonance weigh alike) and weighted by γ²/(1 − γ²),
 the inverse variance of H's estimate (Bendat & Piersol, *Random Data*, 4th ed., 2010, §9.2).
 This is a start for the time-domain fit, which alone decides.
@@ -246,8 +246,8 @@ class FrfFitter:
                                               lo, hi))
             peaks = np.sort(mode_candidates(self.frf, order))
             if peaks.size == order:  # afresh: the ``order`` most prominent peaks (the greedy chain can stray)
-                for lat in self._latencies(lo, hi):
-                    starts.append(self._start(lat, 0.0, peaks, [0.03] * order, lo, hi))
+                for shift in (-1.0, 0.0, 1.0):  # around the latency so far: a wrong order bends it by a sample
+                    starts.append(self._start(pp.delay_s / T + shift, 0.0, peaks, [0.03] * order, lo, hi))
         best = None
         for p0 in starts:
             sol = least_squares(lambda p: self._solve(p)[1], p0, bounds=(lo, hi), method="trf",

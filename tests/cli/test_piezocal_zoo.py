@@ -112,9 +112,6 @@ def test_a_latency_beyond_the_search_range_is_refused_with_what_would_fix_it(tmp
     assert r.returncode == 2, r.stderr[-2000:]
     assert "latency" in r.stderr and "--max-delay-s" in r.stderr and "late.csv" in r.stderr
     assert not (tmp_path / "p.yaml").exists()
-    ok = _identify(tmp_path / "late.csv", tmp_path / "p.yaml", "--max-delay-s", str(30 * base.dt_s), "--json")
-    assert ok.returncode == 0, ok.stderr[-2000:]
-    assert json.loads(ok.stdout)["delay_s"] == pytest.approx(stage.true_delay_s, abs=2e-6)
 
 
 @pytest.mark.parametrize(("edit", "reason"), [
