@@ -121,6 +121,7 @@ def main() -> None:
           f"{', '.join(f'{m.frequency_hz:g} Hz zeta {m.damping_ratio:g} r {m.residue:g}' for m in MODES)}, "
           f"lag {1e6 * LAG_S:g} us, latency {1e6 * LATENCY_S:g} us; chirp to {c.settings['chirp_to_hz']:g} Hz over "
           f"{c.settings['chirp_s']:.4g} s), nothing fixed, median of identification seeds 0, 1, 2")
+    identify_dynamic(x[-6000:], y[-6000:], dt, starts=1)  # compile the kernels first: not the identification's time
     times, results = [], []
     for seed in range(3):
         t0 = time.perf_counter()
