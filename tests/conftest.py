@@ -30,3 +30,16 @@ def traced(call, n: int) -> tuple[int, int]:
 def traced_allocations():
     """``traced`` (above): what a call allocates, for the tests that the loop's path allocates nothing."""
     return traced
+
+
+@pytest.fixture(autouse=True)
+def _sigpipe_kept():
+    """piezocal's and piezoctl's ``main`` set SIGPIPE to its default (so that ``piezocal check … |
+    head`` ends quietly); a test that calls a ``main`` in-process would leave that in the pytest
+    process, and a later test whose socket peer goes away (test_live_view kills a Rerun server)
+    would then kill pytest itself. Each test gets the handler back as it found it."""
+    import signal
+
+    before = signal.getsignal(signal.SIGPIPE)
+    yield
+    signal.signal(signal.SIGPIPE, before)
