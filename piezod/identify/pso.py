@@ -84,8 +84,9 @@ def warmup_index(x_v: np.ndarray) -> int:
 
 def w_rows(rsn: np.ndarray, x_v: np.ndarray, rtol: float = DEFAULT_RTOL) -> np.ndarray:
     """The normalized state w(t) along the voltage path x_v [V] for each (ρ, σ, n) row, shape (M, N),
-    via the A = D = 1 representative (z0 = 1/ρ, β + γ = ρⁿ, docs/science.md#the-normalized-
-    identifiable-form); NaN rows where z escaped. rtol: the kernel's tolerance for n > 1."""
+    via the A = D = 1 representative (z0 = 1/ρ, β + γ = ρⁿ:
+    docs/science.md#the-normalized-identifiable-form); NaN rows where z escaped. rtol: the
+    kernel's tolerance for n > 1."""
     rsn = np.atleast_2d(rsn)
     rho, sigma, n = rsn[:, 0], rsn[:, 1], rsn[:, 2]
     rn = rho**n
