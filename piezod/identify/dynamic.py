@@ -681,7 +681,7 @@ def identify_dynamic(x_v, y_nm, dt_s: float, *, lag_s: float | None = None, dela
         held = np.array([q.rho, q.sigma, q.n])
         M = len(kept[0].modes)
         trials = [t for t in trials if t.order != M] + [OrderTrial(M, kept[0], bic(kept[0], prob))]
-        rivals = [t for t in _neighbours(prob, fitter, orders, M, held, R)]
+        rivals = _neighbours(prob, fitter, orders, M, held, R)
         trials += rivals
         better = [t for t in rivals if t.bic < bic(kept[0], prob) and t.order not in polished_orders]
         if not better:
@@ -759,18 +759,26 @@ def _without_lag(prob: DynamicProblem, fit: DynamicFit, R: Ranges) -> tuple[Dyna
     return fit, None
 
 
+def _held_trial(prob: DynamicProblem, fitter: FrfFitter, M: int, rsn: np.ndarray, R: Ranges) -> OrderTrial | None:
+    """Order M from the frequency response's fit, the hysteresis held at rsn (only the linear part
+    polished), its criterion inf if a mode is not admissible; None when the response cannot hold M."""
+    try:
+        part = fitter.fit(M).part
+    except ValueError:
+        return None
+    fit = polish(prob, prob.fit_of(rsn, part), R, hysteresis=False)[0]
+    return OrderTrial(M, fit, bic(fit, prob) if _excited(prob, fit) else math.inf)
+
+
 def _more_orders(prob: DynamicProblem, fitter: FrfFitter, orders: list[int], rsn: np.ndarray, R: Ranges,
                  trials: list[OrderTrial]) -> list[OrderTrial]:
-    """Step 4: each order in turn from the frequency response's fit, the hysteresis held at rsn
-    (only the linear part polished), until the criterion stops falling or a mode is not admissible."""
+    """Step 4: each order in turn (``_held_trial``) until the criterion stops falling."""
     trials = list(trials)
     for M in orders:
-        try:
-            part = fitter.fit(M).part
-        except ValueError:
+        trial = _held_trial(prob, fitter, M, rsn, R)
+        if trial is None:
             break
-        fit = polish(prob, prob.fit_of(rsn, part), R, hysteresis=False)[0]
-        trials.append(OrderTrial(M, fit, bic(fit, prob) if _excited(prob, fit) else math.inf))
+        trials.append(trial)
         if len(trials) > 1 and trials[-1].bic >= min(t.bic for t in trials[:-1]):
             break
     return trials
@@ -778,18 +786,9 @@ def _more_orders(prob: DynamicProblem, fitter: FrfFitter, orders: list[int], rsn
 
 def _neighbours(prob: DynamicProblem, fitter: FrfFitter, orders: list[int], M: int, rsn: np.ndarray, R: Ranges,
                 ) -> list[OrderTrial]:
-    """Orders M − 1 and M + 1 (those allowed) from the frequency response's fits, the hysteresis held."""
-    out = []
-    for K in (M - 1, M + 1):
-        if K not in orders:
-            continue
-        try:
-            part = fitter.fit(K).part
-        except ValueError:
-            continue
-        fit = polish(prob, prob.fit_of(rsn, part), R, hysteresis=False)[0]
-        out.append(OrderTrial(K, fit, bic(fit, prob) if _excited(prob, fit) else math.inf))
-    return out
+    """Orders M − 1 and M + 1 (those allowed), the hysteresis held (``_held_trial``)."""
+    trials = (_held_trial(prob, fitter, K, rsn, R) for K in (M - 1, M + 1) if K in orders)
+    return [t for t in trials if t is not None]
 
 
 def _finish(prob: DynamicProblem, result: DynamicResult, final: DynamicFit) -> DynamicResult:
