@@ -23,13 +23,14 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from piezod.bus import keys, telemetry
 from piezod.bus.keys import SCHEMA
-from piezod.bus.session import open_session
+from piezod.bus.session import Reach, make_config, why_unreachable
 from piezod.errors import PiezodError
 
 STAGE_NAMES = ("raster", "spiral", "lissajous")  # 2-D kinds a client names; the daemon has their defaults
@@ -89,15 +90,16 @@ def trajectory_spec(traj, axes: list[str] | None = None) -> dict:
 def _stage_file_spec(path, axes: list[str]) -> dict:
     """A stage path file as the spec a run request carries (a table with its points)."""
     from piezod.control.paths import load_stage_path
+    from piezod.control.trajectory import Table
 
     sp = load_stage_path(path, axes)
-    if sp.kind != "table":
-        return sp.spec()
     names = list(sp.axes)
-    t = sp.axes[names[0]].t_s
-    cols = [sp.axes[a].position_nm_ for a in names]
-    return {"kind": "table", "axes": names, "points": np.column_stack([t, *cols]).tolist(),
-            "interpolation": sp.axes[names[0]].interpolation, "duration_s": sp.duration_s}
+    tables = [t for t in sp.axes.values() if isinstance(t, Table)]
+    if sp.kind != "table" or len(tables) != len(names):
+        return sp.spec()
+    cols = [t.position_nm_ for t in tables]
+    return {"kind": "table", "axes": names, "points": np.column_stack([tables[0].t_s, *cols]).tolist(),
+            "interpolation": tables[0].interpolation, "duration_s": sp.duration_s}
 
 
 class Client:
@@ -105,14 +107,20 @@ class Client:
                  timeout_s: float = 5.0) -> None:
         self.axis = axis
         self.timeout_s = timeout_s
+        where = config_file or ", ".join(connect or [keys.DEFAULT_ENDPOINT])
+        self._reach: Reach | None = None
         try:
-            self.session = open_session(None, connect or [keys.DEFAULT_ENDPOINT], config_file)
+            cfg = make_config(None, connect or [keys.DEFAULT_ENDPOINT], config_file)
+            self._reach = Reach.of(cfg)
+            self.session = zenoh.open(cfg)
         except zenoh.ZError as exc:
-            where = config_file or ", ".join(connect or [keys.DEFAULT_ENDPOINT])
+            why = why_unreachable(self._reach, min(timeout_s, 2.0)) if self._reach is not None else None
+            if why is not None:  # a listener is there and refused this session: say how
+                raise ClientError(why[0], f"{why[1]} (config {where})") from None
             raise ClientError("connect", f"cannot open a Zenoh session ({where}): {str(exc).split(' at ')[0]} — "
                                          "nothing listens there, or the router refused this client (its user "
                                          "and password, or a connection without TLS: docs/deployment.md)") from None
-        self._subs = []
+        self._subs: list[zenoh.Subscriber] = []
 
     def __enter__(self) -> Client:
         return self
@@ -139,7 +147,10 @@ class Client:
         serves the key, or the client waited timeout_s for nothing); ``timeout`` — Zenoh ended the
         query after timeout_s without the daemon's answer (a run or command may still have been
         carried out: check the status); ``refused`` — the daemon answers status but not this key: an
-        access-control rule drops this user's query (docs/deployment.md); ``bad_reply`` — an answer
+        access-control rule drops this user's query (docs/deployment.md); ``auth_failed`` — the
+        session reaches no one because the router or daemon there refuses it: its user and password
+        (or its TLS certificate); ``connect`` — it reaches no one because this client does not trust
+        that listener's TLS certificate, or speaks plain TCP to a TLS port; ``bad_reply`` — an answer
         that is not a JSON object; ``error`` — an error reply that is not piezod's (its text is the message)."""
         key = self.key(leaf)
         payload = None if doc is None else json.dumps({"schema": SCHEMA, **doc}).encode()
@@ -148,7 +159,8 @@ class Client:
         for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 return self._reply_ok(key, reply.ok.payload.to_bytes())
-            raise self._reply_err(key, leaf, reply.err.payload.to_bytes())
+            if reply.err is not None:  # a reply is one or the other
+                raise self._reply_err(key, leaf, reply.err.payload.to_bytes())
         waited = time.monotonic() - t0
         if waited >= 0.9 * timeout:
             raise ClientError("no_daemon", f"no answer from {key} within {timeout:g} s (client timeout): "
@@ -157,8 +169,21 @@ class Client:
             raise ClientError("refused", f"{key}: refused — the daemon answers {self.key(keys.STATUS)} but nothing "
                                          f"answers {leaf} for this session: an access-control rule (the router's "
                                          "ACL) does not let this user send it (docs/deployment.md)")
+        self._raise_if_refused()
         raise ClientError("no_daemon", f"no piezod answered on {key}: nothing serves it (is the daemon up, the "
                                        "axis right, the endpoint reachable?)")
+
+    def _raise_if_refused(self) -> None:
+        """A session connected to no one, whose router or daemon is there but refuses it (its user
+        and password, its TLS certificate): ClientError ``auth_failed`` (or ``connect`` for TLS
+        this client does not trust), rather than ``no_daemon``. A peer session opens whether or
+        not its endpoints take it; Zenoh only logs why they did not (piezod.bus.session)."""
+        info = self.session.info
+        if self._reach is None or info.peers_zid() or info.routers_zid():
+            return
+        why = why_unreachable(self._reach, min(self.timeout_s, 2.0))
+        if why is not None:
+            raise ClientError(*why)
 
     def _status_answers(self) -> bool:
         """Whether the daemon answers status to this session (tells an ACL's refusal — a query
@@ -198,7 +223,7 @@ class Client:
         axes = None
         if isinstance(trajectory, str | Path) and Path(trajectory).is_file():
             axes = list(self.status().get("axes") or [])
-        doc = {"trajectory": trajectory_spec(trajectory, axes)}
+        doc: dict[str, Any] = {"trajectory": trajectory_spec(trajectory, axes)}
         if start_at is not None:
             doc["start_at"] = start_at
         return self.request(keys.RUN, doc)
@@ -249,6 +274,7 @@ class Client:
     def setpoint(self, position_nm) -> None:
         """Put a setpoint [nm] (streaming state): a number, or on a stage {axis: nm} (an axis not
         named keeps its last); a non-finite one is refused here (ClientError)."""
+        value: float | dict[str, float]
         if isinstance(position_nm, dict):
             value = {str(k): _finite_nm(f"position_nm.{k}", v) for k, v in position_nm.items()}
         else:
@@ -295,11 +321,14 @@ class Client:
                 return
 
     def alive(self) -> list[str]:
-        """Axes whose daemons are running (their liveliness tokens)."""
+        """Axes whose daemons are running (their liveliness tokens); ClientError ``auth_failed``
+        when this session reaches no one because its router or daemon refuses it."""
         out = []
         for reply in self.session.liveliness().get("piezod/*/alive", timeout=self.timeout_s):
             if reply.ok is not None:
                 out.append(str(reply.ok.key_expr).split("/")[1])
+        if not out:
+            self._raise_if_refused()
         return out
 
     def run_and_wait(self, trajectory, start_at: float | None = None, timeout_s: float | None = None,

@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from piezod import inputs
 from piezod.errors import PiezodError
 from piezod.yamlfile import parse_yaml
 
@@ -78,14 +79,11 @@ class ZenohConfig(_Strict):
     @field_validator("config_file")
     @classmethod
     def _readable(cls, v):
-        if v is not None:
-            p = Path(v)
-            if not p.is_file():
-                raise ValueError(f"{v}: no such file (a Zenoh JSON5 config)")
-            try:
-                p.open("rb").close()
-            except OSError as exc:
-                raise ValueError(f"{v}: cannot be read ({exc.strerror})") from None
+        if v is not None:  # zenoh reads it whole: a regular file of at most 1 MiB (piezod/inputs.py)
+            def refuse(path: str, message: str, **_: Any) -> ValueError:
+                return ValueError(f"{path}: {message}")
+
+            inputs.open_regular(v, inputs.ZENOH_CONFIG, refuse).close()
         return v
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=list)
@@ -141,6 +139,17 @@ class DaemonConfig(_Strict):
     watchdog_s: float | None = Field(default=None, gt=0)  # heartbeat period without systemd's
     supervision: SupervisionConfig = Field(default_factory=SupervisionConfig)
     drift: DriftConfig = Field(default_factory=DriftConfig)
+
+    @field_validator("runs_dir", "profiles_dir")
+    @classmethod
+    def _a_directory(cls, v):
+        """A directory, or a path one can be created at: not a file, a device or under a file
+        (docs/safety.md#bounded-inputs)."""
+        if v is not None:
+            why = inputs.directory_problem(v)
+            if why is not None:
+                raise ValueError(f"{why} (a directory is needed: one that exists or can be created)")
+        return v
 
     @field_validator("axes")
     @classmethod
@@ -200,11 +209,6 @@ def load_config(path: str | Path | None) -> DaemonConfig:
     if path is None:
         return DaemonConfig()
     src = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(src, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(src, f"cannot be read: {exc}") from None
+    text = inputs.read_text(src, inputs.CONFIG, ConfigError)  # a regular file, 1 MiB at most, UTF-8
     cfg, _ = parse_yaml(text, src, DaemonConfig, ConfigError, empty_ok=True)
     return cfg

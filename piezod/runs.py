@@ -117,6 +117,7 @@ def runs(axis: str, runs_dir: str | os.PathLike | None = None) -> list[dict]:
 def _resolve(run_id: str, runs_dir, index: list[dict] | None) -> dict:
     """The index entry of a run id, from ``index`` (a daemon's runs reply) or runs_dir's index."""
     rid = parse_run_id(run_id)
+    where: str | Path
     if index is None:
         base = Path(runs_dir if runs_dir is not None else DEFAULT_RUNS_DIR)
         where = base / rid.axis / "index.jsonl"
@@ -130,12 +131,17 @@ def _resolve(run_id: str, runs_dir, index: list[dict] | None) -> dict:
     entry = next((r for r in index if r.get("run_id") == run_id), None)
     if entry is None:
         mine = [r["run_id"] for r in index if isinstance(r.get("run_id"), str)
-                and RUN_ID.match(r["run_id"]) and RUN_ID.match(r["run_id"])["axis"] == rid.axis]
+                and (m := RUN_ID.match(r["run_id"])) and m["axis"] == rid.axis]
         latest = ", ".join(mine[-LATEST:]) or "none"
         raise RunsError(f"run {run_id}: no such run in {where}; the latest runs of axis {rid.axis}: {latest}")
     if not entry.get("file"):
-        why = ("its recording was deleted by the retention policy (rerun.max_total_gb, rerun.max_age_days)"
-               if entry.get("deleted") else "it was not recorded (rerun.enabled: false)")
+        rec = entry.get("recording")
+        if entry.get("deleted"):
+            why = "its recording was deleted by the retention policy (rerun.max_total_gb, rerun.max_age_days)"
+        elif isinstance(rec, str) and rec.startswith("none"):
+            why = f"it was not recorded ({rec.removeprefix('none: ')})"
+        else:
+            why = "it was not recorded (rerun.enabled: false)"
         raise RunsError(f"run {run_id}: no recording: {why}")
     return entry
 
@@ -171,8 +177,11 @@ def _read(path: Path, name: str):
 
 
 def _axes(f, name: str, incomplete: str | None) -> list[str]:
-    """The recording's axes: its ``axes`` property, else its ``axis``, else its entities."""
-    have = {k.rsplit("/position/setpoint", 1)[0] for k in f.scalars if k.endswith("/position/setpoint")}
+    """The recording's axes: its ``axes`` property, else its ``axis``, else its entities (an axis is
+    there when it has any of its per-tick entities: a calibration's voltage playback has no
+    setpoint, its reference is the voltage)."""
+    ends = tuple(f"/{e}" for e, _, _ in AXIS_COLUMNS)
+    have = {k.rsplit(e, 1)[0] for k in f.scalars for e in ends if k.endswith(e)}
     props = f.properties
     for cand in (props.get("axes"), [props.get("axis")]):
         if isinstance(cand, list) and cand and all(isinstance(a, str) and a in have for a in cand):
@@ -183,14 +192,14 @@ def _axes(f, name: str, incomplete: str | None) -> list[str]:
         raise RunsError(f"{name}: no tick in this recording yet ({incomplete}; the daemon writes a run's ticks "
                         "every 0.5 s and closes its recording just after the run's end)")
     if not have:
-        raise RunsError(f"{name}: no piezod run in this recording (no <axis>/position/setpoint entity)")
+        raise RunsError(f"{name}: no piezod run in this recording (no <axis>/position or <axis>/voltage entity)")
     raise RunsError(f"{name}: several axes in this recording ({', '.join(sorted(have))}) and no axes property")
 
 
 def _table(f, axes: list[str], meta: dict, trim: bool) -> pa.Table:
     """One row per tick of every entity; trim: drop the trailing ticks some always-written entity
     lacks (the last batch of a cut recording)."""
-    ents = [(f"{a}/{e}", a, c) for a in axes for e, c, _ in AXIS_COLUMNS]
+    ents: list[tuple[str, str | None, str]] = [(f"{a}/{e}", a, c) for a in axes for e, c, _ in AXIS_COLUMNS]
     ents += [(f"{axes[0]}/{e}", None, c) for e, c, _ in LOOP_COLUMNS]
     present = [(k, a, c) for k, a, c in ents if k in f.scalars]
     tick = _union([f.scalars[k][0] for k, _, _ in present])
@@ -280,8 +289,16 @@ def load(run: str | os.PathLike, runs_dir: str | os.PathLike | None = None, *,
     if why is None and entry.get("outcome") == "incomplete":
         why = "the run index has no end for this run: the daemon was killed mid-run" + (
             " (its file was given a footer at the daemon's next start)" if entry.get("recovered") else "")
+    rec = entry.get("recording")
+    stopped = isinstance(rec, str) and rec.startswith("stopped")
+    if stopped:  # the file ends where the recording stopped (a full disk); the run went on
+        why = why or f"its recording {rec}"
     axes = _axes(f, name, why)
     meta = {"run_id": f.recording_id, **f.properties, "axes": axes, "file": str(path), "incomplete": why is not None}
+    traj = meta.get("trajectory")
+    meta["reference"] = "voltage_v" if isinstance(traj, dict) and traj.get("kind") == "calibration" else "setpoint_nm"
+    if stopped:
+        meta["recording"] = rec
     if why is not None:
         meta["incomplete_why"] = why
     for k in ("outcome", "metrics", "start_unix", "duration_s"):

@@ -5,19 +5,23 @@ Shared by device profiles, the daemon's configuration and driver configurations:
 ``make_error(path, message, field=..., line=...)`` for the most useful of pydantic's errors (an
 unknown key first: it is most often a typo of the key that is then reported missing).
 ``read_text`` reads a file with the same kind of error; ``load_mapping`` reads a YAML file that
-must hold a mapping, for configurations the reader does not validate itself (a driver's).
+must hold a mapping, for configurations the reader does not validate itself (a driver's). Files
+and YAML are bounded before they are read or built (``piezod.inputs``): a regular file of at
+most 1 MiB, a YAML document of at most 100 aliases, 32 levels and 50 000 nodes.
 """
 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ValidationError
+from pydantic_core import ErrorDetails
 
+from piezod import inputs
 from piezod.errors import PiezodError
 
 M = TypeVar("M", bound=BaseModel)
@@ -32,23 +36,19 @@ class YamlFileError(PiezodError, ValueError):
         super().__init__(f"{where}: {message if field is None else f'{field}: {message}'}")
 
 
-def read_text(path: str | Path, make_error: Callable[..., Exception] = YamlFileError) -> str:
-    """The file's text (UTF-8), or ``make_error(path, what)`` when it is missing, a directory,
-    unreadable or not UTF-8."""
-    try:
-        return Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise make_error(str(path), "file not found") from None
-    except IsADirectoryError:
-        raise make_error(str(path), "is a directory, not a file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise make_error(str(path), f"cannot be read: {exc}") from None
+def read_text(path: str | Path, make_error: Callable[..., Exception] = YamlFileError,
+              kind: inputs.Kind = inputs.YAML) -> str:
+    """The file's text (UTF-8), or ``make_error(path, what)`` when it is missing, not a regular
+    file (a directory, a device, a FIFO), larger than ``kind`` allows, binary or not UTF-8
+    (``piezod.inputs.read_text``: checked before it is read)."""
+    return inputs.read_text(path, kind, make_error)
 
 
-def load_mapping(path: str | Path, make_error: Callable[..., Exception] = YamlFileError) -> dict[str, Any]:
+def load_mapping(path: str | Path, make_error: Callable[..., Exception] = YamlFileError,
+                 kind: inputs.Kind = inputs.DRIVER_CONFIG) -> dict[str, Any]:
     """A YAML file holding a mapping (an empty file is {}); errors name the file and the line."""
-    text = read_text(path, make_error)
-    data = _load(text, str(path), make_error)
+    text = read_text(path, make_error, kind)
+    data, _ = _load(text, str(path), make_error)
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -56,17 +56,15 @@ def load_mapping(path: str | Path, make_error: Callable[..., Exception] = YamlFi
     return data
 
 
-def _load(text: str, path: str, make_error: Callable[..., Exception]) -> Any:
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise make_error(path, f"not valid YAML: {problem}", line=None if mark is None else mark.line + 1) from None
+def _load(text: str, path: str, make_error: Callable[..., Exception]) -> tuple[Any, yaml.Node | None]:
+    """(data, root node): ``piezod.inputs.load_yaml``, its aliases, depth and nodes bounded
+    before anything is built."""
+    return inputs.load_yaml(text, path, make_error)
 
 
-def line_index(text: str) -> dict[tuple[str, ...], int]:
-    """Map each mapping key path of a YAML document to its 1-based line."""
+def line_index(text: str | yaml.Node | None) -> dict[tuple[str, ...], int]:
+    """Map each mapping key path of a YAML document (its text, or its composed root node) to its
+    1-based line."""
     lines: dict[tuple[str, ...], int] = {}
 
     def walk(node, prefix: tuple[str, ...]) -> None:
@@ -80,10 +78,12 @@ def line_index(text: str) -> dict[tuple[str, ...], int]:
                 lines[prefix + (str(i),)] = item.start_mark.line + 1
                 walk(item, prefix + (str(i),))
 
-    try:
-        walk(yaml.compose(text, Loader=yaml.SafeLoader), ())
-    except yaml.YAMLError:
-        pass
+    if isinstance(text, str):
+        try:
+            _, text = inputs.load_yaml(text, "<text>")
+        except inputs.InputError:
+            return lines
+    walk(text, ())
     return lines
 
 
@@ -106,7 +106,7 @@ def _known_keys(root: type[BaseModel], loc: tuple[str, ...]) -> list[str]:
     return list(model.model_fields)
 
 
-def message(err: dict, loc: tuple[str, ...], root: type[BaseModel]) -> str:
+def message(err: Mapping[str, Any], loc: tuple[str, ...], root: type[BaseModel]) -> str:
     """A pydantic error as a sentence a lab engineer can act on."""
     if err["type"] == "missing":
         return "required field is missing"
@@ -118,7 +118,7 @@ def message(err: dict, loc: tuple[str, ...], root: type[BaseModel]) -> str:
     return err["msg"].removeprefix("Value error, ")
 
 
-def first_error(exc: ValidationError) -> tuple[dict, tuple[str, ...]]:
+def first_error(exc: ValidationError) -> tuple[ErrorDetails, tuple[str, ...]]:
     order = {"extra_forbidden": 0, "missing": 2}
     err = min(exc.errors(), key=lambda e: order.get(e["type"], 1))
     return err, tuple(str(p) for p in err["loc"])
@@ -127,12 +127,12 @@ def first_error(exc: ValidationError) -> tuple[dict, tuple[str, ...]]:
 def parse_yaml(text: str, path: str, model: type[M], make_error: Callable[..., Exception],
                empty_ok: bool = False) -> tuple[M, dict[tuple[str, ...], int]]:
     """Validate YAML text against model; returns (instance, line index)."""
-    data = _load(text, path, make_error)
+    data, node = _load(text, path, make_error)
     if data is None and empty_ok:
         data = {}
     if not isinstance(data, dict):
         raise make_error(path, f"a YAML mapping is needed, got {type(data).__name__}")
-    lines = line_index(text)
+    lines = line_index(node)
     try:
         return model.model_validate(data), lines
     except ValidationError as exc:

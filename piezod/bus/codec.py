@@ -191,8 +191,10 @@ def _pairs_hook(limits: JsonLimits):
         out = dict(pairs)
         if len(out) != len(pairs):
             seen: set[str] = set()
-            dup = next(k for k, _ in pairs if k in seen or seen.add(k))
-            return _Refused("bad_request", f"the key {brief(dup)} appears twice")
+            for k, _ in pairs:  # the first key seen twice
+                if k in seen:
+                    return _Refused("bad_request", f"the key {brief(k)} appears twice")
+                seen.add(k)
         for k in out:
             if len(k) > limits.max_string_chars:
                 return _Refused("too_large", f"a key of {len(k)} characters exceeds the limit of "

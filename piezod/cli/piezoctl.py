@@ -21,8 +21,10 @@
 only one (or ``x`` among several).
 
 Exit codes: 0 ok, 1 the daemon refused, did not answer in time (``timeout``) or a run did not
-finish, 2 bad input or no daemon. A reply that is not piezod's JSON — Zenoh's own "Timeout" — is
-reported as what it is ("no answer from piezod/x/run within 5 s"), never as a JSON error.
+finish, or the router or daemon refused this client itself (``auth_failed``: its user and
+password, or its TLS certificate — docs/deployment.md), 2 bad input or no daemon. A reply that
+is not piezod's JSON — Zenoh's own "Timeout" — is reported as what it is ("no answer from
+piezod/x/run within 5 s"), never as a JSON error.
 """
 
 from __future__ import annotations
@@ -35,11 +37,8 @@ import signal
 import sys
 import time
 
-import numpy as np
-
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
-from piezod.runlog.logger import SETTLE_S
 
 # refusals of what the user gave (exit 2); the rest — busy, in_fault, timeout, ... — exit 1
 BAD_INPUT_CODES = ("no_daemon", "trajectory", "bad_json", "bad_field", "schema", "bad_request", "too_large",
@@ -76,43 +75,37 @@ def cmd_run(c, args) -> int:
                   f"voltage {batch['voltage_v'][-1]:7.3f} V", flush=True)
             last[0] = now
 
+    from piezod.control.metrics import RunFigures, combined
+
     res = c.run_and_wait(args.trajectory, args.start_at, on_progress=progress)
-    # the figures from the same start as the run index's metrics (SETTLE_S after the first tick)
+    # the figures as the run index's metrics: the same module, from SETTLE_S after the first tick
     t = res.telemetry["t_s"]
-    keep = t - t[0] >= SETTLE_S if t.size else np.zeros(0, dtype=bool)
+    figures = {}
+    for a, cols in (res.axes or {"": res.telemetry}).items():
+        figures[a] = RunFigures(float(t[0]) if t.size else 0.0)
+        figures[a].add(t, cols["error_nm"], cols["voltage_v"])
     summary = {"run_id": res.run["run_id"], "end": res.end_event["kind"], "cause": res.end_event.get("cause"),
-               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size),
-               **_figures(res.telemetry, keep), "metrics_from_s": SETTLE_S}
+               "fault": res.end_event.get("fault"), "ticks": int(res.seq.size), **combined(figures.values())}
     if res.axes:  # a stage: every axis's figures; the top level's are over all of them together
-        per = {a: _figures(cols, keep) for a, cols in res.axes.items()}
-        errs = [cols["error_nm"][keep][cols["error_nm"][keep] == cols["error_nm"][keep]] for cols in res.axes.values()]
-        n = sum(e.size for e in errs)
-        summary["rms_error_nm"] = float(math.sqrt(sum(float((e**2).sum()) for e in errs) / n)) if n else None
-        summary["max_error_nm"] = max((v["max_error_nm"] for v in per.values() if v["max_error_nm"] is not None),
-                                      default=None)
-        summary["peak_voltage_v"] = max((v["peak_voltage_v"] for v in per.values()
-                                         if v["peak_voltage_v"] is not None), default=None)
-        summary["axes"] = per
+        summary["axes"] = {a: f.doc() for a, f in figures.items()}
     _print(summary, args.json)
     return EXIT_OK if res.finished else EXIT_FAILED
-
-
-def _figures(cols, keep) -> dict:
-    """A run's figures from its telemetry columns: the errors over the ticks ``keep`` selects (from
-    SETTLE_S on, as the run index's metrics), the peak voltage over every tick."""
-    e = cols["error_nm"][keep]
-    ok = e[e == e]
-    return {"rms_error_nm": float(math.sqrt((ok**2).mean())) if ok.size else None,
-            "max_error_nm": float(abs(ok).max()) if ok.size else None,
-            "peak_voltage_v": float(abs(cols["voltage_v"]).max()) if cols["voltage_v"].size else None}
 
 
 def cmd_stream(c, args) -> int:
     """Stream setpoints [nm], one per line, from a file or stdin, paced by an optional leading t_s:
     'position_nm' or 't_s,position_nm' for a single axis; on a stage one value per axis in its
     order ('x_nm,y_nm' or 't_s,x_nm,y_nm'). A line that is not that ends the stream: the axis (the
-    stage) is told to hold, and the exit code is 2."""
-    src = open(args.source) if args.source and args.source != "-" else sys.stdin
+    stage) is told to hold, and the exit code is 2; so does a line longer than 4 KiB, binary or not
+    UTF-8 (``piezod.inputs.bounded_lines``: a line is read up to its bound, never further)."""
+    from piezod import inputs
+
+    name = args.source if args.source and args.source != "-" else "<stdin>"
+    try:  # a FIFO may be a source: its open waits for a writer, as any reader's does
+        src = open(args.source, "rb") if name != "<stdin>" else sys.stdin.buffer
+    except OSError as exc:
+        print(f"piezoctl stream: {args.source}: cannot be read: {exc.strerror}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     axes = list(c.status().get("axes") or [])
     n = len(axes) if len(axes) > 1 else 1
     what = f"'{','.join(a + '_nm' for a in axes)}' or 't_s,{','.join(a + '_nm' for a in axes)}'" if n > 1 else (
@@ -120,7 +113,16 @@ def cmd_stream(c, args) -> int:
     _print(c.stream(), args.json)
     t0 = time.monotonic()
     last = None
-    for number, line in enumerate(src, 1):
+    lines = inputs.bounded_lines(src, inputs.SETPOINT_LINE_BYTES, name)
+    while True:
+        try:
+            number, line = next(lines, (0, None))
+        except inputs.InputError as exc:
+            c.hold()
+            print(f"piezoctl stream: {exc}; the axis holds", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if line is None:
+            break
         line = line.strip()
         if not line or line.startswith(("#", "t_s", "position_nm")) or (n > 1 and line.startswith(f"{axes[0]}_nm")):
             continue  # a comment or a header
@@ -240,6 +242,11 @@ def cmd_calibrate(c, args) -> int:
             except queue.Empty:
                 print(f"piezoctl: no calibration event for {run_id} for a long time; see status", file=sys.stderr)
                 return EXIT_FAILED
+            if ev["kind"] == "shutdown":  # the daemon ended without a word on this calibration (an older one)
+                if bar is not None:
+                    bar.close()
+                print(f"piezoctl: the daemon shut down during calibration {run_id}", file=sys.stderr)
+                return EXIT_FAILED
             if ev.get("run_id") != run_id:
                 continue
             if ev["kind"] == "calibration" and ev.get("phase") == "identifying" and bar is None and not args.json:
@@ -343,9 +350,31 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_trajectory_file(name: str) -> str | None:
+    """Why ``piezoctl run NAME`` cannot use a trajectory file, before any daemon is asked: the file
+    is read within its bounds and parsed (``piezod.control.trajectory.read_spec_file``: a regular
+    file, YAML of at most 1 MiB, JSON and CSV of at most 16 MiB); None for a shipped name or a
+    file that reads. What the spec means is the daemon's axes' to judge."""
+    from piezod.client import STAGE_NAMES
+    from piezod.control.trajectory import PAPER, TrajectoryError, read_spec_file
+
+    if name in PAPER or name in STAGE_NAMES:
+        return None
+    try:
+        read_spec_file(name)
+    except TrajectoryError as exc:
+        return str(exc)
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     args = build_parser().parse_args(join_ranges(sys.argv[1:] if argv is None else argv))
+    if args.command == "run":
+        why = check_trajectory_file(args.trajectory)
+        if why is not None:
+            print(f"piezoctl: error: {why}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     from piezod.client import Client, ClientError
 
     if args.command == "export" and args.runs_dir:  # local files only: no daemon needed

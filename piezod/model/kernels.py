@@ -39,7 +39,8 @@ MAX_SUBSTEPS_PER_SAMPLE = 200_000
 # call; a kernel that allocates no array itself can be compiled without the runtime
 # (``_nrt=False``, numba's own flag for code that needs none), and then a call allocates nothing
 # (tests/unit/runtime/test_loop_allocations.py). Such a kernel cannot create arrays.
-loop_kernel = nb.njit(cache=True, _nrt=False)
+# numba takes its private options as **options at run time; its stubs list only the public ones
+loop_kernel = nb.njit(cache=True, _nrt=False)  # type: ignore[call-overload]
 
 
 @nb.njit(cache=True, inline="always")

@@ -33,11 +33,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, ValidationInfo, create_model, field_validator
 
+from piezod import inputs
 from piezod.errors import ParameterError, ProfileError
 from piezod.model.dynamic import MAX_DAMPING_RATIO, MAX_MODES, MAX_RESIDUE, StageMode, as_modes
 from piezod.model.params import PAPER_FIELDS, BoucWenParams
@@ -60,7 +61,10 @@ class _Units(_Strict):
 
 # The seven numbers of seed eq. (1), as ``BoucWenParams`` names them; their domain (finite, n ≥ 1,
 # D > 0, …) is checked there, once, and reported here with the file, line and field.
-_BoucWen = create_model("_BoucWen", __base__=_Strict, **{name: (float, ...) for name in PAPER_FIELDS})
+if TYPE_CHECKING:  # a model built at run time is no type to mypy: it checks its uses as a _Strict's
+    _BoucWen = _Strict
+else:
+    _BoucWen = create_model("_BoucWen", __base__=_Strict, **{name: (float, ...) for name in PAPER_FIELDS})
 
 
 class _Mode(_Strict):
@@ -134,6 +138,8 @@ class _ProfileFile(_Strict):
         lo, hi = v
         if not lo < hi:
             raise ValueError(f"needs min < max, got [{lo}, {hi}]")
+        if max(abs(lo), abs(hi)) > inputs.MAX_VOLTAGE_V:  # beyond any amplifier: and the model would overflow
+            raise ValueError(f"[{lo:g}, {hi:g}] V: |V| is at most {inputs.MAX_VOLTAGE_V:g} V")
         return v
 
 
@@ -272,4 +278,4 @@ def resolve_profile_path(name_or_path: str | Path) -> Path:
 def load_profile(name_or_path: str | Path) -> Profile:
     """Load a profile by path, or by name from the shipped profiles/ folder."""
     path = resolve_profile_path(name_or_path)
-    return parse_profile(read_text(path, ProfileError), str(path))
+    return parse_profile(read_text(path, ProfileError, inputs.PROFILE), str(path))  # bounded: piezod.inputs

@@ -19,8 +19,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
+from piezod import inputs
 from piezod.errors import PiezodError, ProfileError
 from piezod.model.check import check_profile
 from piezod.model.profile import Profile, load_profile, write_profile
@@ -34,6 +33,10 @@ class StoreError(PiezodError, ValueError):
         self.code = code
         self.message = message
         super().__init__(message)
+
+
+def _bad_profile(path: str, message: str, **_) -> StoreError:
+    return StoreError("bad_profile", f"{path}: {message}")
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,9 @@ class ProfileStore:
     def mapping(self, name: str) -> dict:
         """The profile as its file holds it (``bouc_wen`` and all), after it validated."""
         self.load(name)
-        return yaml.safe_load(self.path(name).read_text(encoding="utf-8"))
+        path = str(self.path(name))
+        data, _ = inputs.load_yaml(inputs.read_text(path, inputs.PROFILE, _bad_profile), path, _bad_profile)
+        return data
 
     def list(self) -> list[StoredProfile]:
         active = self.active()
@@ -133,9 +138,9 @@ class ProfileStore:
 
     def active(self) -> str | None:
         """The active name, or None (no choice made, or the file does not name a profile)."""
-        try:
-            name = (self.dir / ACTIVE).read_text(encoding="utf-8").strip()
-        except (FileNotFoundError, NotADirectoryError, UnicodeDecodeError):
+        try:  # a regular file of a line: a FIFO or a device put there is no choice either
+            name = inputs.read_text(self.dir / ACTIVE, inputs.STORE_ACTIVE).strip()
+        except inputs.InputError:
             return None
         return name if NAME_RE.fullmatch(name) else None
 

@@ -11,12 +11,17 @@ also that of a run whose recording stopped on a full disk. The runs this process
 touched: they may be open.
 
 Writing a line raises :class:`RecordingError` (never a bare OSError) naming the index and the OS
-error, and leaves no partial line behind.
+error, and leaves no partial line behind. A ``started`` line first reserves ``END_RESERVE_BYTES``
+beyond the index's end (``fallocate`` with ``FALLOC_FL_KEEP_SIZE``): the run's ``ended`` line
+then finds its blocks already allocated, on a disk that fills up meanwhile
+(docs/runlog.md#a-full-disk). A ``withdrawn`` line takes back a ``started`` one for a run the loop
+then refused: it never ran.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import json
 import logging
@@ -26,13 +31,27 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from piezod.runlog.disk import RecordingError
+from piezod.runlog.disk import DEFAULT_MIN_FREE_BYTES, RecordingError
 from piezod.runlog.repair import RepairResult, has_footer, remove_stale_temp_files, repair_rrd
 
 __all__ = ["RecordingError", "RecoveryWorker", "RunIndex"]
 
 log = logging.getLogger("piezod.runlog")
 RECOVERY_NICE = 10  # the repair's thread and its child process: below the daemon's threads
+END_RESERVE_BYTES = 64 * 1024  # room kept allocated past the index's end for the open runs' ended lines
+_FALLOC_FL_KEEP_SIZE = 1
+_libc = ctypes.CDLL(None, use_errno=True)
+
+
+def _reserve(fd: int, offset: int, nbytes: int) -> None:
+    """Allocate [offset, offset + nbytes) of the file without changing its size (Linux
+    fallocate(2) with FALLOC_FL_KEEP_SIZE). Raises OSError (ENOSPC: no room for it); a file
+    system without fallocate is left as it is."""
+    if _libc.fallocate(fd, _FALLOC_FL_KEEP_SIZE, ctypes.c_int64(offset), ctypes.c_int64(nbytes)) != 0:
+        err = ctypes.get_errno()
+        if err in (errno.EOPNOTSUPP, errno.ENOSYS):
+            return
+        raise OSError(err, os.strerror(err))
 
 
 class RunIndex:
@@ -48,34 +67,44 @@ class RunIndex:
     def rrd_path(self, run_id: str) -> Path:
         return self.dir / f"{run_id}.rrd"
 
-    def _append(self, doc: dict) -> None:
+    def _append(self, doc: dict, durable: bool = False) -> None:
+        """One line; durable: with END_RESERVE_BYTES reserved past it first (refused if there is no room)."""
         line = (json.dumps(doc, default=str) + "\n").encode("utf-8")
         with self._lock:
             size = None
             try:
                 with self.path.open("ab") as fh:
                     size = fh.tell()
+                    if durable:  # room for the ends first: a run whose end has no room does not start
+                        _reserve(fh.fileno(), size, len(line) + END_RESERVE_BYTES)
                     fh.write(line)
-                    fh.flush()
+                    fh.flush()  # the kernel has it: its blocks are allocated (a full disk fails here, not later)
             except OSError as exc:
                 if size is not None:  # no partial line: it would swallow the next one
                     with contextlib.suppress(OSError):
                         os.truncate(self.path, size)
-                what = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded", errno.EIO: "I/O error",
-                        errno.EROFS: "read-only file system"}.get(exc.errno, exc.strerror or type(exc).__name__)
+                reasons: dict[int | None, str] = {errno.ENOSPC: "disk full", errno.EDQUOT: "disk quota exceeded",
+                                                  errno.EIO: "I/O error", errno.EROFS: "read-only file system"}
+                what = reasons.get(exc.errno, exc.strerror or type(exc).__name__)
                 raise RecordingError(self.path, f"run index line ({doc.get('event')} of {doc.get('run_id')}) "
                                                 f"not written: {what}", exc.errno) from exc
 
     def started(self, run_id: str, axis: str, trajectory: dict, duration_s: float, properties: dict,
                 start_unix: float | None = None) -> None:
-        self.started_here.add(run_id)
         self._append({"event": "started", "run_id": run_id, "axis": axis, "trajectory": trajectory,
                       "duration_s": duration_s, "start_unix": time.time() if start_unix is None else start_unix,
-                      "file": str(self.rrd_path(run_id)), "properties": properties})
+                      "file": str(self.rrd_path(run_id)), "properties": properties}, durable=True)
+        self.started_here.add(run_id)
 
-    def ended(self, run_id: str, outcome: str, metrics: dict, ticks: int) -> None:
+    def withdrawn(self, run_id: str, why: str) -> None:
+        """The loop refused the run after its ``started`` line: it never ran (``runs()`` leaves it out)."""
+        self._append({"event": "withdrawn", "run_id": run_id, "why": why, "unix": time.time()}, durable=True)
+
+    def ended(self, run_id: str, outcome: str, metrics: dict, ticks: int, recording: str = "complete") -> None:
+        """recording: ``complete``, ``stopped at T s: why`` (the file holds the run up to T) or
+        ``none: why`` (no file was written)."""
         self._append({"event": "ended", "run_id": run_id, "outcome": outcome, "metrics": metrics, "ticks": ticks,
-                      "end_unix": time.time()})
+                      "recording": recording, "end_unix": time.time()}, durable=True)
 
     def start(self, run_id: str, start: dict) -> None:
         """How the run started: its first tick's unix time, the start_at asked, the skew, the clock."""
@@ -107,6 +136,8 @@ class RunIndex:
             if not isinstance(doc, dict):
                 continue
             rid = doc.get("run_id")
+            if not isinstance(rid, str):  # no run's line
+                continue
             event = doc.get("event")
             if event == "started":
                 file = doc.get("file")
@@ -115,13 +146,24 @@ class RunIndex:
                 runs[rid] = {"run_id": rid, "axis": doc.get("axis"), "trajectory": doc.get("trajectory"),
                              "start_unix": doc.get("start_unix"), "duration_s": doc.get("duration_s"),
                              "file": file, "outcome": "incomplete", "metrics": None, "ticks": None}
-                props = doc.get("properties") if isinstance(doc.get("properties"), dict) else {}
+                props = doc.get("properties")
+                if not isinstance(props, dict):
+                    props = {}
                 for k in ("profile", "profile_store_name"):  # the profile the run used
                     runs[rid][k] = props.get(k)
+                runs[rid]["recording"] = None  # how complete its file is: from its end line (docs/runlog.md)
             elif rid not in runs:
                 continue
             elif event == "ended":
-                runs[rid].update(outcome=doc.get("outcome"), metrics=doc.get("metrics"), ticks=doc.get("ticks"))
+                recording = doc.get("recording")
+                if not isinstance(recording, str):
+                    recording = "complete"
+                runs[rid].update(outcome=doc.get("outcome"), metrics=doc.get("metrics"), ticks=doc.get("ticks"),
+                                 recording=recording)
+                if recording.startswith("none"):
+                    runs[rid]["file"] = None
+            elif event == "withdrawn":
+                del runs[rid]
             elif event == "start":
                 runs[rid]["start"] = doc.get("start")
             elif event == "recovered":
@@ -130,6 +172,14 @@ class RunIndex:
                 runs[rid]["recovery_failed"] = doc.get("why") or "unreadable"
             elif event == "deleted":
                 runs[rid].update(file=None, deleted=True)
+        for r in runs.values():  # no end line (and not this process's: it may be open): what the disk holds
+            if r["recording"] is None and r["file"] and not r.get("deleted") and r["run_id"] not in self.started_here:
+                if Path(r["file"]).is_file():
+                    r["recording"] = "incomplete: the daemon ended before the run's end was written"
+                else:
+                    r["recording"] = ("none: no recording on disk (the daemon ended before the run's first samples "
+                                      "were written, or the file was removed)")
+                    r["file"] = None
         return list(runs.values())
 
     # -- repair of files left without a footer ------------------------------------------------------
@@ -146,7 +196,8 @@ class RunIndex:
                 out.append(r)
         return out
 
-    def repair_run(self, run: dict, stop: threading.Event | None = None) -> RepairResult | None:
+    def repair_run(self, run: dict, stop: threading.Event | None = None,
+                   min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> RepairResult | None:
         """Repair one run's file (see ``needs_repair``) and note the outcome in the index: ``recovered``,
         or ``recovery_failed`` when the file itself is unreadable (not when stopped or short of disk:
         the next start tries again). None if the file went away (deleted) before the repair began."""
@@ -157,7 +208,7 @@ class RunIndex:
                 return None
             self.busy.add(rid)
         try:
-            res = repair_rrd(path, stop=stop)
+            res = repair_rrd(path, stop=stop, min_free_after_bytes=min_free_bytes)
         finally:
             with self.files_lock:
                 self.busy.discard(rid)
@@ -186,13 +237,14 @@ class RunIndex:
         return done
 
     def start_recovery(self, on_done: Callable[[list[str]], None] | None = None, skip: Iterable[str] = (),
-                       nice: int = RECOVERY_NICE) -> RecoveryWorker:
+                       nice: int = RECOVERY_NICE, min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> RecoveryWorker:
         """Repair in a background thread what ``recover()`` would; returns the started thread at once.
         The list of what to repair is taken now (the runs this process starts later are not on it).
         ``on_done(run_ids)`` is called from that thread with the recovered run ids when it is done —
         also after ``stop()``, with what it finished. Call ``worker.stop()`` at shutdown: it ends the
-        repair in progress within ~1 s, leaving that file as it was and no temporary file behind."""
-        worker = RecoveryWorker(self, self.needs_repair(skip), on_done, nice)
+        repair in progress within ~1 s, leaving that file as it was and no temporary file behind.
+        min_free_bytes: what the repair leaves free (the daemon's rerun.min_free_mb)."""
+        worker = RecoveryWorker(self, self.needs_repair(skip), on_done, nice, min_free_bytes)
         worker.start()
         return worker
 
@@ -202,8 +254,9 @@ class RecoveryWorker(threading.Thread):
     tried; ``recovered_ids``: the run ids repaired; ``stop(timeout_s)``: end it and wait for it."""
 
     def __init__(self, index: RunIndex, todo: list[dict], on_done: Callable[[list[str]], None] | None,
-                 nice: int) -> None:
+                 nice: int, min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> None:
         super().__init__(name=f"rrd-repair-{index.dir.name}", daemon=False)
+        self.min_free_bytes = min_free_bytes
         self.index = index
         self.todo = todo
         self.on_done = on_done
@@ -223,7 +276,7 @@ class RecoveryWorker(threading.Thread):
             for run in self.todo:
                 if self.stopping.is_set():
                     break
-                res = self.index.repair_run(run, stop=self.stopping)
+                res = self.index.repair_run(run, stop=self.stopping, min_free_bytes=self.min_free_bytes)
                 if res is None:
                     continue
                 self.results.append(res)

@@ -7,20 +7,25 @@ the last flush; the run index then shows that run ``incomplete``.
 It depends on narrow interfaces only: a sample source (``seq``, ``rows``, ``finished``), the run
 registry (piezod/runtime/runs.py) and a callable for events. A full disk — free space below
 ``rerun.min_free_mb``, or a write that fails — stops the recording with a warning event while the
-loop and the API go on; what was written before stays readable.
+loop and the API go on; what was written before stays readable (the file is closed with its
+footer where the disk allows). The run itself goes on to its real end, and its index line says
+both: the outcome (``finished: …``) and ``recording: stopped at T s: why``. Its figures still
+cover every tick (they come from the ring, not the file). Until space comes back, new runs are
+refused (piezod/daemon/runs.py). An index line that cannot be written is kept and written again
+on the next pass (docs/runlog.md#a-full-disk).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import threading
 import time
 
 import numpy as np
 
-from piezod.runlog.disk import disk_free_bytes
+from piezod.control.metrics import RunFigures, combined
+from piezod.runlog.disk import RecordingError, disk_free_bytes
 from piezod.runlog.index import RunIndex
 from piezod.runlog.recorder import RunRecorder
 from piezod.runlog.retention import RetentionPolicy
@@ -28,65 +33,41 @@ from piezod.runtime.ring import COLUMNS
 from piezod.runtime.runs import RunRegistry
 
 log = logging.getLogger("piezod.runlog")
+STOP_TIMEOUT_S = 10.0  # shutdown waits this long for the last runs' records (the unit's TimeoutStopSec: 15 s)
 PERIOD_S = 0.5  # 5 000 samples a batch at 10 kHz: send_columns costs ~1 µs a sample (0.1 s: ~2 µs)
 _RUN = COLUMNS.index("run")
 _T = COLUMNS.index("t_s")
-SETTLE_S = 0.02  # metrics leave out the first 20 ms (the initial transient)
-
-
-class _Figures:
-    """One axis's error and voltage figures over a run, from SETTLE_S on."""
-
-    def __init__(self, t0: float) -> None:
-        self.t0 = t0
-        self.sq = 0.0
-        self.n_err = 0
-        self.max_err = 0.0
-        self.peak_v = 0.0
-
-    def add(self, cols: dict) -> None:
-        e = cols["error_nm"][(cols["t_s"] - self.t0 >= SETTLE_S) & np.isfinite(cols["error_nm"])]
-        if e.size:
-            self.sq += float(np.sum(e * e))
-            self.n_err += e.size
-            self.max_err = max(self.max_err, float(np.max(np.abs(e))))
-        self.peak_v = max(self.peak_v, float(np.max(np.abs(cols["voltage_v"]))))
-
-    def doc(self) -> dict:
-        return {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
-                "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v}
 
 
 class _Open:
-    def __init__(self, num: int, recorder: RunRecorder, run_id: str, t0: float, watch=None,
-                 axes: tuple[str, ...] = ("",)) -> None:
+    def __init__(self, num: int, recorder: RunRecorder | None, run_id: str, t0: float, watch=None,
+                 axes: tuple[str, ...] = ("",), recording: str = "complete") -> None:
         """watch: the run's model-error watch (``piezod.runlog.drift.Watch``) or None; axes: the
-        stage's axis names (figures per axis when there are several)."""
+        stage's axis names (figures per axis when there are several); recorder None: the run is
+        not (or no longer) written to its file, and ``recording`` says why."""
         self.num, self.recorder, self.run_id, self.t0 = num, recorder, run_id, t0
+        self.recording = recording
+        self.t_last = t0
         self.watch = watch
         self.start_written = False  # the run's start (piezod.runtime.runs.RunInfo.start) in its properties
         self.ticks = 0
-        self.figures = {a: _Figures(t0) for a in axes}
+        self.figures = {a: RunFigures(t0) for a in axes}
 
     def add(self, per_axis: dict[str, dict]) -> None:
         first = next(iter(per_axis.values()))
         self.ticks += first["t_s"].size
+        self.t_last = float(first["t_s"][-1])  # the run's latest tick written [s, loop time]
         for a, cols in per_axis.items():
-            self.figures[a].add(cols)
+            self.figures[a].add(cols["t_s"], cols["error_nm"], cols["voltage_v"])
         if self.watch is not None:
             cols = first
             self.watch.add(cols["t_s"], cols["voltage_v"], cols["z"], cols["position_nm"], cols["setpoint_nm"])
 
     def metrics(self) -> dict:
-        """The run's figures. A stage's top-level rms_error_nm is over every axis's samples together
-        (√(Σ e² / N) across axes), max_error_nm and peak_voltage_v the largest of any axis; each
-        axis's own under "axes"."""
-        figs = list(self.figures.values())
-        sq, n = sum(f.sq for f in figs), sum(f.n_err for f in figs)
-        doc = {"rms_error_nm": math.sqrt(sq / n) if n else None,
-               "max_error_nm": max(f.max_err for f in figs) if n else None,
-               "peak_voltage_v": max(f.peak_v for f in figs), "metrics_from_s": SETTLE_S}
-        if len(figs) > 1:
+        """The run's figures (``piezod.control.metrics.combined``: a stage's top-level rms_error_nm
+        over every axis's samples together); each axis's own under "axes"."""
+        doc = combined(self.figures.values())
+        if len(self.figures) > 1:
             doc["axes"] = {a: f.doc() for a, f in self.figures.items()}
         if self.watch is not None:
             doc["model_rms_nm"] = self.watch.rms_nm
@@ -120,7 +101,7 @@ class RunLogger(threading.Thread):
         self.last_run = 0
         self.disk_full: str | None = None  # why recording stopped, once it has
         self.disk_low = False  # it stopped for want of free space (it resumes when space comes back)
-        self.stopped_runs: set[int] = set()  # runs whose recording was stopped: not reopened
+        self.pending: list[tuple] = []  # index ended lines not written yet (a full disk): written again each pass
         self.min_free_bytes = self.cfg.min_free_mb * 1e6
         self.retention = RetentionPolicy.from_config(self.cfg.max_total_gb, self.cfg.max_age_days)
         # where it starts reading: now, when it is made (before the API takes a run), not when its
@@ -145,6 +126,7 @@ class RunLogger(threading.Thread):
                           + (" …" if len(deleted) > 5 else "")})
 
     def run(self) -> None:
+        self.watch()  # built once now: a run's first pass does not wait for its compilation (~1 s)
         self._retain()
         last_flush = time.monotonic()
         while not self.stopping.wait(PERIOD_S):
@@ -152,7 +134,8 @@ class RunLogger(threading.Thread):
                 self._pass()
                 if time.monotonic() - last_flush >= self.cfg.flush_s:
                     for o in self.open.values():
-                        o.recorder.flush()
+                        if o.recorder is not None:
+                            o.recorder.flush()
                     last_flush = time.monotonic()
             except Exception as exc:  # noqa: BLE001 - the recording stops; the loop and the API go on
                 self._stop_recording(f"recording failed: {type(exc).__name__}: {exc}")
@@ -162,6 +145,7 @@ class RunLogger(threading.Thread):
             self._stop_recording(f"recording failed: {type(exc).__name__}: {exc}")
         for num in list(self.open):
             self._finalize(num)
+        self._write_pending()
 
     def _check_disk(self) -> None:
         """Stop recording below min_free_mb; start again (with the next run) once twice that is free."""
@@ -177,16 +161,41 @@ class RunLogger(threading.Thread):
             self.publish({"kind": "warning", "text": f"recording resumes with the next run: {free / 1e6:.0f} MB "
                           f"free on {self.index.dir}", "run_id": None})
 
+    def refusal(self) -> str | None:
+        """Why a run accepted now could not be recorded, or None. Space that came back counts at
+        once: the pass that reads the run's first samples resumes recording before it writes them."""
+        why = self.disk_full
+        if why is None:
+            return None
+        if self.disk_low and self.min_free_bytes > 0 and disk_free_bytes(self.index.dir) >= 2 * self.min_free_bytes:
+            return None
+        return why
+
     def _stop_recording(self, why: str) -> None:
         if self.disk_full is not None:
             return
         self.disk_full = why
         self.disk_low = why.startswith("recording stopped")
-        self.stopped_runs.update(self.open)
         log.error("%s", why)
         self.publish({"kind": "warning", "text": why, "run_id": None})
-        for num in list(self.open):
-            self._finalize(num, why=why)
+        for o in self.open.values():  # the files are closed; the runs go on (and their figures)
+            if o.recorder is None:
+                continue
+            t = o.t_last - o.t0  # the run's time of the last tick in the file [s]
+            o.recording = f"stopped at {t:.3f} s: {why.removeprefix('recording stopped: ')}"
+            self._close_file(o, f"recording stopped at {t:.3f} s: {why}")
+            self.publish({"kind": "warning", "run_id": o.run_id,
+                          "text": f"run {o.run_id}: its recording stopped at {t:.3f} s ({why}); the run goes on"})
+
+    def _close_file(self, o: _Open, text: str) -> None:
+        rec, o.recorder = o.recorder, None
+        if rec is None:
+            return
+        try:
+            rec.event(o.t0 + o.ticks * self.source.dt, text)
+            rec.close()
+        except Exception as exc:  # noqa: BLE001 - a full disk: the file keeps what was flushed
+            log.error("closing the recording of %s failed: %s", o.run_id, exc)
 
     def _pass(self) -> None:
         src = self.source
@@ -206,19 +215,19 @@ class RunLogger(threading.Thread):
             self.write_s += time.perf_counter() - t0
         self._events()
         self._close_finished()
+        if self.pending:
+            self._write_pending()
 
     def _write(self, ticks: np.ndarray) -> None:
         """ticks: (n, axes, columns), every axis of n consecutive ticks."""
         runs = ticks[:, 0, _RUN]
         self.last_run = int(runs[-1])
-        if not np.any(runs) or self.disk_full is not None:
+        if not np.any(runs):
             return
         change = np.flatnonzero(np.diff(runs)) + 1
         for a, b in zip(np.concatenate([[0], change]), np.concatenate([change, [runs.size]]), strict=True):
             num = int(runs[a])
             if num == 0:
-                continue
-            if num in self.stopped_runs:
                 continue
             block = ticks[a:b]
             per_axis = {}
@@ -229,9 +238,10 @@ class RunLogger(threading.Thread):
             o = self.open.get(num) or self._open(num, float(block[0, 0, _T]))
             if o is None:
                 continue
-            o.recorder.write_stage(per_axis)
+            if o.recorder is not None:
+                o.recorder.write_stage(per_axis)
             o.add(per_axis)
-            if not o.start_written:  # the run's start is known once its run_started event was read
+            if o.recorder is not None and not o.start_written:  # known once its run_started event was read
                 info = self.runs.get(num)
                 if info is not None and info.start is not None:
                     o.recorder.property("start", info.start)
@@ -245,12 +255,24 @@ class RunLogger(threading.Thread):
         props = {**self.properties(), "trajectory": info.spec}
         if info.start is not None:  # how it started: start_at, skew, clock synchronization
             props["start"] = info.start
-        rec = RunRecorder(self.index.rrd_path(info.run_id), info.run_id, self.axis, props, t0,
-                          live_url=self.cfg.live_url, axes=list(self.axes),
-                          on_live_warning=lambda text, r=info.run_id: self.publish(
-                              {"kind": "warning", "text": text, "run_id": r}))
-        rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
-        o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes)
+        rec, recording = None, "complete"
+        if self.disk_full is not None:
+            recording = f"none: {self.disk_full}"
+        else:
+            run_id = info.run_id
+            try:
+                rec = RunRecorder(self.index.rrd_path(run_id), run_id, self.axis, props, t0,
+                                  live_url=self.cfg.live_url, axes=list(self.axes),
+                                  on_live_warning=lambda text: self.publish(
+                                      {"kind": "warning", "text": text, "run_id": run_id}))
+                rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
+            except RecordingError as exc:
+                recording = f"none: {exc}"
+        if rec is None:
+            log.error("run %s is not recorded: %s", info.run_id, recording)
+            self.publish({"kind": "warning", "run_id": info.run_id,
+                          "text": f"run {info.run_id} is not recorded ({recording}); the run goes on"})
+        o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes, recording)
         o.start_written = info.start is not None
         self.open[num] = o
         return o
@@ -262,6 +284,8 @@ class RunLogger(threading.Thread):
             except queue.Empty:
                 return
             for o in self.open.values():
+                if o.recorder is None:
+                    continue
                 info = self.runs.get(o.num)
                 mine = ev.get("run_id") == o.run_id
                 if mine or (ev.get("kind") in ("state", "warning", "stall") and info is not None
@@ -280,36 +304,51 @@ class RunLogger(threading.Thread):
             if info is not None and info.ended is not None and (self.last_run != num or drained):
                 self._finalize(num)
 
-    def _finalize(self, num: int, why: str | None = None) -> None:
+    def _finalize(self, num: int) -> None:
         o = self.open.pop(num)
         info = self.runs.get(num)
         if info is not None and info.ended is not None:
             outcome, cause = info.state, info.ended
         else:
-            outcome, cause = "ended", why or "daemon shutdown"
-        try:
-            if not o.start_written and info is not None and info.start is not None:
-                o.recorder.property("start", info.start)
-            o.recorder.event(o.t0 + o.ticks * self.source.dt, f"run {o.run_id} {outcome}: {cause}")
-            o.recorder.close()
-        except Exception as exc:  # noqa: BLE001 - a full disk: the file keeps what was flushed
-            log.error("closing the recording of %s failed: %s", o.run_id, exc)
+            outcome, cause = "ended", "daemon shutdown"
+        if o.recorder is not None:
+            try:
+                if not o.start_written and info is not None and info.start is not None:
+                    o.recorder.property("start", info.start)
+            except Exception as exc:  # noqa: BLE001 - a full disk: the file keeps what was flushed
+                log.error("the recording of %s: %s", o.run_id, exc)
+            self._close_file(o, f"run {o.run_id} {outcome}: {cause}")
         metrics = o.metrics()
-        try:
-            self.index.ended(o.run_id, f"{outcome}: {cause}" if cause else outcome, metrics, o.ticks)
-        except OSError as exc:
-            log.error("run index not written for %s: %s", o.run_id, exc)
+        self.pending.append((o.run_id, f"{outcome}: {cause}" if cause else outcome, metrics, o.ticks, o.recording))
+        self._write_pending()
         self.runs.logged(num, metrics, o.ticks)
         if self.on_logged is not None:
             try:
-                self.on_logged(o.run_id, metrics)
+                self.on_logged(o.run_id, metrics, o.recording)
             except Exception:  # noqa: BLE001 - a consumer of the figures must never stop the recording
                 log.exception("on_logged(%s)", o.run_id)
         self._retain()
 
-    def stop(self) -> None:
+    def _write_pending(self) -> None:
+        """The index's ended lines not written yet, in order; what still fails stays for the next pass."""
+        while self.pending:
+            run_id, outcome, metrics, ticks, recording = self.pending[0]
+            try:
+                self.index.ended(run_id, outcome, metrics, ticks, recording)
+            except OSError as exc:
+                log.error("run index: the end of %s is not written yet: %s", run_id, exc)
+                self.publish({"kind": "warning", "run_id": run_id, "text": f"run index: the end of run {run_id} "
+                              f"is not on disk yet ({exc}); written again when there is room"})
+                return
+            self.pending.pop(0)
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """The last pass and every open run's end line; waits up to timeout_s [s] (a recorder's
+        flush gives up after 2 s itself: this only bounds a pathological stall)."""
         self.stopping.set()
-        self.join(timeout=5)
+        self.join(timeout=timeout_s)
+        if self.is_alive():
+            log.error("the run logger did not finish within %g s: open runs may lack their end line", timeout_s)
 
     def cost_us_per_sample(self) -> float | None:
         return 1e6 * self.write_s / self.samples_written if self.samples_written else None

@@ -44,8 +44,8 @@ def read_run(path) -> RunFile:
             key = path_.split("/", 1)[1]
             val = rb.column(names.index("value")).to_pylist()[0][0] if "value" in names else None
             try:
-                props[key] = json.loads(val)
-            except (TypeError, json.JSONDecodeError):
+                props[key] = json.loads(val) if isinstance(val, str | bytes | bytearray) else val
+            except json.JSONDecodeError:
                 props[key] = val
             continue
         if "Scalars:scalars" in names:

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from piezod.runlog.disk import DEFAULT_MIN_FREE_BYTES, disk_free_bytes
+from piezod.runtime.rt import die_with_parent
 
 TEMP_SUFFIX = ".repairing"  # <run_id>.rrd.repairing, next to the file it replaces
 FOOTER_MAGIC = b"RRF2FOOT"  # an .rrd with its footer ends with this and a 4-byte footer version
@@ -160,8 +161,11 @@ def repair_rrd(path: str | Path, *, stop: threading.Event | None = None,
         tmp.unlink()
     with tempfile.TemporaryFile() as err:
         try:
+            # SIGKILL if this process dies (a daemon killed mid-repair): the file stays as it was, and the
+            # temporary copy is removed at the next repair (remove_stale_temp_files)
             proc = subprocess.Popen([str(exe), "rrd", "filter", "--continue-on-error", "-o", str(tmp), str(path)],
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env)
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env,
+                                    preexec_fn=die_with_parent())
         except OSError as exc:
             return result(False, f"{path}: cannot run {exe} ({exc.strerror}); left as it was", st.st_size)
         status, rss = _wait(proc, stop)

@@ -73,8 +73,12 @@ def apply_retention(index: RunIndex, max_total_bytes: int | None = DEFAULT_MAX_T
     now = time.time() if now_unix is None else now_unix
     runs = [r for r in index.runs() if r.get("file") and not r.get("deleted")]
     files = {r["run_id"]: Path(r["file"]) for r in runs}
-    sizes = {rid: _size(p) for rid, p in files.items()}
-    runs = [r for r in runs if sizes[r["run_id"]] is not None]  # files already gone count for nothing
+    sizes: dict[str, int] = {}
+    for rid, path in files.items():
+        size = _size(path)
+        if size is not None:
+            sizes[rid] = size
+    runs = [r for r in runs if r["run_id"] in sizes]  # files already gone count for nothing
 
     def started(r: dict) -> float:
         if r.get("start_unix") is not None:

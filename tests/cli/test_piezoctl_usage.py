@@ -8,7 +8,6 @@ import io
 import json
 import os
 import re
-import subprocess
 import sys
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -17,6 +16,7 @@ import pytest
 
 from piezod.cli import piezoctl
 from piezod.runlog.index import RunIndex
+from piezod.testing import tied_run
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 
@@ -74,20 +74,20 @@ def recorded_run(tmp_path: Path, axis: str = "x") -> str:
 def test_replay_on_a_headless_machine_says_so_and_offers_web_and_print(tmp_path):
     run_id = recorded_run(tmp_path)
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    r = subprocess.run([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs")], env=env,
-                       capture_output=True, text=True, timeout=60)
+    r = tied_run([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs")], env=env,
+                 capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert "no display is available" in r.stderr and "--web" in r.stderr and "--print" in r.stderr
     assert "Traceback" not in r.stderr
-    p = subprocess.run([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--print", "--web"],
-                       env=env, capture_output=True, text=True, timeout=60)
+    p = tied_run([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--print", "--web"],
+                 env=env, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.startswith("rerun --serve-web --bind 127.0.0.1 ")
 
 
 def test_replay_of_an_unknown_run_lists_the_latest(tmp_path):
     recorded_run(tmp_path)
-    r = subprocess.run([str(PIEZOCTL), "--json", "replay", "x-nope", "--runs-dir", str(tmp_path / "runs")],
-                       capture_output=True, text=True, timeout=60)
+    r = tied_run([str(PIEZOCTL), "--json", "replay", "x-nope", "--runs-dir", str(tmp_path / "runs")],
+                 capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no recording for run 'x-nope'" in r.stderr and "x-20261214T101010-0001" in r.stderr
 
 
@@ -98,6 +98,7 @@ def test_index_paths_resolve_from_any_working_directory(tmp_path, monkeypatch):
     # an index line from an older piezod, which stored the path as the daemon's cwd saw it
     with index.path.open("a") as fh:
         fh.write(json.dumps({"event": "started", "run_id": "x-old", "axis": "x", "file": "runs/x/x-old.rrd"}) + "\n")
+    (tmp_path / "runs" / "x" / "x-old.rrd").touch()  # its file is there (one that is not: the file field says None)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)

@@ -92,6 +92,7 @@ def test_kill9_of_the_loop_with_on_loop_death_exit_exits_1_at_the_safe_output(fa
     assert "output brought to 0 V by the recovery path" in d.log_text()
 
 
+@pytest.mark.serial  # stalls of set lengths against the supervisor's limits
 def test_a_run_posted_to_a_stopped_loop_is_cancelled_and_never_executes_after_sigcont(fault_daemon):
     d = fault_daemon({"supervision": {"loop_dead_s": 30.0}, "safety": {"stream_timeout_s": 30.0}})
     hold_at(d, 20.0)
@@ -115,9 +116,14 @@ def test_a_run_posted_to_a_stopped_loop_is_cancelled_and_never_executes_after_si
     started = d.events_of(lambda e: e["kind"] == "run_started")
     assert [e["run_id"] for e in started] == [new_id], started
     assert [r["run_id"] for r in d.get("runs")["runs"]] == [new_id]
-    assert [doc["run_id"] for doc in index_lines(d) if doc["event"] == "started"] == [new_id]
+    # the refused run's started line (written before the loop heard of it) is taken back by a withdrawn one
+    lines = index_lines(d)
+    withdrawn = {doc["run_id"] for doc in lines if doc["event"] == "withdrawn"}
+    assert [doc["run_id"] for doc in lines if doc["event"] == "started" and doc["run_id"] not in withdrawn] == [new_id]
+    assert new_id not in withdrawn
 
 
+@pytest.mark.serial  # stalls of set lengths against the supervisor's limits
 def test_estop_of_a_stopped_loop_answers_via_recovery_and_the_cancelled_run_never_executes(fault_daemon):
     d = fault_daemon({"supervision": {"loop_dead_s": 30.0}, "safety": {"stream_timeout_s": 30.0}})
     hold_at(d, 30.0)
@@ -142,6 +148,7 @@ def test_estop_of_a_stopped_loop_answers_via_recovery_and_the_cancelled_run_neve
     assert [r["run_id"] for r in d.get("runs")["runs"]] == [new_id]
 
 
+@pytest.mark.serial  # stalls of set lengths against the supervisor's limits
 def test_a_stall_shorter_than_loop_dead_s_during_a_run_is_a_loop_stall_fault(fault_daemon):
     d = fault_daemon({"supervision": {"loop_dead_s": 5.0}})  # safety.max_gap_s: 0.1 s (default)
     run_id = start_long_run(d)
@@ -161,6 +168,7 @@ def test_a_stall_shorter_than_loop_dead_s_during_a_run_is_a_loop_stall_fault(fau
     assert st["loop"]["alive"] and st["loop"]["pid"] == pid  # not killed: it stalled for less than 5 s
 
 
+@pytest.mark.serial  # stalls of set lengths against the supervisor's limits
 def test_a_stall_longer_than_loop_dead_s_kills_the_loop(fault_daemon):
     d = fault_daemon({"supervision": {"loop_dead_s": 0.5}})
     run_id = start_long_run(d)

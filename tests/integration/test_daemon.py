@@ -4,7 +4,6 @@ real Zenoh on loopback. Faults come from the simulated rig or from the envelope'
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from piezod.client import Client
+from piezod.testing import tied_run
 
 PIEZOD = Path(sys.executable).parent / "piezod"
 
@@ -37,8 +37,11 @@ def test_sigterm_during_a_run_brings_the_output_to_safe(daemon_factory):
     assert d.output()["voltage_v"] == 0.0
 
 
+@pytest.mark.serial  # the watchdog's timing: a loop stalled on purpose, alone on the machine
 def test_watchdog_stops_when_the_loop_stalls(daemon_factory):
-    d = daemon_factory(watchdog_usec=100_000)  # WATCHDOG=1 every 50 ms while the loop ticks
+    # WATCHDOG=1 every 50 ms while the loop ticks; the stalled loop is not killed while the test watches
+    # (supervision.loop_dead_s: a busy machine can delay this test's own thread past the default)
+    d = daemon_factory({"supervision": {"loop_dead_s": 30.0}}, watchdog_usec=100_000)
     loop_pid = d.status()["loop"]["pid"]
     d.wait_notify("WATCHDOG=1", 5.0)
     os.kill(loop_pid, signal.SIGSTOP)
@@ -103,11 +106,12 @@ def test_estop_then_reset_returns_to_idle(daemon_factory):
 def test_a_bad_config_exits_2_naming_the_field(tmp_path, text, needle):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(text)
-    r = subprocess.run([str(PIEZOD), "--config", str(cfg)], capture_output=True, text=True, timeout=60)
+    r = tied_run([str(PIEZOD), "--config", str(cfg)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert needle in r.stderr and str(cfg) in r.stderr
 
 
+@pytest.mark.serial  # how missed deadlines are classed: a busy machine adds overruns of its own
 def test_a_stopped_loop_process_counts_its_missed_deadlines_as_a_host_stall(daemon_factory):
     """The loop process frozen for 0.5 s (SIGSTOP: it does not run, as when a host deschedules a
     VM): the ~5000 deadlines it missed are a host stall, not an overrun or a late wake
@@ -149,7 +153,9 @@ def test_with_a_dedicated_loop_core_every_thread_of_the_daemon_runs_elsewhere(da
     d = daemon_factory({"realtime": {"cpu": loop_cpu}})
     with Client(d.axis, connect=[d.endpoint]) as c:  # a run: the logger's and Rerun's threads are up
         c.run_and_wait({"kind": "trapezoid", "duration_s": 0.05})
-    assert d.status()["loop"]["gc_runs"] == 0  # the collector never paused the loop during the run
+    # the collector never paused the loop during the run: a count that does rise at a collection
+    # (tests/integration/test_loop_gc_runs.py), so 0 means none ran
+    assert d.status()["loop"]["gc_runs"] == 0
     daemon_threads = cpus_allowed(d.proc.pid)
     assert len(daemon_threads) > 5  # Zenoh's, the bus's, the logger's, Rerun's …
     assert set(daemon_threads.values()) == {rest}, daemon_threads

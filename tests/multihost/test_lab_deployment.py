@@ -85,17 +85,20 @@ def test_who_may_do_what_the_router_decides_and_the_refusals_are_seen(deployment
     assert accepted["run_id"].startswith(d.axis)
     assert [r["run_id"] for r in viewer.call("request", session="v", axis=d.axis, leaf="runs")["runs"]] == [
         accepted["run_id"]]  # and the viewer sees it
-    # no credentials, a wrong password, no TLS: the router refuses the connection (the client says
-    # so at once, Zenoh's "Unable to connect"), while the same endpoint takes the right client
+    # no credentials, a wrong password, no TLS: the router refuses the connection, and the client
+    # says so at once — an authentication failure as one (auth_failed), no TLS as Zenoh's "Unable to
+    # connect" with the reason — while the same endpoint takes the right client
     base = dep.config("operator").read_text()
     dep.render("operator", base.replace('auth: { usrpwd: { user: "operator", password: "CHANGE-ME-operator" } },', ""),
                "nobody")
     dep.render("operator", base.replace("CHANGE-ME-operator", "guessed"), "wrong-password")
     dep.render("operator", base.replace("tls/", "tcp/"), "no-tls")
     assert "usrpwd" not in dep.config("nobody").read_text() and "tcp/" in dep.config("no-tls").read_text()
-    for name in ("nobody", "wrong-password", "no-tls"):
+    for name, code, text in (("nobody", "auth_failed", "gives no user and password"),
+                             ("wrong-password", "auth_failed", "user 'operator'"),
+                             ("no-tls", "connect", "TLS listener")):
         ans = op.try_call("open", session=name, config=str(dep.config(name)))
-        assert not ans["ok"] and ans["code"] == "connect" and "Unable to connect" in ans["error"], (name, ans)
+        assert not ans["ok"] and ans["code"] == code and text in ans["error"], (name, ans)
     assert op.call("open", session="again", config=str(dep.config("operator")))  # the right one still connects
     # a daemon's credential serves an axis and commands none (a stolen daemon.json5 cannot move a stage)
     # (it may not even ask: its queries are dropped at once, while the operator's are answered)

@@ -25,6 +25,7 @@ from piezod.cli import export as cli_export
 from piezod.runlog.index import RunIndex
 from piezod.runlog.read import read_run
 from piezod.runlog.recorder import RunRecorder
+from piezod.testing import tied_run
 
 DT_S = 1e-4
 T0_S = 1234.5  # the loop's clock at the run's first tick
@@ -166,8 +167,15 @@ def test_a_run_without_a_file_says_why(tmp_path):
     index.deleted("x-20250101T000000-0001", "max_age_days", 10)
     with pytest.raises(runs.RunsError, match="x-20250101T000000-0001: no recording: .*retention"):
         runs.load("x-20250101T000000-0001", runs_dir=tmp_path)
-    with pytest.raises(runs.RunsError, match="x-20250101T000000-0002: its recording .* is not there"):
+    # no end line and no file: the index says what the disk shows, not a deletion it cannot know of
+    assert runs.runs("x", tmp_path)[1]["recording"].startswith("none: no recording on disk")
+    with pytest.raises(runs.RunsError, match="x-20250101T000000-0002: no recording: it was not recorded "
+                                             r"\(no recording on disk"):
         runs.load("x-20250101T000000-0002", runs_dir=tmp_path)
+    index.started("x-20250101T000000-0004", "x", {}, 0.1, {})
+    index.ended("x-20250101T000000-0004", "finished", {}, 1)
+    with pytest.raises(runs.RunsError, match="x-20250101T000000-0004: its recording .* is not there"):
+        runs.load("x-20250101T000000-0004", runs_dir=tmp_path)  # ended with its recording complete: removed
     with pytest.raises(runs.RunsError, match="not recorded"):  # a daemon with rerun.enabled false
         runs.load("x-20250101T000000-0003", index=[{"run_id": "x-20250101T000000-0003", "file": None}])
 
@@ -377,17 +385,13 @@ def test_the_cli_offers_the_formats_piezod_runs_writes():
 
 
 def test_piezod_runs_imports_neither_pandas_nor_h5py(tmp_path):
-    import subprocess
-
     code = ("import sys; import piezod.runs, piezod.cli.export; "
             "print(sorted(m for m in ('pandas', 'h5py') if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    r = tied_run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert r.stdout.strip() == "[]"
 
 
 def test_the_example_prints_each_runs_rms_and_plots_open_against_fl(tmp_path):
-    import subprocess
-
     index = RunIndex(tmp_path, "x")
     want = {}
     for i, controller in enumerate(("open", "fl", "fl")):
@@ -404,14 +408,14 @@ def test_the_example_prints_each_runs_rms_and_plots_open_against_fl(tmp_path):
     index.deleted("x-20250101T000009-0001", "max_total_gb", 1)  # no file: not among the recorded runs
     out = tmp_path / "img" / "runs.png"
     example = Path(__file__).resolve().parents[2] / "tools" / "examples" / "analyze_runs.py"
-    r = subprocess.run([sys.executable, str(example), "--runs-dir", str(tmp_path), "--axis", "x", "--last", "3",
-                        "--out", str(out)], capture_output=True, text=True, timeout=120)
+    r = tied_run([sys.executable, str(example), "--runs-dir", str(tmp_path), "--axis", "x", "--last", "3",
+                  "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     rows = {ln.split()[0]: ln.split() for ln in r.stdout.splitlines() if ln.startswith("x-")}
     assert set(rows) == set(want)
     for rid, (controller, rms) in want.items():
         assert rows[rid][1] == controller and float(rows[rid][4]) == pytest.approx(rms, abs=5e-4)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    r = subprocess.run([sys.executable, str(example), "--runs-dir", str(tmp_path), "--axis", "x", "--last", "1",
-                        "--out", str(tmp_path / "none.png")], capture_output=True, text=True, timeout=120)
+    r = tied_run([sys.executable, str(example), "--runs-dir", str(tmp_path), "--axis", "x", "--last", "1",
+                  "--out", str(tmp_path / "none.png")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no open run" in r.stderr and not (tmp_path / "none.png").exists()

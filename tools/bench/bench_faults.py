@@ -185,8 +185,10 @@ def estop_latency(n: int) -> dict:
     d = H.FaultDaemon({"safety": {"stream_timeout_s": 30.0, "max_error_nm": None}})
     try:
         base, stale_base = estop_cycles(d, n)
-        flood = subprocess.Popen([sys.executable, "-c", FLOOD, d.endpoint, d.key("setpoint"), "600", "100000"],
-                                 stdout=subprocess.PIPE, text=True)
+        from piezod.testing import tied_popen  # the child dies with this process
+
+        flood = tied_popen([sys.executable, "-c", FLOOD, d.endpoint, d.key("setpoint"), "600", "100000"],
+                           stdout=subprocess.PIPE, text=True)
         try:
             assert flood.stdout.readline().strip() == "go"
             time.sleep(0.5)  # the flood reaches its rate
@@ -248,8 +250,10 @@ def make_incomplete_recording(runs_dir: Path, axis: str, gb: float) -> tuple[Pat
         if hasattr(mod, "make_incomplete"):
             mod.make_incomplete(path, gb * 1e9)
             return path, time.monotonic() - t0
-    w = subprocess.Popen([sys.executable, "-c", WRITER, str(path), run_id, axis, str(int(gb * 1e9))],
-                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    from piezod.testing import tied_popen  # the child dies with this process
+
+    w = tied_popen([sys.executable, "-c", WRITER, str(path), run_id, axis, str(int(gb * 1e9))],
+                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     w.stdout.readline()
     w.kill()  # no close(): no footer, as a daemon killed mid-run leaves it
     w.wait()
