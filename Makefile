@@ -1,4 +1,4 @@
-# piezod: make demo | make test | make bench. Each target creates .venv on a fresh machine
+# piezod: make demo | make test | make test-fast | make bench. Each target creates .venv on a fresh machine
 # (only Python 3.11 and pip needed) and installs the project with its dev extra.
 
 PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench faults clean
+.PHONY: demo test test-fast lint typecheck bench faults clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,9 +38,26 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: lint
+# mypy over piezod and the drivers, as [tool.mypy] in pyproject.toml says (docs/testing.md)
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+# The suite (docs/testing.md): on every core at once (pytest-xdist), then the tests marked serial
+# alone (they measure timing). PYTEST_WORKERS: how many at once (auto: one per core; 0: plain
+# pytest, one process); PYTEST_ARGS: added to each pass (e.g. --durations=20). Exit status 5 of the
+# serial pass is pytest's "no test selected" (PYTEST_ARGS named tests none of which is serial).
+PYTEST_WORKERS ?= auto
+PYTEST_ARGS    ?=
+PYTEST_PAR      = $(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadgroup $(PYTEST_ARGS)
+
+test: lint typecheck
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest
+	$(PYTEST_PAR) -m "not serial"
+	$(BIN)/python -m pytest -m serial $(PYTEST_ARGS) || [ $$? -eq 5 ]
+
+# the unit tests alone (tests/unit: no daemon, no network), in parallel: well under a minute
+test-fast: $(STAMP)
+	$(PYTEST_PAR) tests/unit
 
 bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_model.py
@@ -66,7 +83,8 @@ bench: $(STAMP)
 
 faults: $(STAMP)
 	$(BIN)/python tools/bench/bench_faults.py $(FAULTS_ARGS)
+	$(BIN)/python tools/bench/bench_hostile.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis .mypy_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -35,12 +35,13 @@ from __future__ import annotations
 import abc
 import enum
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, ClassVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from piezod.errors import PiezodError
 
@@ -161,8 +162,16 @@ class Driver(abc.ABC):
         self.measured_at_s = math.nan  # when it was taken [s]
         self.voltage_v = math.nan  # the output last applied [V] (NaN until the driver knows it)
         self.last_error = ""  # the device's own words for its last error
-        self.capabilities: Capabilities | None = None
+        self._capabilities: Capabilities | None = None
         self._v_lo = self._v_hi = 0.0
+
+    @property
+    def capabilities(self) -> Capabilities:
+        """What ``open`` declared (kept after ``close``). ``LifecycleError`` before the first ``open``."""
+        caps = self._capabilities
+        if caps is None:
+            raise LifecycleError(f"{self.name}: no capabilities before open(): the driver was never opened")
+        return caps
 
     @property
     def excitation_hz(self) -> float | None:
@@ -178,7 +187,7 @@ class Driver(abc.ABC):
         if not (lo <= caps.safe_voltage_v <= hi):
             raise DriverConfigError(
                 f"safe_voltage_v = {caps.safe_voltage_v} outside voltage range [{lo}, {hi}]")
-        self.capabilities = caps
+        self._capabilities = caps
         self._v_lo, self._v_hi = float(lo), float(hi)
         self.state = State.OPEN
         return caps
@@ -228,12 +237,12 @@ class Driver(abc.ABC):
         """The recovery path after the process that held the device died: a fresh instance opens
         the device, drives the safe output and closes it. Returns the safe voltage [V]."""
         drv = cls()
-        drv.open(config)
+        safe_v = drv.open(config).safe_voltage_v
         try:
-            drv._force_safe(drv.capabilities.safe_voltage_v)
+            drv._force_safe(safe_v)
         finally:
             drv.close()
-        return drv.capabilities.safe_voltage_v
+        return safe_v
 
     def __enter__(self) -> Driver:
         return self
@@ -268,7 +277,7 @@ class Driver(abc.ABC):
         raise UnsupportedError(f"driver {self.name!r} has no hardware clock")
 
     # -- calibration ------------------------------------------------------------------------
-    def sweep(self, frequencies_hz: Sequence[float], drive_amplitude_v: float) -> SweepResult:
+    def sweep(self, frequencies_hz: ArrayLike, drive_amplitude_v: float) -> SweepResult:
         raise UnsupportedError(f"driver {self.name!r} cannot sweep the excitation frequency")
 
     def acquire(self, waveform_v, rate_hz: float) -> Acquisition:

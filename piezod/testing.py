@@ -11,16 +11,28 @@ replaced, nothing simulated); the simulated rig with physics is the ``sim`` driv
   (arrays or callables): dropouts, a stuck or jumping sensor, saturation, a device FAULT.
 * ``NullController``: asks for no change of the voltage, ever (u = 0 V/s).
 
+And the child processes of the tests and the tools, which must not outlive them:
+
+* ``tied_popen`` / ``tied_run``: ``subprocess.Popen`` / ``subprocess.run`` whose child gets a
+  signal (SIGKILL unless told) when its parent dies, however it dies (Linux's PR_SET_PDEATHSIG,
+  ``piezod.runtime.rt.die_with_parent``); ``tied_popen`` also records the child for the reaper.
+* ``record_for_reaper``: what the test session's reaper (tests/reaper.py) must end or remove if
+  the session dies without doing so itself: a process, a process group, a network namespace.
+
 No module of piezod imports this one (an import-linter contract keeps it so).
 """
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from piezod.control.base import Controller
 from piezod.driver import OK, Capabilities, Driver, Status, TickResult
+from piezod.runtime.rt import die_with_parent
 
 
 class NullDriver(Driver):
@@ -199,3 +211,66 @@ def started(driver: Driver, config: dict[str, Any] | None = None) -> Driver:
     driver.open(config or {})
     driver.start()
     return driver
+
+
+# -- child processes that end with their parent -----------------------------------------------------
+REAPER_ENV = "PIEZOD_REAPER"
+"""The environment variable naming the reaper's registry file (tests/reaper.py starts the reaper
+and sets it; a child inherits it, so what a test's child starts is recorded too). One line per
+thing: ``group PID START`` (a process group whose leader is PID, START its start time in clock
+ticks since boot, /proc/PID/stat field 22: a pid reused later is not mistaken for it), ``pid PID
+START`` (one process) or ``netns NAME`` (a network namespace)."""
+
+
+def start_time(pid: int) -> int | None:
+    """When process ``pid`` started [clock ticks since boot], or None if there is no such process."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+    except OSError:
+        return None
+    return int(stat[stat.rindex(b")") + 2:].split()[19])  # after "pid (comm) ": field 3 on; 22 is starttime
+
+
+def record_for_reaper(kind: str, *fields: object) -> None:
+    """Append one line to the reaper's registry (``REAPER_ENV``); nothing when there is no reaper.
+    One ``write`` with O_APPEND: lines from several processes (xdist workers) do not interleave."""
+    path = os.environ.get(REAPER_ENV)
+    if not path:
+        return
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o600)
+    try:
+        os.write(fd, (" ".join(map(str, (kind, *fields))) + "\n").encode())
+    finally:
+        os.close(fd)
+
+
+def tied_popen(argv: Sequence[str], *, death_signal: int = signal.SIGKILL, own_group: bool = False,
+               **kw: Any) -> subprocess.Popen:
+    """``subprocess.Popen(argv, **kw)`` whose child gets ``death_signal`` when this process (more
+    exactly: the calling thread) dies, even by SIGKILL, and is recorded for the reaper. own_group:
+    the child leads a process group of its own (as ``start_new_session=True`` does), recorded as
+    a group, so that the reaper also ends what the child starts (a daemon's loop process). A
+    ``preexec_fn`` in ``kw`` runs after the death signal is set."""
+    tie = die_with_parent(death_signal)
+    theirs = kw.pop("preexec_fn", None)
+    if theirs is None:
+        preexec = tie
+    else:
+        def preexec() -> None:
+            tie()
+            theirs()
+    if own_group and not kw.get("start_new_session"):
+        kw["process_group"] = 0
+    proc = subprocess.Popen(argv, preexec_fn=preexec, **kw)
+    # the child is not waited for yet, so its pid is not reused: its start time is read safely
+    started_at = start_time(proc.pid)
+    if started_at is not None:
+        record_for_reaper("group" if own_group or kw.get("start_new_session") else "pid", proc.pid, started_at)
+    return proc
+
+
+def tied_run(argv: Sequence[str], *, death_signal: int = signal.SIGKILL, **kw: Any) -> subprocess.CompletedProcess:
+    """``subprocess.run(argv, **kw)`` whose child gets ``death_signal`` when this process dies. Not
+    recorded for the reaper: the caller waits for it, and its death signal ends it with the caller."""
+    return subprocess.run(argv, preexec_fn=die_with_parent(death_signal), **kw)

@@ -41,6 +41,7 @@ from piezod.driver import (
     Capabilities,
     Driver,
     DriverConfigError,
+    LifecycleError,
     Reason,
     TickResult,
     error,
@@ -65,11 +66,14 @@ class NidaqmxDriver(Driver):
         self._fault_next: TickResult | None = None  # a DAQmx error on write: the next read reports it too
         self._latched: TickResult | None = None  # FAULT on every read and write until recover()
         self._tick = 0
-        self._ni = None
-        self._ai = self._ao = None
+        # the nidaqmx module and its tasks (None until open): the package has no type information (no
+        # py.typed), so to mypy they are Any whatever they are annotated with
+        self._ni: Any = None
+        self._ai: Any = None
+        self._ao: Any = None
         self._running = False  # the AI and AO tasks are started
         self._begin_pending = False  # start() left the timer and the tasks to the first tick
-        self._wd = None  # the watchdog task, when armed
+        self._wd: Any = None  # the watchdog task, when armed
         self._wd_running = False
         self._wd_expired = False  # this driver saw the timer expire
         self._device_expired = False  # open found the device's watchdog expired (an earlier process)
@@ -81,6 +85,13 @@ class NidaqmxDriver(Driver):
     @staticmethod
     def availability() -> str | None:
         return daq.available()
+
+    @property
+    def _cfg(self) -> NidaqmxConfig:
+        """The config ``open`` parsed (the hooks run only on an opened driver)."""
+        if self.config is None:
+            raise LifecycleError(f"{self.name}: the driver was never opened")
+        return self.config
 
     # -- lifecycle -------------------------------------------------------------------------------
     def _open(self, config: dict[str, Any]) -> Capabilities:
@@ -139,11 +150,11 @@ class NidaqmxDriver(Driver):
     def _terminal(self):
         """The AI terminal configuration of ``ai_terminal`` (the loop's and acquire's AI channel alike)."""
         tc = self._ni.constants.TerminalConfiguration
-        return {"diff": tc.DIFF, "rse": tc.RSE, "nrse": tc.NRSE, "default": tc.DEFAULT}[self.config.ai_terminal]
+        return {"diff": tc.DIFF, "rse": tc.RSE, "nrse": tc.NRSE, "default": tc.DEFAULT}[self._cfg.ai_terminal]
 
     def _arm_watchdog(self) -> None:
         """Create the watchdog task with the safe pin volts as the AO's expiration state (not started)."""
-        cfg, ni = self.config, self._ni
+        cfg, ni = self._cfg, self._ni
         w = cfg.watchdog
         if w.enabled is False:
             self.watchdog_note = "hardware watchdog off (watchdog.enabled: false)"
@@ -199,14 +210,14 @@ class NidaqmxDriver(Driver):
         self._wd_running = True
         if self._device_expired or wd.expired:
             wd.clear_expiration()
-            self._write_safe(self.config.safe_voltage_v)
+            self._write_safe(self._cfg.safe_voltage_v)
             self._device_expired = False
             log.warning("nidaqmx: cleared a hardware watchdog expiration left by an earlier run on %s",
-                        self.config.device)
+                        self._cfg.device)
         self._pet_due_t, self._pet_left = -math.inf, 0  # the first read pets
 
     def _start_tasks(self) -> None:
-        if self.config.timing == "hw_single_point":
+        if self._cfg.timing == "hw_single_point":
             self._ao.start()
             self._ai.start()  # AO is clocked by the AI sample clock: start AI last
         self._running = True
@@ -305,7 +316,7 @@ class NidaqmxDriver(Driver):
 
     # -- per tick --------------------------------------------------------------------------------
     def _to_pin(self, voltage_v: float) -> float:
-        c = self.config
+        c = self._cfg
         return c.ao_scale * voltage_v + c.ao_offset_v
 
     def _write_safe(self, safe_voltage_v: float) -> None:
@@ -316,7 +327,7 @@ class NidaqmxDriver(Driver):
         """A DAQmx error in a tick: FAULT / DEVICE_FAULT with NI's text in last_error. A watchdog
         expiry is latched until recover(); anything else is reported once more by the next read."""
         if self._wd is not None and exc.error_code in daq.WATCHDOG_EXPIRED_CODES:
-            c = self.config
+            c = self._cfg
             self._wd_expired = True
             self.voltage_v = c.safe_voltage_v  # the DAQ holds the expiration state: the safe output
             self.last_error = (f"hardware watchdog expired: no pet within {c.watchdog.timeout_s:g} s, so "
@@ -331,8 +342,9 @@ class NidaqmxDriver(Driver):
 
     def _sample(self) -> None:
         """One AI read: in hardware-timed single point it returns at the next sample clock edge."""
+        c = self._cfg
         try:
-            v = self._ai.read(timeout=self.config.timeout_s)
+            v = self._ai.read(timeout=c.timeout_s)
         except self._ni.errors.DaqError as exc:
             self.position_nm = math.nan
             # a late sample in hardware-timed mode (or any other DAQmx error on read) ends control:
@@ -340,7 +352,6 @@ class NidaqmxDriver(Driver):
             self._daq_fault(exc)
             self._pending = OK
             return
-        c = self.config
         self.position_nm = c.nm_per_v * float(v) + c.ai_offset_nm
         if not (c.ai_limits_v[0] < v < c.ai_limits_v[1]):
             self._pending = error(Reason.SENSOR_SATURATED)
@@ -354,16 +365,16 @@ class NidaqmxDriver(Driver):
         if self._running:
             self._sample()
         else:  # the tasks would not start (a latched FAULT): keep the loop's pace without a clock
-            time.sleep(1.0 / self.config.rate_hz)
-        t = self._tick / self.config.rate_hz
+            time.sleep(1.0 / self._cfg.rate_hz)
+        t = self._tick / self._cfg.rate_hz
         self.measured_at_s = t
         self._tick += 1
         return t
 
     def _read(self, t: float, dt: float) -> TickResult:
         if self._begin_pending and not self._begin():
-            return self._latched
-        if self._running and (self.config.timing != "hw_single_point" or self._tick == 0):
+            return DEVICE_FAULT  # latched by _begin
+        if self._running and (self._cfg.timing != "hw_single_point" or self._tick == 0):
             self._sample()
             self.measured_at_s = t
         if self._wd_running and self._latched is None:
@@ -379,7 +390,7 @@ class NidaqmxDriver(Driver):
 
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
         if self._begin_pending and not self._begin():
-            return self._latched
+            return DEVICE_FAULT  # latched by _begin
         if self._latched is not None:  # the device is locked (watchdog expired) or never started
             return self._latched
         try:
@@ -409,7 +420,7 @@ class NidaqmxDriver(Driver):
         lo, hi = self.capabilities.voltage_range_v
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)) or v.min() < lo or v.max() > hi:
             raise DriverConfigError(f"acquire: waveform_v must be finite volts within [{lo}, {hi}]")
-        ni, c = self._ni, self.config
+        ni, c = self._ni, self._cfg
         const = ni.constants
         if self._latched is not None:
             raise DriverConfigError(f"nidaqmx driver: acquire: the device is faulted, recover() first: "
@@ -429,10 +440,10 @@ class NidaqmxDriver(Driver):
             ai.timing.cfg_samp_clk_timing(rate_hz, sample_mode=const.AcquisitionType.FINITE, samps_per_chan=v.size)
             ao.timing.cfg_samp_clk_timing(rate_hz, sample_mode=const.AcquisitionType.FINITE, samps_per_chan=v.size)
             ao.triggers.start_trigger.cfg_dig_edge_start_trig(f"/{c.device}/ai/StartTrigger")
-            ao.write(c.to_pin_v(v).tolist(), auto_start=False)
+            ao.write([c.to_pin_v(x) for x in v.tolist()], auto_start=False)
             ao.start()
             ai.start()
-            y = []
+            y: list[float] = []
             while len(y) < v.size:
                 n = min(part, v.size - len(y))
                 y.extend(ai.read(number_of_samples_per_channel=n, timeout=n / rate_hz + 10.0))

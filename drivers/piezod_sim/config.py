@@ -288,8 +288,8 @@ class SimConfig(_Strict):
         if self.fidelity != "envelope":
             raise ValueError("fidelity: must be envelope with stage (a stage has no carrier)")
         top = self.sensor.rate_hz / 4
-        if self.stage.modes is None:
-            if self.stage.frequency_hz > top:
+        if self.stage.modes is None:  # one mode: frequency_hz is given (StageConfig._one_mode)
+            if self.stage.frequency_hz is not None and self.stage.frequency_hz > top:
                 raise ValueError(f"stage.frequency_hz = {self.stage.frequency_hz:g} must be <= sensor.rate_hz / 4 "
                                  f"= {top:g}")
         else:

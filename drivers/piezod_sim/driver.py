@@ -14,10 +14,11 @@ docs/sim.md#cross-coupling-between-axes). See plate.py for the physics and confi
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import ValidationError
 
 from piezod.driver import (
@@ -80,6 +81,13 @@ class SimDriver(Driver):
         self._register: np.ndarray | None = None
 
     @property
+    def _cfg(self) -> SimConfig:
+        """The config ``open`` parsed (the hooks run only on an opened driver)."""
+        if self.config is None:
+            raise LifecycleError(f"{self.name}: the driver was never opened")
+        return self.config
+
+    @property
     def excitation_hz(self) -> float | None:
         """The excitation frequency [Hz] (the plate's base mode by default); None for a stage."""
         if self.config is not None and self.config.stage is not None:
@@ -119,15 +127,16 @@ class SimDriver(Driver):
         self._ps = np.zeros(plate.N_PS)
         # the tick reads the plate's scalars through this view: Python floats, where indexing the
         # array makes a numpy scalar object each time (the loop allocates nothing per tick)
-        self._psv = memoryview(self._ps).cast("B").cast("d")
+        self._psv = self._ps.data.cast("B").cast("d")
         self._ps[plate.FS] = cfg.sensor.rate_hz
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
-        stage = cfg.stage is not None
-        if stage:  # its modes (and lag) seen at DC: excitation frequency 0, the residues as given, scale 1
-            self._modes = cfg.stage.plate_modes()
+        st = cfg.stage
+        stage = st is not None
+        if st is not None:  # its modes (and lag) seen at DC: excitation frequency 0, the residues as given, scale 1
+            self._modes = st.plate_modes()
             self._ps[plate.INV_GAIN] = 1.0
-            self._poles, residues = plate.stage_poles_residues(self._modes, cfg.stage.lag_s)
+            self._poles, residues = plate.stage_poles_residues(self._modes, st.lag_s)
         else:
             self._modes = list(cfg.modes)
             self._ps[plate.INV_GAIN] = 1.0 / abs(plate.response(cfg.modes[0].frequency_hz, self._modes))
@@ -168,7 +177,7 @@ class SimDriver(Driver):
             hardware_clock=False,
             sweep=not stage,
             acquire=True,
-            sensor_delay_s=(cfg.stage.latency_s if stage and cfg.stage.latency_s is not None
+            sensor_delay_s=(st.latency_s if st is not None and st.latency_s is not None
                             else cfg.sensor.latency_samples / cfg.sensor.rate_hz),
         )
 
@@ -203,7 +212,7 @@ class SimDriver(Driver):
             raise LifecycleError(f"{self.name}: bind_stage() needs an open driver, driver is closed")
         axes = ", ".join(peers) or "none"
         resolved = []
-        for name, fraction in self.config.coupling.items():
+        for name, fraction in self._cfg.coupling.items():
             where = f"sim driver config: coupling.{name}"
             if name == axis:
                 raise DriverConfigError(f"{where}: axis {axis!r} cannot couple to itself (stage axes: {axes})")
@@ -244,7 +253,7 @@ class SimDriver(Driver):
     def _set_carrier(self, frequency_hz: float) -> None:
         """The envelope slopes, one-sample steps, lock-in phase and carrier matrices at frequency_hz
         [Hz]; at 0 (a stage) the envelopes are the mode's own state and there is no carrier."""
-        cfg = self.config
+        cfg = self._cfg
         w = 2 * math.pi * frequency_hz
         h = complex(plate.response(frequency_hz, self._modes))
         u = h / abs(h)
@@ -407,6 +416,8 @@ class SimDriver(Driver):
             z0 = self._z0_profile
         else:
             q = self._q_profile
+            if q is None:  # factors other than 1 come from a parameter_step, whose _add_fault set it
+                raise RuntimeError("sim driver: a parameter_step without the profile's normalized parameters")
             z0 = _paper_into(p, q.rho * fr, q.sigma * fs, q.n, q.kappa_x * fx, q.kappa_w * fw)
         self._ky = p[0] * p[1]
         self._kz = (1.0 - p[0]) * p[2] * p[1]
@@ -436,6 +447,8 @@ class SimDriver(Driver):
     def _add_fault(self, fault: FaultConfig, where: str) -> None:
         if fault.kind == "parameter_step":
             if self._q_profile is None:
+                if self.profile is None:
+                    raise LifecycleError(f"{self.name}: a fault needs an opened driver")
                 try:
                     self._q_profile = self.profile.params.normalized()
                 except ParameterError as exc:
@@ -487,7 +500,7 @@ class SimDriver(Driver):
         """The plant's own time [s]: how far the simulation has been advanced."""
         return float(self._ps[plate.T_PLANT])
 
-    def sweep(self, frequencies_hz: Sequence[float], drive_amplitude_v: float = 5.0) -> SweepResult:
+    def sweep(self, frequencies_hz: ArrayLike, drive_amplitude_v: float = 5.0) -> SweepResult:
         """Scan the excitation frequency at a fixed drive amplitude (seed Fig. 4, 5 V as Fig. 5).
 
         At each frequency the plate settles for 10 envelope time constants of its slowest mode,
@@ -504,9 +517,9 @@ class SimDriver(Driver):
         lo, hi = self.capabilities.voltage_range_v
         if not lo <= drive_amplitude_v <= hi:
             raise DriverConfigError(f"sweep: drive_amplitude_v = {drive_amplitude_v} outside [{lo}, {hi}] V")
-        f_before, v_before = self.excitation_hz, self.voltage_v
+        f_before, v_before = self._excitation_hz, self.voltage_v  # not a stage: it has an excitation frequency
         settle = SWEEP_SETTLE_TAU * float(plate.envelope_tau_s(self._modes).max())
-        period = 1.0 / self.config.sensor.rate_hz
+        period = 1.0 / self._cfg.sensor.rate_hz
         mags = np.empty(freqs.size)
         t = self.time_s
         self._apply_drive(drive_amplitude_v, t)

@@ -8,11 +8,11 @@ Each parses its arguments, calls the core, and prints; exit 0 ok, 1 the verdict 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import signal
 import sys
-import time
 from pathlib import Path
 
 from piezod import __version__
@@ -180,67 +180,42 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from piezod.control.fl import noise_floor_nm
     from piezod.control.metrics import tracking_metrics
     from piezod.control.trajectory import TrajectoryError, named_or_file
-    from piezod.model.profile import profile_mapping, with_mismatch
-    from piezod.runtime.lockstep import run_lockstep
+    from piezod.runtime.lockstep import sim_config, simulate
 
     if not (math.isfinite(args.rate) and 0 < args.rate <= 100_000):
         return _fail("simulate", f"--rate {args.rate:g}: needs 0 < rate <= 100000 Hz (the sensor's rate)")
     if not (math.isfinite(args.mismatch) and abs(args.mismatch) < 50):
         return _fail("simulate", f"--mismatch {args.mismatch:g}: needs |mismatch| < 50 %")
-    dt = 1.0 / args.rate
     try:
         profile = load_profile(args.profile)
         traj = named_or_file(args.trajectory)
         if args.duration is not None:
-            import dataclasses
-
             if not (math.isfinite(args.duration) and args.duration > 0):
                 raise TrajectoryError("duration_s", f"--duration {args.duration:g} must be > 0")
             traj = dataclasses.replace(traj, duration_s=args.duration)
-        options = {}
-        if args.controller == "fl":
-            options = {"lambda_per_s": args.lam, "allow_lambda_dt_above_1": args.allow_lambda_dt_above_1}
-        elif args.lam is not None:
+        if args.controller != "fl" and args.lam is not None:
             raise ControllerConfigError("--lambda applies to --controller fl only")
-        controller = make_controller(args.controller, profile, dt, **options)
-        twin = with_mismatch(load_profile(args.twin) if args.twin else profile, args.mismatch)
-        driver = create_driver("sim")
-        noise = args.noise
-        sim_config = {"profile": profile_mapping(twin), "sensor": {"seed": args.seed, "noise_rms_nm": noise},
-                      "fidelity": args.fidelity}
-        if args.stage:  # F_HZ:ZETA: the sim's DC-driven stage with one mode (docs/sim.md)
-            try:
-                f_hz, zeta = (float(v) for v in args.stage.split(":"))
-            except ValueError:
-                raise DriverConfigError(f"--stage {args.stage!r}: expected F_HZ:ZETA, e.g. 2500:0.03") from None
-            sim_config["stage"] = {"frequency_hz": f_hz, "damping_ratio": zeta}
-        driver.open(sim_config)
-        driver.start()
-        run = run_lockstep(driver, controller, traj, profile, args.rate)
-        driver.close()
-    except (ProfileError, TrajectoryError, ControllerConfigError, DriverConfigError, DriverNotFoundError) as exc:
+        options = ({"lambda_per_s": args.lam, "allow_lambda_dt_above_1": args.allow_lambda_dt_above_1}
+                   if args.controller == "fl" else {})
+        controller = make_controller(args.controller, profile, 1.0 / args.rate, **options)
+        sim = sim_config(load_profile(args.twin) if args.twin else profile, args.seed, args.noise, args.fidelity,
+                         args.stage, mismatch_pct=args.mismatch)
+        run = simulate(controller, traj, profile, args.rate, sim)
+    except TrajectoryError as exc:  # a limit of the device's: the message names the file it is about too
+        return _fail("simulate", str(exc) if exc.source else f"{args.trajectory}: {exc}")
+    except (ProfileError, ControllerConfigError, DriverConfigError, DriverNotFoundError) as exc:
         return _fail("simulate", str(exc))
     m = tracking_metrics(run)
-    if args.rrd:
-        from piezod.runlog.recorder import RunRecorder
-
-        cols = dict(run.columns)
-        cols["error_nm"] = cols["position_nm"] - traj.position_nm(cols["measured_at_s"])
-        rid = f"simulate-{time.strftime('%Y%m%dT%H%M%S')}"
-        rec = RunRecorder(args.rrd, rid, "x", {
-            "profile": profile.name, "controller": controller.describe(), "trajectory": traj.spec(), "driver": "sim",
-            "driver_config": {"fidelity": args.fidelity, "seed": args.seed}, "rate_hz": args.rate,
-            "mismatch_pct": args.mismatch, "source": "piezocal simulate (lockstep)"}, 0.0)
-        rec.event(0.0, f"piezocal simulate: {traj.kind} with {args.controller}")
-        rec.write(cols)
-        figures = {k: m[k] for k in ("rms_error_nm", "max_error_nm")}
-        rec.event(float(cols["t_s"][-1]), "run finished: " + json.dumps(figures))
-        rec.close()
-    desc = controller.describe()
+    noise, desc = args.noise, controller.describe()
     floor = noise_floor_nm(noise, desc["lambda_dt"]) if args.controller == "fl" else None
     doc = {**m, "noise_floor_nm": floor, "noise_rms_nm": noise, "trajectory": traj.spec(), "controller": desc,
            "rate_hz": args.rate, "mismatch_pct": args.mismatch, "seed": args.seed, "profile": profile.name,
            "fidelity": args.fidelity}
+    if args.rrd:
+        from piezod.runlog.simulated import record_simulation
+
+        record_simulation(args.rrd, run, profile.name, args.controller, args.rate, args.mismatch, sim, m)
+        doc["rrd"] = args.rrd
     if args.plot:
         from piezod.plotting import plot_tracking
 
@@ -252,8 +227,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                       subtitle=f"rms error {m['rms_error_nm']:.3g} nm, max {m['max_error_nm']:.3g} nm, "
                       f"noise {noise:.3g} nm rms")
         doc["plot"] = args.plot
-    if args.rrd:
-        doc["rrd"] = args.rrd
     if args.json:
         print(json.dumps(_json_safe(doc), indent=2,
                          default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
@@ -311,7 +284,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_identify(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from piezod.identify.calibrate import identified_profile, identify_dataset
     from piezod.identify.data import DataError, read_csv
     from piezod.model.profile import write_profile
 
@@ -322,9 +294,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
             data = dataset_from_run(args.runs_dir, args.from_run, args.axis)
             args.data = data.path  # the run's .rrd: what the messages and --rrd below name
         else:
-            data = read_csv(args.data)
+            data = read_csv(args.data)  # before the identification's imports: a bad file is refused at once
     except DataError as exc:
         return _fail("identify", str(exc))
+    from piezod.identify.calibrate import identified_profile, identify_dataset
     if (args.particles is not None and args.particles < 2) or (args.iters is not None and args.iters < 1):
         return _fail("identify", "--particles must be >= 2 and --iters >= 1")
     dynamic_only = [f for f, v in (("--delay-s", args.delay_s), ("--lag-s", args.lag_s), ("--modes", args.modes),

@@ -53,6 +53,7 @@ from piezod.control.fl_mode import (
     dominant_mode,
     fl_mode_step,
     invert_hysteresis,
+    observe_z,
     periods_since,
 )
 from piezod.errors import PiezodError
@@ -97,13 +98,7 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied, t_s):
     ky = c[C_KY]
     kz = c[C_KZ]
     rtol = c[C_RTOL]
-    dxa = x_applied - s[S_XOBS]
-    if dxa != 0.0:
-        zn = kernels.advance(p, s[S_Z], dxa, rtol)
-        if zn == zn:
-            s[S_Z] = zn
-        s[S_XOBS] = x_applied
-    z = s[S_Z]
+    z = observe_z(p, s, S_Z, S_XOBS, x_applied, rtol)
     F = ky * x_applied + kz * z
     env_prev = s[S_ENV]
     R = hist.shape[1]
@@ -202,7 +197,7 @@ class FeedbackLinearization(Controller):
         self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
         self._c[C_DT] = dt_s
         self._s = np.zeros(N_S)
-        self._sv = memoryview(self._s).cast("B").cast("d")  # z read as a Python float, not a numpy scalar
+        self._sv = self._s.data.cast("B").cast("d")  # z read as a Python float, not a numpy scalar
         self._hist = np.zeros((2, int(m) + 2))
         self.modes = modes
         self.mode = mode

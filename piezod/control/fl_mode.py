@@ -263,6 +263,20 @@ def damping_gains(phi: np.ndarray, gam: np.ndarray, omega_rad_s: float, zeta_clo
 
 
 @nb.njit(cache=True, inline="always")
+def observe_z(p, s, i_z, i_xobs, x_applied, rtol):
+    """The hysteresis observer, shared by both FL laws: ẑ advanced along the voltage applied since
+    the last tick, dz/dx of the Bouc–Wen model (kernels.advance, to rtol), kept where the step
+    fails (NaN); s[i_xobs] remembers the voltage it was advanced to [V]. Returns ẑ."""
+    dxa = x_applied - s[i_xobs]
+    if dxa != 0.0:
+        zn = kernels.advance(p, s[i_z], dxa, rtol)
+        if zn == zn:
+            s[i_z] = zn
+        s[i_xobs] = x_applied
+    return s[i_z]
+
+
+@nb.njit(cache=True, inline="always")
 def _advance_model(mats, vecs, hist, s, n, col, F):
     """hist[:, col] = (s_{k−1}, F_k); s = Φ s_{k−1} + Γ F_k (the model's state from MS_S)."""
     for q in range(n):
@@ -288,13 +302,7 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
     ky = c[M_KY]
     kz = c[M_KZ]
     rtol = c[M_RTOL]
-    dxa = x_applied - s[MS_XOBS]
-    if dxa != 0.0:
-        zn = kernels.advance(p, s[MS_Z], dxa, rtol)
-        if zn == zn:
-            s[MS_Z] = zn
-        s[MS_XOBS] = x_applied
-    z = s[MS_Z]
+    z = observe_z(p, s, MS_Z, MS_XOBS, x_applied, rtol)
     F = ky * x_applied + kz * z
     n = int(c[M_NS])
     R = hist.shape[1]
@@ -437,7 +445,7 @@ class ModeCompensation:
         self.vecs[V_X2, :n] = self.x2
         self.rest = disc.rest.copy()
         self.s = np.zeros(MS_S + n)
-        self.s_floats = memoryview(self.s).cast("B").cast("d")  # read per tick as Python floats
+        self.s_floats = self.s.data.cast("B").cast("d")  # read per tick as Python floats
         self.hist = np.zeros((n + 1, disc.m + 2))
 
     def reset(self, z0: float, x0_v: float, y0_nm: float) -> None:

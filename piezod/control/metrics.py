@@ -17,11 +17,18 @@ reading was taken (τ_k = t_k − sensor latency), so a sensor's latency is not 
   centered 1 ms moving average, so that 1/3 nm of sensor noise does not read as overshoot) past
   the new level in the direction of the step, in % of the step.
 * peak voltage: the largest |voltage| written.
+
+``tracking_metrics`` judges a recorded run (piezocal). The run figures of the run index and of
+``piezoctl run --follow`` are simpler and come from ``RunFigures``: RMS and max |error| from
+``SETTLE_S`` after the first tick on, the peak |voltage| over every tick; a stage's top-level RMS
+is over every axis's samples together (``combined``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +36,44 @@ from piezod.control.record import RunRecord
 
 BAND_NM = 1.0
 WINDOW_S = 1e-3
+SETTLE_S = 0.02  # run figures leave out the first 20 ms (the initial transient)
+
+
+class RunFigures:
+    """One axis's run figures, added to batch by batch: the errors from SETTLE_S after t0 (the
+    run's first tick [s]) on, finite ones only, and the voltage over every tick."""
+
+    def __init__(self, t0: float) -> None:
+        self.t0 = t0
+        self.sq = 0.0
+        self.n_err = 0
+        self.max_err = 0.0
+        self.peak_v: float | None = None
+
+    def add(self, t_s: np.ndarray, error_nm: np.ndarray, voltage_v: np.ndarray) -> None:
+        e = error_nm[(t_s - self.t0 >= SETTLE_S) & np.isfinite(error_nm)]
+        if e.size:
+            self.sq += float(np.sum(e * e))
+            self.n_err += e.size
+            self.max_err = max(self.max_err, float(np.max(np.abs(e))))
+        if voltage_v.size:
+            peak = float(np.max(np.abs(voltage_v)))
+            self.peak_v = peak if self.peak_v is None else max(self.peak_v, peak)
+
+    def doc(self) -> dict[str, Any]:
+        return {"rms_error_nm": math.sqrt(self.sq / self.n_err) if self.n_err else None,
+                "max_error_nm": self.max_err if self.n_err else None, "peak_voltage_v": self.peak_v}
+
+
+def combined(figures: Iterable[RunFigures]) -> dict[str, Any]:
+    """A run's figures over its axes (one for a single axis): rms_error_nm over every axis's samples
+    together (√(Σ e² / N) across axes), max_error_nm and peak_voltage_v the largest of any axis."""
+    figs = list(figures)
+    sq, n = sum(f.sq for f in figs), sum(f.n_err for f in figs)
+    peaks = [f.peak_v for f in figs if f.peak_v is not None]
+    return {"rms_error_nm": math.sqrt(sq / n) if n else None,
+            "max_error_nm": max(f.max_err for f in figs) if n else None,
+            "peak_voltage_v": max(peaks) if peaks else None, "metrics_from_s": SETTLE_S}
 
 
 def _trailing_rms(e: np.ndarray, n: int) -> np.ndarray:
@@ -87,10 +132,12 @@ def tracking_metrics(run: RunRecord, band_nm: float = BAND_NM) -> dict:
     e = y - traj.position_nm(run["measured_at_s"])
     period = traj.period_s
     duration = t[-1] + run.dt_s
-    periodic = period is not None and period < duration
-    t_eval = period if periodic else 0.1 * duration
+    if period is not None and period < duration:  # periodic: judged from its second period, steady in its last
+        periodic, t_eval, last_from = True, period, duration - period
+    else:
+        periodic, t_eval, last_from = False, 0.1 * duration, 0.9 * duration
     window = t >= t_eval
-    last = t >= (duration - period if periodic else 0.9 * duration)
+    last = t >= last_from
     jumps = traj.jumps_s()
     jumps = jumps[(jumps > 0) & (jumps < duration)]
     near_jump = np.zeros(t.size, dtype=bool)
@@ -100,7 +147,7 @@ def tracking_metrics(run: RunRecord, band_nm: float = BAND_NM) -> dict:
     n = max(5, int(round(WINDOW_S / run.dt_s)))
     seg = np.unique(np.concatenate([[0], np.searchsorted(t, jumps)]))
     settling = _settling(t, e, seg, n, band_nm)
-    if settling is not None and periodic and jumps.size == 0 and settling > duration - period:
+    if settling is not None and periodic and jumps.size == 0 and settling > last_from:
         settling = None
     pct, nm = _overshoot(y, run["setpoint_nm"], float(y[0]) if math.isfinite(y[0]) else 0.0, n)
     w = window & finite

@@ -145,13 +145,14 @@ def identify_dataset(data: Dataset, *, space: str = "normalized", n_fixed: float
         report = {"space": "paper", "pso_rmse_nm": rmse, "history_rmse_nm": hist}
     elif space == "normalized":
         particles, iters = particles or 30, iters or 40
-        res = identify(x, y, n_fixed, particles, iters, seed, verbose=verbose, progress=progress)
-        q = res.polished.params
+        static = identify(x, y, n_fixed, particles, iters, seed, verbose=verbose, progress=progress)
+        q = static.polished.params
         params = q.paper()
-        rmse = res.polished.rmse_nm
-        report = {"space": "normalized", "pso_rmse_nm": res.pso.rmse_nm, "pso": res.pso.params.as_dict(),
-                  "polished_rmse_nm": rmse, "relative_std_errors": res.std_errors, "weakly_identified": res.weak,
-                  "evaluations": res.evaluations, "history_rmse_nm": res.history}
+        rmse = static.polished.rmse_nm
+        report = {"space": "normalized", "pso_rmse_nm": static.pso.rmse_nm, "pso": static.pso.params.as_dict(),
+                  "polished_rmse_nm": rmse, "relative_std_errors": static.std_errors,
+                  "weakly_identified": static.weak, "evaluations": static.evaluations,
+                  "history_rmse_nm": static.history}
     else:
         raise ValueError(f"space = {space!r}: needs 'normalized' or 'paper'")
     wall = time.perf_counter() - t0

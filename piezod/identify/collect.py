@@ -88,9 +88,11 @@ def measure_lag(driver: Driver, amplitude_v: float) -> dict:
         return {}
     sw = driver.sweep(np.linspace(SWEEP_SPAN[0] * f0, SWEEP_SPAN[1] * f0, SWEEP_POINTS), amplitude_v)
     modes = find_modes(sw.frequency_hz, sw.magnitude_nm)
-    if not (modes.modes and modes.base.q_estimate):
+    if not modes.modes:
         return {}
     b = modes.base
+    if not b.q_estimate:
+        return {}
     return {"base_mode_hz": b.frequency_hz, "q": b.q_estimate, "lag_s": b.q_estimate / (math.pi * b.frequency_hz)}
 
 
@@ -141,7 +143,7 @@ def collect(driver: Driver, *, range_v: tuple[float, float] | None = None, cycle
     if chirp_cfg is not None:
         settings.update(chirp_cfg)
         wave = np.concatenate([wave, chirp(0.5 * (lo + hi), chirp_cfg["chirp_amplitude_v"], chirp_cfg["chirp_from_hz"],
-                                           chirp_to_hz, chirp_s, rate_hz)])
+                                           chirp_cfg["chirp_to_hz"], chirp_s, rate_hz)])
     block = driver.acquire(wave, rate_hz)
     settings["samples"] = int(block.t_s.size)
     return Collection(t_s=block.t_s - block.t_s[0], voltage_v=block.voltage_v, displacement_nm=block.position_nm,

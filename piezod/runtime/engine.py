@@ -79,7 +79,7 @@ def safety_limits(cfg: DaemonConfig, profile, caps) -> SafetyLimits:
         margin = 0.1 * (y_hi - y_lo)  # the reach is where the plate can be driven; allow 10 % past it
         limits = (y_lo - margin, y_hi + margin)
     else:
-        limits = tuple(s.position_limits_nm)
+        limits = s.position_limits_nm
     dt = 1.0 / cfg.rate_hz
     return SafetyLimits(
         voltage_min_v=lo_v, voltage_max_v=hi_v, slew_v_per_s=s.slew_v_per_s,
@@ -161,7 +161,7 @@ class Engine:
         self.sp_tick = 0
         self.stream_timeout_ticks = int(math.ceil(cfg.safety.stream_timeout_s / self.dt))
         self.max_gap_ticks = int(math.ceil(cfg.safety.max_gap_s / self.dt))
-        self.exit_by = None  # the tick by which the loop exits, safe or not (after shutdown)
+        self.exit_by: int | None = None  # the tick by which the loop exits, safe or not (after shutdown)
         self.exit = False
         self.await_safe = False
         self.k = 0
@@ -194,7 +194,11 @@ class Engine:
     def decide(self, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0, axis: int = 0) -> Decision:
         """axis: where the fault is (index + 1; 0: the stage as a whole). Every action applies to
         every axis of the stage: it is one mechanism."""
-        d = step(self.sit, ev)
+        return self.carry_out(step(self.sit, ev), ev, cause, fault, arg, axis)
+
+    def carry_out(self, d: Decision, ev: Ev, cause: int, fault: Fault = Fault.NONE, arg: float = 0.0,
+                  axis: int = 0) -> Decision:
+        """Carry out the supervisor's decision ``d`` on ``ev`` (``step(self.sit, ev)``)."""
         if not d.taken:
             return d
         if Action.RECOVER in d.actions:
@@ -275,6 +279,8 @@ class Engine:
 
     def _start_armed(self) -> None:
         a = self.armed
+        if a is None:
+            raise RuntimeError("the supervisor started a run with none armed")
         self.armed = None
         self.run_num = a.run
         # the trajectory's t = 0 is the start tick's nominal time, even if that tick was missed
@@ -297,10 +303,8 @@ class Engine:
     # -- commands ------------------------------------------------------------------------------
     def on_command(self, rec: CommandRecord) -> Refusal:
         ev = Ev(int(rec.kind))
-        if ev is Ev.RUN:
-            if self.sit.armed or self.sit.exiting or self.sit.state not in (State.IDLE, State.HOLDING,
-                                                                           State.STOPPING):
-                return step(self.sit, ev).refusal
+        d = step(self.sit, ev)  # the one decision: a run is armed only once it is taken
+        if ev is Ev.RUN and d.taken:
             start_tick = self.k + 1  # commands are read after a tick: the run starts on the next one
             if rec.start_at == rec.start_at:  # a common start time (several stages)
                 # the first tick whose deadline, on the wall clock as it reads now, is at or after start_at
@@ -308,8 +312,8 @@ class Engine:
                 start_tick = max(start_tick, math.ceil(k_at - 1e-9))
             refs = [self.link.reference(rec.ref_half, rec.ref_n, a) for a in range(len(self.cores))]
             self.armed = _Armed(rec.run, refs, start_tick, rec.playback)
-        return self.decide(ev, CAUSE_COMMAND_BASE + int(rec.kind),
-                           Fault.ESTOP if ev is Ev.ESTOP else Fault.NONE).refusal
+        return self.carry_out(d, ev, CAUSE_COMMAND_BASE + int(rec.kind),
+                              Fault.ESTOP if ev is Ev.ESTOP else Fault.NONE).refusal
 
     # -- one tick ------------------------------------------------------------------------------
     def tick_once(self) -> None:
@@ -476,6 +480,42 @@ def make_clock(cfg: DaemonConfig, driver):
     return RealTimeClock(dt, cfg.realtime.spin_us)
 
 
+class QuietCollector:
+    """Python's garbage collector around the loop: the loop makes no reference cycles, so ``start``
+    collects what set-up left, freezes the survivors (no later collection looks at them) and turns
+    automatic collection off; any collection that runs anyway (an explicit ``gc.collect()``) is
+    counted in the link's ``gc_runs``, status ``loop.gc_runs``: a collection is a pause of the loop.
+    ``stop`` ends the count and (``restore``) gives the collector back as ``start`` found it."""
+
+    def __init__(self, link: LoopSide) -> None:
+        self.link = link
+        self._was_enabled = False
+        self._started = False
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self.link.count_gc()
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        gc.callbacks.append(self._on_gc)
+        self._started = True
+
+    def stop(self, restore: bool = True) -> None:
+        """Idempotent; before the link's blocks close (a collection after would write to them)."""
+        if not self._started:
+            return
+        self._started = False
+        gc.callbacks.remove(self._on_gc)
+        if restore:
+            gc.unfreeze()
+            if self._was_enabled:
+                gc.enable()
+
+
 def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     """Entry point of the loop process (multiprocessing, spawn). ``conn`` is one-way, loop →
     daemon: set-up warnings, a driver's error text at a fault (never blocking: a full pipe drops
@@ -487,10 +527,7 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     link, blocks = attach(names, token)
     engine = None
     drivers = []
-
-    def on_gc(phase: str, info: dict, link=link) -> None:
-        if phase == "start":
-            link.set("gc_runs", link.get("gc_runs") + 1)
+    collector = QuietCollector(link)
 
     def note(text: str) -> None:
         try:
@@ -518,12 +555,7 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
             controllers.append(build_controller(acfg, profile, 1.0 / cfg.rate_hz))
         os.set_blocking(conn.fileno(), False)
         engine = Engine(cfg, link, drivers, controllers, profiles, notes=note)
-        # the loop makes no reference cycles: keep the collector from pausing it
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        # … and count any collection that runs anyway (status loop.gc_runs: a collection is a pause)
-        gc.callbacks.append(on_gc)
+        collector.start()  # no collection pauses the loop; one that runs anyway is counted
         engine.run(make_clock(cfg, drivers[0]))
     except BaseException as exc:  # noqa: BLE001 - report why the loop died, then let the daemon see it
         link.set("ready", -1.0)
@@ -541,7 +573,6 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
             except Exception:  # noqa: BLE001 - the set-up's error is the one reported
                 pass
         link.set("exited", 1.0)
-        if on_gc in gc.callbacks:
-            gc.callbacks.remove(on_gc)
-        del engine, link, on_gc
+        collector.stop(restore=False)  # the process ends: nothing is left for the collector to do
+        del engine, link, collector
         blocks.close()

@@ -170,6 +170,14 @@ class Status:
     axes: tuple[tuple[float, float, float], ...] = ()  # per axis: (voltage_v, position_nm, setpoint_nm)
 
 
+def _buf(shm: shared_memory.SharedMemory) -> memoryview:
+    """An open block's buffer (``SharedMemory.buf`` is None only once the block is closed)."""
+    buf = shm.buf
+    if buf is None:
+        raise LinkError(f"shared-memory block {shm.name} is closed")
+    return buf
+
+
 class _Blocks:
     """The four blocks, created by the daemon (``owner``) or attached by the loop, or plain memory
     for an in-process engine (tests, lockstep)."""
@@ -185,15 +193,16 @@ class _Blocks:
         self._shms: list[shared_memory.SharedMemory] = []
         self._maps: list[mmap.mmap] = []
         self.owner = create
-        if names is None and not create:  # in-process
-            bufs = [bytearray(n) for n in sizes[:3]] + [mmap.mmap(-1, sizes[3])]
-            self._maps.append(bufs[3])
-        elif create:
+        bufs: list[bytearray | memoryview | mmap.mmap]
+        if create:
             self._shms = [shared_memory.SharedMemory(create=True, size=n) for n in sizes]
-            bufs = [s.buf for s in self._shms]
+            bufs = [_buf(s) for s in self._shms]
+        elif names is None:  # in-process
+            self._maps.append(mmap.mmap(-1, sizes[3]))
+            bufs = [*(bytearray(n) for n in sizes[:3]), self._maps[-1]]
         else:
             self._shms = [shared_memory.SharedMemory(name=n) for n in (names.header, names.samples, names.events)]
-            bufs = [s.buf for s in self._shms]
+            bufs = [_buf(s) for s in self._shms]
             fd = os.open(f"/dev/shm/{names.refs.lstrip('/')}", os.O_RDWR)
             try:
                 self._maps.append(mmap.mmap(fd, sizes[3]))
@@ -215,7 +224,7 @@ class _Blocks:
 
     def close(self) -> None:
         self.h.release()
-        self.ring.block = self.ring.ticks = None  # the roles share this ring: no view of the buffer may remain
+        del self.ring.block, self.ring.ticks  # the roles share this ring: no view of the buffer may remain
         del self.header, self.events, self.refs, self.ring
         for m in self._maps:
             try:
@@ -247,6 +256,7 @@ class LoopSide:
         self._sp_seen = 0.0
         self._estop_seen = 0.0
         self._event_seq = 0
+        self._gc_runs = 0.0
         i = INDEX
         self._i_cmd, self._i_sp, self._i_estop = i["cmd_seq"], i["sp_seq"], i["estop_seq"]
         self._i_hb, self._i_ss, self._i_sample = i["heartbeat"], i["status_seq"], i["sample_seq"]
@@ -263,6 +273,12 @@ class LoopSide:
         if WRITER[name] != "L":
             raise LinkError(f"link field {name!r} is written by the daemon, not the loop")
         self.h[INDEX[name]] = value
+
+    def count_gc(self) -> None:
+        """One more collection of Python's garbage collector in the loop process (``gc_runs``, read
+        as status ``loop.gc_runs``). The loop is the field's one writer: it keeps the count itself."""
+        self._gc_runs += 1.0
+        self.h[INDEX["gc_runs"]] = self._gc_runs
 
     # -- per tick ------------------------------------------------------------------------------
     def estop_requested(self) -> bool:
@@ -398,10 +414,11 @@ class DaemonSide:
             vals = [h[i] for i in idx]
         v = dict(zip(STATUS_FIELDS, vals[:len(STATUS_FIELDS)], strict=True))
         per = vals[len(STATUS_FIELDS):]
+        axes: tuple[tuple[float, float, float], ...]
         if self.n_axes == 1:  # the loop publishes a single axis in the scalar fields only
             axes = ((v["voltage_v"], v["position_nm"], v["setpoint_nm"]),)
         else:
-            axes = tuple(tuple(per[a * 3:a * 3 + 3]) for a in range(self.n_axes))
+            axes = tuple((per[a * 3], per[a * 3 + 1], per[a * 3 + 2]) for a in range(self.n_axes))
         return Status(int(v["state"]), int(v["fault"]), int(v["run"]), int(v["run_i"]), int(v["run_n"]),
                       int(v["armed"]), v["voltage_v"], v["position_nm"], v["setpoint_nm"], v["t_s"], int(v["missed"]),
                       v["late_max_us"], int(v["heartbeat"]), int(v["fault_axis"]), axes)
@@ -507,7 +524,8 @@ class Link:
                  ref_samples: int = MAX_REF_SAMPLES, n_axes: int = 1) -> None:
         import multiprocessing as mp
 
-        check_platform()
+        if not in_process:  # one process, one thread (tests, lockstep): program order is all it needs
+            check_platform()
         ctx = ctx or mp.get_context("spawn")
         self.token = ctx.Semaphore(0)
         self.blocks = _Blocks(capacity, create=not in_process, ref_samples=ref_samples, n_axes=n_axes)

@@ -1,8 +1,9 @@
 """The loop core: one tick = read → sensor checks → setpoint → controller → safety clamp →
 write → record (docs/architecture.md, "A tick").
 
-The same ``LoopCore.tick`` runs under every clock: the stepped clock in lockstep simulation and
-tests, the real-time clock in the daemon. It never touches the network, the disk or a lock, and
+The same core runs under every clock, its ``sense`` then ``act`` driven by the daemon's engine
+(``piezod.runtime.engine``): the stepped clock in lockstep simulation and tests, the real-time
+clock in the daemon. It never touches the network, the disk or a lock, and
 allocates nothing in steady state (tests/unit/runtime/test_loop_allocations.py): Python floats
 come from the interpreter's free list, but a Python int above 256 and a numpy scalar are new
 objects, so the tick's counters and indices (tick k, the reference index, ``ticks``) are floats,
@@ -99,7 +100,7 @@ class LoopCore:
         self._stale_max = 1 << 62 if not limits.stale_ticks else limits.stale_ticks
         self._max_jump = math.inf if limits.max_jump_nm is None else limits.max_jump_nm
         self.ticks = 0.0
-        self._k0 = None
+        self._k0: int | None = None
         self.fault = Fault.NONE
         self.state_code = 0
         self.run_code = 0
@@ -107,7 +108,7 @@ class LoopCore:
         self._stale = 0
         self._err_run = 0
         self._y_last = math.nan
-        self._y, self._i_tick, self._status = math.nan, 0, 0  # what sense() leaves for act()
+        self._y, self._i_tick, self._status = math.nan, 0.0, 0  # what sense() leaves for act()
         self._hold = np.zeros(2)
         self.track(setpoints_nm)
 
@@ -223,6 +224,7 @@ class LoopCore:
                 self._set_fault(Fault.SENSOR_OUT_OF_RANGE)
             self._y_last = y
         mode = self.mode
+        i: float  # the tick's sample of the reference (the loop's counters are floats: the module docstring)
         if mode == TRACK:
             if self._k0 is None:
                 self._k0 = k

@@ -11,14 +11,14 @@ class Notifier:
 
     def __init__(self) -> None:
         addr = os.environ.get("NOTIFY_SOCKET")
-        self.address = None
-        self.sock = None
+        self.address = ""  # the socket's address (only used when ``sock`` is not None)
+        self.sock: socket.socket | None = None
         if addr:
             self.address = "\0" + addr[1:] if addr.startswith("@") else addr
             self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         usec = os.environ.get("WATCHDOG_USEC")
         pid = os.environ.get("WATCHDOG_PID")
-        self.watchdog_s = None
+        self.watchdog_s: float | None = None
         if usec and (not pid or int(pid) == os.getpid()):
             self.watchdog_s = int(usec) / 1e6
 

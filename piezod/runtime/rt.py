@@ -1,19 +1,49 @@
 """Real-time setup of the loop process, each step from config, each one degrading with a
 warning where the system does not permit it (an unprivileged user, a container without
-CAP_SYS_NICE, RLIMIT_MEMLOCK too small)."""
+CAP_SYS_NICE, RLIMIT_MEMLOCK too small). Also ``die_with_parent``: a child process that ends
+with the process that started it (the recording repair's Rerun child; the tests' and tools'
+children, through ``piezod.testing``)."""
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import os
+import signal
+from collections.abc import Callable
 
+PR_SET_PDEATHSIG = 1
 PR_SET_TIMERSLACK = 29
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 
 
 def _libc():
     return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
+def set_parent_death_signal(sig: int, parent: int) -> None:
+    """This process gets ``sig`` when its parent dies (Linux's PR_SET_PDEATHSIG, kept across exec).
+    Linux counts the *thread* that started this process as its parent. ``parent``: the pid this
+    process was started by; if it is gone already (it died before the prctl), ``sig`` comes now."""
+    _libc().prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+    if os.getppid() != parent:
+        os.kill(os.getpid(), sig)
+
+
+def die_with_parent(sig: int = signal.SIGKILL) -> Callable[[], None]:
+    """A ``preexec_fn`` for ``subprocess.Popen``: the child gets ``sig`` when its parent dies
+    (``set_parent_death_signal``). The parent is the thread that calls Popen: start a child that
+    must outlive a worker thread from a thread that outlives it (a thread that waits for its child
+    is fine). libc is looked up here, in the parent; the child only makes the one call."""
+    prctl = _libc().prctl
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent:
+            os.kill(os.getpid(), sig)
+
+    return preexec
 
 
 def apply(priority: int, cpu: int | None, lock_memory: bool) -> list[str]:

@@ -8,12 +8,13 @@ from pathlib import Path
 import pytest
 
 from piezod.model.profile import PROFILES_DIR
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=120)
+    return tied_run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=120)
 
 
 def prof(name: str) -> str:

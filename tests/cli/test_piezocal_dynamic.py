@@ -4,7 +4,6 @@ simulated stage (driver sim with ``stage``: a DC-driven stage whose first mechan
 the number of modes are identified (the collect file's latency is only a start)."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +15,7 @@ from piezod.driver import create_driver
 from piezod.model.dynamic import predict
 from piezod.model.profile import load_profile, profile_mapping
 from piezod.model.simulate import simulate
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 SIGMA = 1.0 / 3.0  # the MSN-400 emulator's default noise: "1 nm accuracy" as 3 sigma
@@ -26,7 +26,7 @@ TRUE = {**LAB.params.normalized().as_dict(), **MODE}
 
 
 def piezocal(*args, timeout=600, cwd=None):
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    return tied_run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 def stage_config(tmp_path, seed=3, **sensor):
@@ -188,7 +188,7 @@ def test_bad_data_is_refused_with_a_reason(tmp_path, edit, reason):
     ("time,voltage\n0,1\n0.1,11\n", "voltage 11 V is outside the profile's range"),
     ("time,voltage\n", "no samples"),
     ("", "no header"),
-    ("\x00\xff\xfe,,\n", "missing column"),
+    ("\x00\xff\xfe,,\n", "binary data (a NUL byte at offset 0)"),  # refused before it is parsed
 ])
 def test_predict_refuses_a_bad_voltage_file(tmp_path, text, reason):
     (tmp_path / "v.csv").write_text(text, errors="surrogateescape") if text.isascii() else \

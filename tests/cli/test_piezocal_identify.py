@@ -1,7 +1,6 @@
 """piezocal collect → identify → check → simulate: the calibration chain on the simulated rig."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -9,13 +8,14 @@ import pytest
 import yaml
 
 from piezod.model.profile import load_profile
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 SIGMA = 1.0 / 3.0  # the MSN-400 emulator's default noise: "1 nm accuracy" as 3 sigma
 
 
 def piezocal(*args, timeout=300, cwd=None):
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    return tied_run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,13 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from piezod.testing import tied_run
+
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 
 
 def simulate(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(PIEZOCAL), "simulate", *args], capture_output=True, text=True, timeout=300)
+    return tied_run([str(PIEZOCAL), "simulate", *args], capture_output=True, text=True, timeout=300)
 
 
 def figures(*args: str) -> dict:

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 
 from piezod.cli.piezocal import main as piezocal_main
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(PIEZOCAL), "sweep", *args], capture_output=True, text=True, timeout=300)
+    return tied_run([str(PIEZOCAL), "sweep", *args], capture_output=True, text=True, timeout=300)
 
 
 def test_sweep_json_finds_the_215khz_base_mode_and_plots_what_it_measured(tmp_path, capsys, drawn):
@@ -83,8 +84,8 @@ def test_an_unusable_driver_config_file_is_named_without_a_traceback(tmp_path, c
     if content:
         cfg.write_bytes(content)
     args = ["--out", str(tmp_path / "data.csv")] if command == "collect" else []
-    r = subprocess.run([str(PIEZOCAL), command, "--driver-config", str(cfg), *args], capture_output=True, text=True,
-                       timeout=300)
+    r = tied_run([str(PIEZOCAL), command, "--driver-config", str(cfg), *args], capture_output=True, text=True,
+                 timeout=300)
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith(f"piezocal {command}: error: {cfg}") and what in r.stderr
     assert "Traceback" not in r.stderr and r.stdout == ""

@@ -11,7 +11,6 @@ band-limited noise, steps, a linear chirp, PRBS). Acceptance (docs/identify.md):
 
 import dataclasses
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -23,12 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from zoo import BY_NAME, ZOO, fast_path, respond  # noqa: E402
 
 from piezod.model.profile import load_profile  # noqa: E402
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 
 
 def piezocal(*args, timeout=900):
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout)
+    return tied_run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout)
 
 
 def write_voltage(path: Path, rate_hz: float, x: np.ndarray) -> None:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from piezod.driver import DriverConfigError, Reason, Status, UnsupportedError, describe_drivers
+from piezod.testing import tied_run
 
 DT = 5e-4  # one tick at the tests' 2 kHz [s]
 # the command reaches the pin as 0.5 · x + 1 V: the safe 1 V command is 1.5 V at the pin
@@ -156,28 +157,27 @@ def test_without_nidaqmx_the_registry_lists_sim_and_explains(monkeypatch):
         NidaqmxDriver().open({})
 
 
+@pytest.mark.serial  # hil_check times the loop (late reads, tick p99): alone on the machine
 def test_hil_check_passes_on_the_fake_device(tmp_path):
-    import subprocess
-
     cfg = tmp_path / "x.yaml"
     cfg.write_text("driver: nidaqmx\ndriver_config: {rate_hz: 2000.0, nm_per_v: 100.0}\nrate_hz: 2000\n")
     script = Path(__file__).resolve().parents[2] / "tools" / "hil_check.py"
-    r = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
-                       timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES})
+    r = tied_run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
+                 timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES})
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.count("[PASS]") == 7 and "all steps passed" in r.stdout
     assert "[PASS] NI-DAQmx runtime: version 25.5.0; 1 device(s)" in r.stdout
     assert "Dev1 (PCIe-6363): hardware-timed single point yes; AO watchdog expiration states yes" in r.stdout
     # before anything touches an output: the configured device must be there and able to do what is asked
-    bad = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
-                         timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
-                                           "FAKE_NIDAQMX_DEVICES": "Dev7"})
+    bad = tied_run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
+                   timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
+                                     "FAKE_NIDAQMX_DEVICES": "Dev7"})
     assert bad.returncode == 1
     assert "[FAIL] configured device: device 'Dev1' not found; devices on this host: Dev7" in bad.stdout
     assert "device found" not in bad.stdout  # nothing was opened
-    slow = subprocess.run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
-                          timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
-                                            "FAKE_NIDAQMX_NO_HWTSP": "Dev1"})
+    slow = tied_run([sys.executable, str(script), "--config", str(cfg)], capture_output=True, text=True,
+                    timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES,
+                                      "FAKE_NIDAQMX_NO_HWTSP": "Dev1"})
     assert slow.returncode == 1
     assert ("[FAIL] configured device: timing: hw_single_point, but Dev1 has no hardware-timed single point: "
             "set timing: on_demand") in slow.stdout

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from piezod.testing import tied_run
+
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 RUNTIME_MESSAGE = "nidaqmx package installed, NI-DAQmx runtime not found: install NI-DAQmx from ni.com"
@@ -28,16 +30,16 @@ def real_env() -> dict[str, str]:
 @pytest.fixture(scope="module")
 def no_runtime():
     """The real package imports here and NI's runtime is absent (else these tests do not apply)."""
-    probe = subprocess.run([sys.executable, "-c", "import nidaqmx, nidaqmx.system\nprint(nidaqmx.__file__)\n"
-                            "nidaqmx.system.System.local()"], capture_output=True, text=True, env=real_env(),
-                           cwd=ROOT, timeout=60)
+    probe = tied_run([sys.executable, "-c", "import nidaqmx, nidaqmx.system\nprint(nidaqmx.__file__)\n"
+                      "nidaqmx.system.System.local()"], capture_output=True, text=True, env=real_env(),
+                     cwd=ROOT, timeout=60)
     if probe.returncode == 0:
         pytest.skip("this host has the NI-DAQmx runtime")
     assert "DaqNotFoundError" in probe.stderr and "site-packages" in probe.stdout, probe.stdout + probe.stderr
 
 
 def run(args: list[str], **kw) -> subprocess.CompletedProcess:
-    return subprocess.run(args, capture_output=True, text=True, env=real_env(), cwd=ROOT, timeout=120, **kw)
+    return tied_run(args, capture_output=True, text=True, env=real_env(), cwd=ROOT, timeout=120, **kw)
 
 
 def test_list_drivers_says_the_package_is_there_and_the_runtime_is_not(no_runtime):

@@ -29,13 +29,13 @@ def sim(twin) -> SimDriver:
     return started(SimDriver(), {"profile": profile_mapping(twin), "sensor": {"seed": 0}})
 
 
-def ticks_per_s(make_driver, make_ctrl, traj, profile, repeats=5) -> float:
+def ticks_per_s(make_driver, make_ctrl, traj, profile, repeats=5, safety=None) -> float:
     times = []
     n = 0
     for _ in range(repeats):
         d, c = make_driver(), make_ctrl()
         t0 = time.perf_counter()
-        run = run_lockstep(d, c, traj, profile, RATE)
+        run = run_lockstep(d, c, traj, profile, RATE, safety=safety)
         times.append(time.perf_counter() - t0)
         n = run["t_s"].size
     return n / statistics.median(times)
@@ -46,7 +46,9 @@ def main() -> None:
     dt = 1.0 / RATE
     long = dataclasses.replace(PAPER["trapezoid"], duration_s=1.0)
     print(f"bench_loop: lockstep ticks of 1 s of the trapezoid at {RATE:g} Hz, median of 5")
-    base = ticks_per_s(lambda: started(NullDriver()), NullController, long, lab)
+    # the null driver's reading never moves: the daemon's stale-sensor check would end the run after 200 ticks
+    base = ticks_per_s(lambda: started(NullDriver()), NullController, long, lab,
+                       safety={"max_error_nm": None, "stale_ticks": None})
     print(f"{'loop with':<36}{'ticks/s':>12}{'vs null':>10}")
     print(f"{'null driver, null controller':<36}{base:>12,.0f}{1.0:>9.2f}x")
     for name in ("fl", "pi", "open"):

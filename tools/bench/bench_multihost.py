@@ -178,6 +178,8 @@ class LoopbackDaemon:
     def __init__(self, base: Path, config: dict) -> None:
         import yaml
 
+        from piezod.testing import tied_popen  # dies with the bench; recorded for the lab's reaper
+
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             self.port = s.getsockname()[1]
@@ -190,9 +192,9 @@ class LoopbackDaemon:
         notify.bind(str(d / "notify"))
         notify.settimeout(1.0)
         self.log = d / "piezod.log"
-        self.proc = subprocess.Popen([str(Path(sys.executable).parent / "piezod"), "--config", str(d / "piezod.yaml")],
-                                     env={**os.environ, "NOTIFY_SOCKET": str(d / "notify")}, start_new_session=True,
-                                     stdout=self.log.open("w"), stderr=subprocess.STDOUT)
+        self.proc = tied_popen([str(Path(sys.executable).parent / "piezod"), "--config", str(d / "piezod.yaml")],
+                               env={**os.environ, "NOTIFY_SOCKET": str(d / "notify")}, start_new_session=True,
+                               stdout=self.log.open("w"), stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 90.0
         try:
             while True:
@@ -219,8 +221,10 @@ class LoopbackDaemon:
 
 
 def root_popen(procs: list):
+    from piezod.testing import tied_popen  # they die with the bench; recorded for the lab's reaper
+
     def popen(argv, **kw):
-        p = subprocess.Popen(argv, start_new_session=True, **kw)
+        p = tied_popen(argv, start_new_session=True, **kw)
         procs.append(p)
         return p
     return popen

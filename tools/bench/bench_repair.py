@@ -34,6 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+# the children die with this process (SIGKILL). Only this small module of piezod is imported here:
+# a child's ru_maxrss starts at this process's size (the kernel keeps the peak across fork and exec)
+from piezod.runtime.rt import die_with_parent
+
 BYTES_PER_SAMPLE = 211  # the logger's layout on disk (README "Run recordings")
 BATCH = 5_000  # samples per send_columns call: the logger's pass at 10 kHz
 
@@ -87,7 +91,7 @@ def make_incomplete(path: Path, nbytes: float) -> tuple[int, float]:
     n = int(nbytes / BYTES_PER_SAMPLE) // BATCH * BATCH
     t0 = time.perf_counter()
     proc = subprocess.Popen([sys.executable, __file__, "--record", str(path), str(n)], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, text=True, preexec_fn=die_with_parent())
     try:
         line = proc.stdout.readline()
     finally:
@@ -101,7 +105,8 @@ def make_incomplete(path: Path, nbytes: float) -> tuple[int, float]:
 def measure(src: Path, work: Path, method: str) -> dict:
     shutil.copyfile(src, work)  # every run repairs the same footerless file (the copy is not timed)
     os.sync()  # on disk, as a crash long ago leaves it: the copy's write-back does not compete with the repair
-    out = subprocess.run([sys.executable, "-c", MEASURE, str(work), method], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", MEASURE, str(work), method], capture_output=True, text=True,
+                         preexec_fn=die_with_parent())
     if out.returncode != 0:
         raise SystemExit(f"bench_repair: {method} of {work} failed:\n{out.stderr}")
     m = json.loads(out.stdout)

@@ -76,10 +76,13 @@ def measure(rate_hz: float, seconds: float, realtime: dict, port: int) -> dict:
             "classes": [int(b - a) for a, b in zip(cls0, cls1, strict=True)]}
 
 
-def _clock_only(rate_hz: float, seconds: float, realtime: dict, out) -> None:
+def _clock_only(rate_hz: float, seconds: float, realtime: dict, out, parent: int) -> None:
+    import signal
+
     from piezod.runtime import rt
     from piezod.runtime.clock import RealTimeClock
 
+    rt.set_parent_death_signal(signal.SIGKILL, parent)  # ends with the bench, however the bench ends
     rt.apply(realtime.get("priority", 0), realtime.get("cpu"), realtime.get("lock_memory", False))
     clock = RealTimeClock(1.0 / rate_hz, realtime.get("spin_us", 60.0))
     n = int(seconds * rate_hz)
@@ -96,7 +99,7 @@ def clock_floor(rate_hz: float, seconds: float, realtime: dict) -> dict:
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_clock_only, args=(rate_hz, seconds, realtime, q))
+    p = ctx.Process(target=_clock_only, args=(rate_hz, seconds, realtime, q, os.getpid()))
     p.start()
     late, missed, classes = q.get()
     p.join()

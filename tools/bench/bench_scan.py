@@ -36,6 +36,10 @@ RATE = 20_000.0
 F_N, ZETA = 2500.0, 0.03
 LATENCY_SAMPLES = 2  # at the sensor's 100 kHz: 20 µs
 SEEDS = range(5)
+# run_lockstep runs the daemon's engine: its jump check (100 nm a tick) and position limits (the reach
+# + 10 %) trip on the static controllers' ringing within 2 ms and end the run, as the daemon would.
+# Off here (and the tracking check, as in every lockstep run), to measure how large the ringing gets.
+SCAN_SAFETY = {"max_error_nm": None, "max_jump_nm": None, "position_limits_nm": (-1e4, 1e4)}
 
 
 def stage_profile(mode: StageMode | None):
@@ -48,7 +52,8 @@ def scan(ctrl_profile, traj, seed: int, noise_nm: float = 1.0 / 3.0, hysteresis_
     truth = with_mismatch(stage_profile(StageMode(F_N, ZETA)), hysteresis_pct)
     d = started(SimDriver(), {"profile": profile_mapping(truth), "stage": {"frequency_hz": F_N, "damping_ratio": ZETA},
                               "sensor": {"seed": seed, "noise_rms_nm": noise_nm, "latency_samples": LATENCY_SAMPLES}})
-    run = run_lockstep(d, make_controller("fl", ctrl_profile, 1.0 / RATE, **options), traj, ctrl_profile, RATE)
+    run = run_lockstep(d, make_controller("fl", ctrl_profile, 1.0 / RATE, **options), traj, ctrl_profile, RATE,
+                       safety=SCAN_SAFETY)
     return tracking_metrics(run)
 
 

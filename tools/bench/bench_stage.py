@@ -237,11 +237,12 @@ def rt_window(n: int, realtime: dict, seconds: float, port: int, runs_dir: str, 
 
 
 def fifo_permitted() -> bool:
-    import subprocess
     import sys
 
+    from piezod.testing import tied_run
+
     probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))"
-    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+    return tied_run([sys.executable, "-c", probe], capture_output=True).returncode == 0
 
 
 # -- raster tracking --------------------------------------------------------------------------------

@@ -148,9 +148,10 @@ def rerun_server(port: int, save: Path) -> subprocess.Popen:
     """The rerun CLI's gRPC server, headless, saving what it receives (the binary itself, not the
     Python wrapper script: a SIGKILL must reach the server)."""
     from piezod.runlog.repair import rerun_cli
+    from piezod.testing import tied_popen
 
-    proc = subprocess.Popen([str(rerun_cli()), "--bind", "127.0.0.1", "--port", str(port), "--save", str(save)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = tied_popen([str(rerun_cli()), "--bind", "127.0.0.1", "--port", str(port), "--save", str(save)],
+                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         try:

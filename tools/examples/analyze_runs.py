@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 from piezod import runs  # noqa: E402
 
-SETTLE_S = 0.02  # the daemon's metrics start 20 ms into a run (piezod/runlog/logger.py)
+SETTLE_S = 0.02  # the daemon's metrics start 20 ms into a run (piezod/control/metrics.py)
 START_TIMEOUT_S = 90.0
 DEMO_TRAJECTORY = {"kind": "trapezoid", "duration_s": 0.2}  # the seed's Trajectory 2: ±100 nm, 50 Hz
 
@@ -123,6 +123,7 @@ def free_port() -> int:
 def demo_run(runs_dir: Path, axis: str, controller: str, work: Path) -> str:
     """Start piezod with ``controller``, run the trapezoid, stop it (SIGTERM closes the recording)."""
     from piezod.client import Client  # the demo drives a daemon; the analysis needs only piezod.runs
+    from piezod.runtime.rt import die_with_parent  # the daemon stops (SIGTERM) if this script dies
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = {"axis": axis, "runs_dir": str(runs_dir), "zenoh": {"listen": [endpoint]}, "controller": {"kind": controller},
@@ -140,7 +141,7 @@ def demo_run(runs_dir: Path, axis: str, controller: str, work: Path) -> str:
     env = {k: v for k, v in os.environ.items() if k != "WATCHDOG_USEC"}
     env.update(NOTIFY_SOCKET=str(work / f"notify-{controller}"), RERUN_ANALYTICS="0")
     proc = subprocess.Popen([str(exe if exe.exists() else shutil.which("piezod") or "piezod"), "--config", str(config)],
-                            stdout=log, stderr=subprocess.STDOUT, env=env)
+                            stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=die_with_parent(signal.SIGTERM))
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:

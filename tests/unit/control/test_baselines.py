@@ -42,8 +42,11 @@ def lab():
 def test_pi_settles_on_a_staircase(make_rig, lab):
     d = make_rig(twin="lab-plate")
     traj = Staircase(levels_nm=(0.0, 20.0, -5.0), step_s=0.02, duration_s=0.06)
-    run = run_lockstep(d, ZieglerNicholsPI(lab, DT), traj, lab, 1e4)
-    y = np.asarray(d.true_log)
+    # the sim has no noise: its reading holds exactly still at 0 nm through the first level's 200
+    # ticks, which the daemon's stale-sensor check (stale_ticks) takes for a frozen sensor: off here
+    run = run_lockstep(d, ZieglerNicholsPI(lab, DT), traj, lab, 1e4, safety={"max_error_nm": None, "stale_ticks": None})
+    # [1:]: the engine's idle tick before the run (the loop takes a run after a tick) read the plate too
+    y = np.asarray(d.true_log)[1:]
     for level, end in ((20.0, 399), (-5.0, 599)):
         assert y[end] == pytest.approx(level, abs=0.05)  # the integral action removes the offset
     assert np.all(np.isfinite(run["voltage_v"]))
@@ -54,7 +57,8 @@ def test_open_loop_shows_the_hysteresis_error(make_rig, lab):
     d = make_rig(twin="lab-plate")
     traj = PAPER["trapezoid"]
     run = run_lockstep(d, OpenLoop(lab, DT), traj, lab, 1e4)
-    e = np.asarray(d.true_log) - traj.position_nm(run["measured_at_s"])
+    # [1:]: the engine's idle tick before the run (the loop takes a run after a tick) read the plate too
+    e = np.asarray(d.true_log)[1:] - traj.position_nm(run["measured_at_s"])
     steady = run["t_s"] >= 0.02
     pct = 100 * np.max(np.abs(e[steady])) / 100.0
     assert 10.0 <= pct <= 15.0

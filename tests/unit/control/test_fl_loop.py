@@ -29,7 +29,8 @@ def test_discrete_error_decays_as_one_minus_lambda_t_to_the_k(make_rig, make_exa
     prof = make_exact_profile(static=True, latency=0)
     traj = Staircase(levels_nm=(20.0,), step_s=0.01, duration_s=0.002)
     run = run_lockstep(d, fl(prof, lam_dt), traj, prof, RATE)
-    e = np.asarray(d.true_log) - 20.0
+    # [1:]: the engine's idle tick before the run (the loop takes a run after a tick) read the plate too
+    e = np.asarray(d.true_log)[1:] - 20.0
     k = np.arange(6)
     # e_0 = −20 nm (the plate starts at 0); e_k = (1 − λT)^k e_0, up to the 0.9 µs envelope of
     # the "static" mode (0.9 % of a tick)
@@ -48,7 +49,8 @@ def test_no_overshoot_on_trajectory_1(make_rig, make_exact_profile, lam_dt, base
     d = make_rig(base_only=base_only)
     prof = make_exact_profile()
     run = run_lockstep(d, fl(prof, lam_dt), PAPER["square"], prof, RATE)
-    y = np.asarray(d.true_log)
+    # [1:]: the engine's idle tick before the run (the loop takes a run after a tick) read the plate too
+    y = np.asarray(d.true_log)[1:]
     ym = PAPER["square"].position_nm(run["measured_at_s"])
     high = ym == 10.0
     assert np.max(y[high]) <= 10.0 + tolerance_nm
@@ -63,7 +65,8 @@ def test_error_after_the_transient_is_at_the_noise_floor(make_rig, make_exact_pr
     prof = make_exact_profile()
     traj = dataclasses.replace(PAPER[name], duration_s=0.2)
     run = run_lockstep(d, fl(prof, lam_dt), traj, prof, RATE)
-    true_err = np.asarray(d.true_log) - traj.position_nm(run["measured_at_s"])
+    # [1:]: the engine's idle tick before the run (the loop takes a run after a tick) read the plate too
+    true_err = np.asarray(d.true_log)[1:] - traj.position_nm(run["measured_at_s"])
     after = run["t_s"] >= 0.02  # the first period holds the initial transient
     floor = noise_floor_nm(sigma, lam_dt)  # sigma sqrt(lambda T / (2 - lambda T))
     rms = np.sqrt(np.mean(true_err[after] ** 2))

@@ -35,12 +35,12 @@ def scan():
     return smoothed_triangle(100.0, 500.0, 2e-4, 0.04)
 
 
-def track(ctrl_profile, traj, noise=0.0, seed=0, **options):
+def track(ctrl_profile, traj, noise=0.0, seed=0, safety=None, **options):
     d = started(SimDriver(), {"profile": profile_mapping(stage_profile(TRUE_MODE)),
                               "stage": {"frequency_hz": F_N, "damping_ratio": ZETA},
                               "sensor": {"noise_rms_nm": noise, "seed": seed, "latency_samples": 2}})
     c = make_controller("fl", ctrl_profile, DT, **options)
-    run = run_lockstep(d, c, traj, ctrl_profile, RATE)
+    run = run_lockstep(d, c, traj, ctrl_profile, RATE, safety=safety)
     return run, tracking_metrics(run)
 
 
@@ -54,7 +54,13 @@ def test_the_scan_starts_at_rest_and_turns_at_plus_minus_100_nm(scan):
 def test_dynamic_fl_tracks_the_fast_scan_far_better_than_static(scan):
     # exact model, no noise. Static FL puts the 2.5 kHz mode in its one-tick loop: it rings at
     # hundreds of nm (and still ~20 nm at lambda*dt = 0.005, far too slow a loop).
-    _, static = track(stage_profile(None), scan)
+    # The daemon's checks trip on that ringing within 2 ms (a reading jumps by more than
+    # max_jump_nm, then leaves the position limits) and end the run, as lockstep runs the daemon's
+    # engine: off here, to measure how bad it gets.
+    tripped, _ = track(stage_profile(None), scan)
+    assert tripped["t_s"].size < 100
+    _, static = track(stage_profile(None), scan, safety={"max_error_nm": None, "max_jump_nm": None,
+                                                         "position_limits_nm": (-1e4, 1e4)})
     _, slow = track(stage_profile(None), scan, lambda_per_s=0.005 * RATE)
     run, dyn = track(stage_profile(TRUE_MODE), scan)
     assert static["rms_error_nm"] > 100.0
