@@ -1,13 +1,75 @@
-"""Shared test setup. Hypothesis is derandomized (seeded) so every run draws the same cases."""
+"""Shared test setup. Hypothesis is derandomized (seeded) so every run draws the same cases.
+
+Nothing a session starts outlives it (tests/reaper.py): the top pytest process starts the
+session's reaper; an xdist worker dies with the controller that started it, so its children
+(tied to it by ``piezod.testing.tied_popen``/``tied_run``) die with it. tests/ is on sys.path, so a
+test imports ``reaper`` and ``zoo`` by name."""
 
 import itertools
+import os
+import signal
+import sys
 import tracemalloc
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
 
+if str(Path(__file__).parent) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).parent))
+
 settings.register_profile("piezod", derandomize=True, deadline=None, max_examples=60)
 settings.load_profile("piezod")
+
+SESSION_PID_ENV = "PIEZOD_TEST_SESSION_PID"  # the top pytest process, for its xdist workers
+
+
+def pytest_configure(config):
+    from piezod.testing import record_for_reaper, start_time
+
+    if hasattr(config, "workerinput"):  # an xdist worker: die with the controller, and be recorded
+        from piezod.runtime.rt import set_parent_death_signal
+
+        set_parent_death_signal(signal.SIGKILL, int(os.environ.get(SESSION_PID_ENV, os.getppid())))
+        record_for_reaper("pid", os.getpid(), start_time(os.getpid()))
+        return
+    import reaper
+
+    config._piezod_reaper = reaper.Reaper.start()
+    os.environ[SESSION_PID_ENV] = str(os.getpid())
+
+
+def pytest_unconfigure(config):
+    r = getattr(config, "_piezod_reaper", None)
+    if r is not None:
+        r.close()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under xdist (``make test``: ``--dist loadgroup``), the tests that share one of the project's
+    fixtures of module or session scope run in one worker, so that it is made once and not once
+    per worker: an identified zoo stage, a daemon a module's tests share, a large killed
+    recording. The group: the test's file for a module-scoped fixture, the fixture itself for a
+    session-scoped one (the first such fixture a test uses decides). pytest's own fixtures
+    (tmp_path_factory, …) are cheap and do not count; a test with a group of its own keeps it."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None or item.get_closest_marker("xdist_group"):
+            continue
+        group = None
+        for name in info.names_closure:
+            defs = info.name2fixturedefs.get(name) or ()
+            fd = defs[-1] if defs else None
+            if fd is None or not fd.baseid:
+                continue
+            if fd.scope in ("session", "package"):
+                group = f"{fd.baseid}::{name}"
+            elif fd.scope == "module":
+                group = item.nodeid.split("::")[0]
+            if group:
+                break
+        if group:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 def traced(call, n: int) -> tuple[int, int]:

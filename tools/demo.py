@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from piezod.client import Client
+from piezod.testing import tied_popen
 
 RUNS = [
     ("Trajectory 1: square 0-10 nm (seed Fig. 10)", {"kind": "square", "duration_s": 0.2}),
@@ -39,8 +40,9 @@ def main() -> int:
     log = (tmp / "piezod.log").open("w")
     print(f"starting piezod (sim driver, lab-plate profile, FL at 10 kHz) on {endpoint} …", flush=True)
     t0 = time.monotonic()
-    proc = subprocess.Popen([str(piezod), "--listen", endpoint, "--axis", "x"], stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "NOTIFY_SOCKET": str(tmp / "notify")})
+    # SIGTERM to the daemon if this process dies, however it dies: an orderly stop, output to safe
+    proc = tied_popen([str(piezod), "--listen", endpoint, "--axis", "x"], death_signal=signal.SIGTERM, stdout=log,
+                      stderr=subprocess.STDOUT, env={**os.environ, "NOTIFY_SOCKET": str(tmp / "notify")})
     try:
         while b"READY=1" not in notify.recv(4096):
             pass

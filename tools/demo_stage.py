@@ -29,6 +29,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from piezod.client import Client, ClientError  # noqa: E402
 from piezod.plotting import save  # noqa: E402
+from piezod.testing import tied_popen  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "tools" / "config" / "sim-stage-xy.yaml"
@@ -117,7 +118,9 @@ def main() -> int:
         print(f"starting piezod, stage {stage!r} of {', '.join(cfg['axes'])} ({CONFIG.relative_to(ROOT)}) on "
               f"{endpoint} …", flush=True)
         with log_path.open("w") as log:
-            proc = subprocess.Popen([str(piezod), "--config", str(cfg_path)], stdout=log, stderr=subprocess.STDOUT)
+            # SIGTERM to the daemon if this process dies, however it dies: an orderly stop, output to safe
+            proc = tied_popen([str(piezod), "--config", str(cfg_path)], death_signal=signal.SIGTERM, stdout=log,
+                              stderr=subprocess.STDOUT)
             try:
                 print(f"piezod answers ({wait_ready(stage, endpoint, proc, log_path):.1f} s)", flush=True)
                 time.sleep(SETTLE_AFTER_START_S)

@@ -52,11 +52,15 @@ class Reply:
 
 class FaultDaemon(RunningDaemon):
     def __init__(self, config: dict | None = None, **kw) -> None:
-        super().__init__(config, **kw)
         self.all_events: list[tuple[float, dict]] = []  # (monotonic arrival time, event), every one
         self._ev_lock = threading.Condition()
         self.stopped_pids: set[int] = set()
-        self.sub_all = self.session.declare_subscriber(f"piezod/{self.axis}/events", self._record)
+        super().__init__(config, **kw)
+        try:
+            self.sub_all = self.session.declare_subscriber(f"piezod/{self.axis}/events", self._record)
+        except BaseException:
+            self.close()  # a daemon whose start failed must not run on beside the next tests
+            raise
 
     def _record(self, sample) -> None:
         doc = json.loads(sample.payload.to_bytes())

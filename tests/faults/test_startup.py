@@ -11,6 +11,8 @@ import time
 
 import pytest
 
+from piezod.testing import tied_run
+
 from .harness import PIEZOD, free_port, write_config
 
 SECRET_WORDS = ("Traceback", "/root/.cargo", ".rs:")
@@ -18,8 +20,8 @@ SECRET_WORDS = ("Traceback", "/root/.cargo", ".rs:")
 
 def run_piezod(cfg_path, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC")}
-    return subprocess.run([str(PIEZOD), "--config", str(cfg_path)], capture_output=True, text=True,
-                          timeout=timeout_s, env=env)
+    return tied_run([str(PIEZOD), "--config", str(cfg_path)], capture_output=True, text=True,
+                    timeout=timeout_s, env=env)
 
 
 def assert_clean_refusal(r: subprocess.CompletedProcess, *needles: str) -> None:
@@ -93,6 +95,7 @@ def test_an_unusable_config_exits_2_naming_the_field_without_a_traceback(tmp_pat
 TRIES = 3
 
 
+@pytest.mark.serial  # a 2 s bound on the exit, measured
 @pytest.mark.parametrize("when", ["idle", "mid_run"])
 @pytest.mark.parametrize("attempt", range(TRIES))
 def test_sigterm_exits_0_within_2_s_under_a_notify_socket(fault_daemon, when, attempt):

@@ -3,6 +3,7 @@ config file written for the test, and a client session subscribed to its events.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -21,6 +22,7 @@ import pytest
 import yaml
 
 from piezod.bus.session import open_session
+from piezod.testing import tied_popen
 
 PIEZOD = Path(sys.executable).parent / "piezod"
 START_TIMEOUT_S = 90.0
@@ -53,24 +55,34 @@ class RunningDaemon:
         env = {**os.environ, "NOTIFY_SOCKET": str(self.dir / "notify"), "WATCHDOG_USEC": str(watchdog_usec),
                **(env or {})}
         self.log = (self.dir / "piezod.log").open("w")
-        self.proc = subprocess.Popen([str(PIEZOD), "--config", str(self.config_path)], env=env,
-                                     stdout=self.log, stderr=subprocess.STDOUT)
+        # its own process group, tied to this process: if pytest dies the daemon gets SIGKILL, its
+        # loop process sees it gone and goes safe, and the session's reaper ends what is left of the group
+        self.proc = tied_popen([str(PIEZOD), "--config", str(self.config_path)], env=env, own_group=True,
+                               stdout=self.log, stderr=subprocess.STDOUT)
         self.messages: list[tuple[float, str]] = []
         self.cond = threading.Condition()
         self.reader = threading.Thread(target=self._read_notify, daemon=True)
         self.reader.start()
-        self.wait_notify("READY=1", START_TIMEOUT_S)
-        self.session = open_session(connect=[self.endpoint], config_file=client_config)
-        self.events: queue.Queue = queue.Queue()
-        self.sub = self.session.declare_subscriber(f"piezod/{self.axis}/events",
-                                                   lambda s: self.events.put(json.loads(s.payload.to_bytes())))
+        try:
+            self.wait_notify("READY=1", START_TIMEOUT_S)
+            self.session = open_session(connect=[self.endpoint], config_file=client_config)
+            self.events: queue.Queue = queue.Queue()
+            self.sub = self.session.declare_subscriber(f"piezod/{self.axis}/events",
+                                                       lambda s: self.events.put(json.loads(s.payload.to_bytes())))
+        except BaseException:
+            # no fixture will close a daemon whose start failed: it must not run on beside the next tests
+            RunningDaemon.close(self)
+            raise
 
     def _read_notify(self) -> None:
         while True:
             try:
-                msg = self.notify.recv(4096).decode()
+                data = self.notify.recv(4096)
             except OSError:
                 return
+            if not data:  # shut down by close(): end before the socket (and its number) is released
+                return
+            msg = data.decode()
             with self.cond:
                 self.messages.append((time.monotonic(), msg))
                 self.cond.notify_all()
@@ -151,6 +163,12 @@ class RunningDaemon:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
+        # the reader must be out of recv() before the descriptor is closed: a recv that starts just
+        # after close() would read from whatever socket takes the same number next — the next test
+        # daemon's notify socket, whose READY=1 it would swallow
+        with contextlib.suppress(OSError):
+            self.notify.shutdown(socket.SHUT_RDWR)
+        self.reader.join(timeout=5)
         self.notify.close()
         self.log.close()
         shutil.rmtree(self.dir, ignore_errors=True)

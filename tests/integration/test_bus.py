@@ -9,6 +9,7 @@ import pytest
 
 from piezod.client import Client, ClientError, concat
 from piezod.control.trajectory import from_spec
+from piezod.testing import tied_run
 
 
 def settled_after_skips(tick: np.ndarray, n: int) -> np.ndarray:
@@ -151,14 +152,13 @@ def test_two_axes_with_a_common_start_time_begin_within_one_tick(daemon_factory)
 
 
 def test_a_client_written_from_the_protocol_alone(daemon_factory):
-    import subprocess
     import sys
     from pathlib import Path
 
     d = daemon_factory()
     script = Path(__file__).resolve().parents[2] / "tools" / "examples" / "plain_zenoh_client.py"
     assert "import piezod" not in script.read_text() and "from piezod" not in script.read_text()
-    r = subprocess.run([sys.executable, "-I", str(script), d.endpoint], capture_output=True, text=True, timeout=120)
+    r = tied_run([sys.executable, "-I", str(script), d.endpoint], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert d.axis in out["axes"] and out["state"] == "idle"

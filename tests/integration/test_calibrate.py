@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import queue
-import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -18,6 +17,7 @@ import pytest
 
 from piezod.client import Client, ClientError
 from piezod.model.profile import load_profile, write_profile
+from piezod.testing import tied_run
 
 from .test_bus import settled_after_skips
 
@@ -45,8 +45,8 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     seqs: list[tuple[int, int]] = []
     with Client(d.axis, connect=[d.endpoint]) as watcher:
         watcher.on_telemetry(lambda b: seqs.append((b.first_seq, b.n)))
-        r = subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "--json", "calibrate",
-                            "--seed", "3"], capture_output=True, text=True, timeout=300)
+        r = tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "--json", "calibrate",
+                      "--seed", "3"], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         done = json.loads(r.stdout)
         n_batches = len(seqs)

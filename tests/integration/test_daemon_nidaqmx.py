@@ -3,7 +3,6 @@ with the fake nidaqmx package standing in for nidaqmx in the daemon's own proces
 the daemon with the REAL package and no NI-DAQmx runtime, which must say what to install and exit 2."""
 
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import pytest
 import yaml
 
 from piezod.client import Client
+from piezod.testing import tied_run
 
 FAKES = str(Path(__file__).resolve().parents[1] / "fakes")
 # the fake's watchdog runs on the wall clock: a 1 s timeout that a busy machine's stalls do not reach
@@ -46,8 +46,8 @@ RUNTIME_MESSAGE = "nidaqmx package installed, NI-DAQmx runtime not found: instal
 
 def test_with_the_real_package_and_no_runtime_the_daemon_names_what_to_install_and_exits_2(tmp_path, free_tcp_port):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH" and not k.startswith("FAKE_NIDAQMX")}
-    probe = subprocess.run([sys.executable, "-c", "import nidaqmx.system; nidaqmx.system.System.local()"],
-                           capture_output=True, text=True, env=env, timeout=60)
+    probe = tied_run([sys.executable, "-c", "import nidaqmx.system; nidaqmx.system.System.local()"],
+                     capture_output=True, text=True, env=env, timeout=60)
     if probe.returncode == 0:
         pytest.skip("this host has the NI-DAQmx runtime")
     assert "DaqNotFoundError" in probe.stderr, probe.stderr  # the real package, without NI's library
@@ -56,7 +56,7 @@ def test_with_the_real_package_and_no_runtime_the_daemon_names_what_to_install_a
     cfg.write_text(yaml.safe_dump({**CONFIG, "axis": "x", "zenoh": {"listen": [f"tcp/127.0.0.1:{free_tcp_port}"]},
                                    "runs_dir": str(runs)}))
     piezod = Path(sys.executable).parent / "piezod"
-    r = subprocess.run([str(piezod), "--config", str(cfg)], capture_output=True, text=True, env=env, timeout=120)
+    r = tied_run([str(piezod), "--config", str(cfg)], capture_output=True, text=True, env=env, timeout=120)
     assert r.returncode == 2, r.stdout + r.stderr
     assert r.stderr.strip() == f"piezod: error: {cfg}: driver: nidaqmx: {RUNTIME_MESSAGE}"
     assert "Traceback" not in r.stdout + r.stderr

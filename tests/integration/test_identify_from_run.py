@@ -10,7 +10,6 @@ range shows the whole family of loops, so the twin's parameters come back as fro
 """
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from piezod.identify.data import excitation
 from piezod.model.profile import load_profile
 from piezod.runlog.index import RunIndex
 from piezod.runlog.recorder import RunRecorder
+from piezod.testing import tied_run
 
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
 SIGMA = 1.0 / 3.0  # the MSN-400 emulator's default noise
@@ -33,7 +33,7 @@ RANGE_V = 9.8
 
 
 def piezocal(*args, timeout=600):
-    return subprocess.run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout)
+    return tied_run([str(PIEZOCAL), *args], capture_output=True, text=True, timeout=timeout)
 
 
 def excitation_table() -> list[list[float]]:

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from piezod.client import Client
 from piezod.runlog import recorder
@@ -28,6 +29,7 @@ from piezod.runlog.read import read_run
 from piezod.runlog.recorder import RunRecorder
 from piezod.runlog.repair import rerun_cli
 from piezod.runtime.ring import COLUMNS
+from piezod.testing import tied_popen
 
 ENTITIES = ("position/measured", "position/setpoint", "error", "voltage", "hysteresis/z", "loop/lateness_us",
             "loop/compute_us")
@@ -47,8 +49,8 @@ class RerunServer:
     def __init__(self, port: int, save: Path) -> None:
         self.port, self.save = port, save
         self.log = (save.parent / f"rerun-{port}.log").open("w")
-        self.proc = subprocess.Popen([str(rerun_cli()), "--bind", "127.0.0.1", "--port", str(port), "--save",
-                                      str(save)], stdout=self.log, stderr=subprocess.STDOUT)
+        self.proc = tied_popen([str(rerun_cli()), "--bind", "127.0.0.1", "--port", str(port), "--save",
+                                str(save)], stdout=self.log, stderr=subprocess.STDOUT)
         wait_for(self._listening, "the rerun server listens")
 
     def _listening(self) -> bool:
@@ -140,6 +142,7 @@ def missed_during(c: Client, spec: dict, during=None):
     return res, c.status()["loop"]["missed"] - before
 
 
+@pytest.mark.serial  # compares missed deadlines with and without a viewer
 def test_a_viewer_killed_mid_run_leaves_the_loop_and_the_recording_alone(daemon_factory, tmp_path, free_tcp_port):
     spec = {"kind": "sine", "amplitude_nm": 50, "frequency_hz": 20, "duration_s": 3.0}
     # first the trajectory without a live viewer (that daemon stopped before the next one starts:

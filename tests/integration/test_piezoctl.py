@@ -1,16 +1,17 @@
 """piezoctl against a real daemon: the commands a lab engineer types."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
+
+from piezod.testing import tied_run
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 
 
 def ctl(d, *args, timeout=120):
-    return subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, *args],
-                          capture_output=True, text=True, timeout=timeout)
+    return tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, *args],
+                    capture_output=True, text=True, timeout=timeout)
 
 
 def test_status_run_follow_commands_and_errors(daemon_factory, tmp_path):
@@ -39,8 +40,8 @@ def test_status_run_follow_commands_and_errors(daemon_factory, tmp_path):
 
 
 def test_no_daemon_exits_2(free_tcp_port):
-    r = subprocess.run([str(PIEZOCTL), "--connect", f"tcp/127.0.0.1:{free_tcp_port}", "--timeout", "1", "status"],
-                       capture_output=True, text=True, timeout=60)
+    r = tied_run([str(PIEZOCTL), "--connect", f"tcp/127.0.0.1:{free_tcp_port}", "--timeout", "1", "status"],
+                 capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no_daemon" in r.stderr
 
 

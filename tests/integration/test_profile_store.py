@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import yaml
 from piezod.client import Client, ClientError
 from piezod.model.profile import load_profile, with_mismatch, write_profile
 from piezod.runlog.read import read_run
+from piezod.testing import tied_run
 
 from .conftest import RunningDaemon
 
@@ -34,8 +34,8 @@ def stock(store: Path) -> dict[str, str]:
 
 
 def piezoctl(d, *args):
-    return subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, *args], capture_output=True,
-                          text=True, timeout=60)
+    return tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, *args], capture_output=True,
+                    text=True, timeout=60)
 
 
 @pytest.fixture

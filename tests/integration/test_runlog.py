@@ -4,7 +4,6 @@ verify`` on each, a kill -9 mid-run, and the run index."""
 import json
 import os
 import signal
-import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 from piezod.client import Client
 from piezod.runlog.index import RunIndex
 from piezod.runlog.read import read_run
+from piezod.testing import tied_run
 
 RERUN = Path(sys.executable).parent / "rerun"
 PIEZOCAL = Path(sys.executable).parent / "piezocal"
@@ -23,10 +23,11 @@ PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 
 def verify(path: Path, footers: bool = True) -> None:
     args = [] if footers else ["--check-footers", "false"]
-    r = subprocess.run([str(RERUN), "rrd", "verify", *args, str(path)], capture_output=True, text=True, timeout=120)
+    r = tied_run([str(RERUN), "rrd", "verify", *args, str(path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.serial  # counts the ticks a run gets: a busy machine's missed deadlines take some
 def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_factory):
     d = daemon_factory()
     with Client(d.axis, connect=[d.endpoint]) as c:
@@ -121,8 +122,8 @@ def test_kill_9_mid_run_leaves_a_readable_file_and_an_incomplete_run(daemon_fact
 
 def test_piezocal_simulate_writes_an_rrd(tmp_path):
     out = tmp_path / "sim.rrd"
-    r = subprocess.run([str(PIEZOCAL), "simulate", "--trajectory", "square", "--json", "--rrd", str(out)],
-                       capture_output=True, text=True, timeout=120)
+    r = tied_run([str(PIEZOCAL), "simulate", "--trajectory", "square", "--json", "--rrd", str(out)],
+                 capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     verify(out)
     f = read_run(out)
@@ -135,12 +136,12 @@ def test_piezoctl_replay_opens_the_file_in_rerun(daemon_factory):
     d = daemon_factory()
     with Client(d.axis, connect=[d.endpoint]) as c:
         res = c.run_and_wait({"kind": "square", "duration_s": 0.05})
-    r = subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", res.run["run_id"],
-                        "--print"], capture_output=True, text=True, timeout=60)
+    r = tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", res.run["run_id"],
+                  "--print"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == f"rerun {res.run['file']}"
-    bad = subprocess.run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", "nope", "--print"],
-                         capture_output=True, text=True, timeout=60)
+    bad = tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "replay", "nope", "--print"],
+                   capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "nope" in bad.stderr
 
 
@@ -149,6 +150,7 @@ def _no_rerun_analytics(monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
 
 
+@pytest.mark.serial  # counts the ticks a run gets: a busy machine's missed deadlines take some
 def test_a_20_khz_run_keeps_every_tick_in_telemetry_and_recording(daemon_factory):
     """Twice the default rate (issue 19): the telemetry the client gets (run_and_wait raises on a
     sequence gap) and the .rrd hold the same ticks, each once, 50 µs apart (or a multiple of it:

@@ -19,6 +19,7 @@ import pytest
 
 from piezod import runs
 from piezod.client import Client, concat, wait_until
+from piezod.testing import tied_run
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 PER_AXIS = ("setpoint_nm", "position_nm", "error_nm", "voltage_v", "z")
@@ -50,7 +51,7 @@ def assert_rows_equal(table, telemetry: dict, n: int | None = None, prefix: str 
 
 
 def piezoctl(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(PIEZOCTL), *args], capture_output=True, text=True, timeout=120)
+    return tied_run([str(PIEZOCTL), *args], capture_output=True, text=True, timeout=120)
 
 
 def test_a_finished_run_loads_as_the_telemetry_received_and_exports_through_the_daemon(daemon_factory, tmp_path):

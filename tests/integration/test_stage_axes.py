@@ -17,6 +17,7 @@ from piezod.client import Client
 from piezod.runlog.index import RunIndex
 from piezod.runlog.read import read_run
 from piezod.runtime.states import State
+from piezod.testing import tied_run
 
 DT = 1e-4  # the default 10 kHz loop
 SLEW_STEP_V = 20_000.0 * DT  # the default slew limit, per tick
@@ -186,23 +187,22 @@ def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
     assert ax["x"]["setpoint_nm"] == 20.0 and ax["y"]["setpoint_nm"] == -10.0  # x kept its last
     assert d.cmd("hold")["ok"]
     # piezoctl streams a file with one column per axis, paced by t_s
-    import subprocess
     import sys
     from pathlib import Path
 
     sp = tmp_path / "xy.csv"
     sp.write_text("t_s,x_nm,y_nm\n" + "".join(f"{i * 0.01:.2f},{5.0 * i},{-2.0 * i}\n" for i in range(6)))
     piezoctl = Path(sys.executable).parent / "piezoctl"
-    r = subprocess.run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "--json", "stream", str(sp)],
-                       capture_output=True, text=True, timeout=60)
+    r = tied_run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "--json", "stream", str(sp)],
+                 capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     st = d.status()
     assert st["state"] == "holding"
     assert st["axes"]["x"]["setpoint_nm"] == 25.0 and st["axes"]["y"]["setpoint_nm"] == -10.0  # the last line, held
     bad = tmp_path / "bad.csv"
     bad.write_text("0.0,1.0\n0.01,2.0,3.0,4.0\n")
-    r = subprocess.run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "stream", str(bad)],
-                       capture_output=True, text=True, timeout=60)
+    r = tied_run([str(piezoctl), "--connect", d.endpoint, "--stage", d.axis, "stream", str(bad)],
+                 capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "line 2" in r.stderr and "x_nm,y_nm" in r.stderr
     assert d.status()["state"] == "holding"
     # refusals, each naming the axis or the constraint; the daemon stays up
@@ -240,15 +240,14 @@ def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
 @pytest.mark.parametrize("kind", ["raster", "lissajous"])
 def test_a_plain_zenoh_client_runs_a_two_axis_scan(stage, kind):
     """tools/examples/plain_stage_client.py: written from docs/protocol.md ("Stages"), no piezod import."""
-    import subprocess
     import sys
     from pathlib import Path
 
     d = stage()
     script = Path(__file__).resolve().parents[2] / "tools" / "examples" / "plain_stage_client.py"
     assert "import piezod" not in script.read_text() and "from piezod" not in script.read_text()
-    r = subprocess.run([sys.executable, "-I", str(script), d.endpoint, kind], capture_output=True, text=True,
-                       timeout=120)
+    r = tied_run([sys.executable, "-I", str(script), d.endpoint, kind], capture_output=True, text=True,
+                 timeout=120)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["stage"] == d.axis and out["axes"] == ["x", "y"] and out["end"] == "run_finished"
@@ -261,7 +260,6 @@ def test_the_shipped_xy_stage_runs_a_raster_from_piezoctl(daemon_factory, tmp_pa
     """tools/config/sim-stage-xy.yaml as shipped (its port and runs_dir moved for the test), then
     `piezoctl --json run raster --follow` exactly as the README gives it (no --axis: it finds the
     only daemon up)."""
-    import subprocess
     import sys
     from pathlib import Path
 
@@ -277,8 +275,8 @@ def test_the_shipped_xy_stage_runs_a_raster_from_piezoctl(daemon_factory, tmp_pa
     d = daemon_factory(cfg)
     assert d.axis == "xy"
     piezoctl = Path(sys.executable).parent / "piezoctl"
-    r = subprocess.run([str(piezoctl), "--connect", d.endpoint, "--json", "run", "raster", "--follow"],
-                       capture_output=True, text=True, timeout=120)
+    r = tied_run([str(piezoctl), "--connect", d.endpoint, "--json", "run", "raster", "--follow"],
+                 capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["end"] == "run_finished" and set(out["axes"]) == {"x", "y"}

@@ -25,6 +25,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from piezod.testing import tied_run
+
 sys.path.insert(0, str(Path(__file__).parent))
 from netns import Lab  # noqa: E402
 
@@ -36,10 +38,13 @@ ROUTER_HOST = "router"
 
 
 def pytest_collection_modifyitems(items):
+    """Every test here is ``multihost``, and in one xdist group: one lab at a time (each runs a
+    router, daemons and agents: two at once on a small machine starve each other's loops)."""
     here = Path(__file__).parent
     for item in items:
         if Path(str(item.fspath)).parent == here:
             item.add_marker(pytest.mark.multihost)
+            item.add_marker(pytest.mark.xdist_group("multihost"))
 
 
 class Router:
@@ -141,7 +146,7 @@ class Deployment:
         self.lab, self.base = lab, base
         self.router_ip = lab.add_host(ROUTER_HOST)
         self.zdir = base / "zenoh"
-        r = subprocess.run(["sh", str(LAB_CONFIGS / "make-certs.sh"), str(self.zdir), "router.lab.example",
+        r = tied_run(["sh", str(LAB_CONFIGS / "make-certs.sh"), str(self.zdir), "router.lab.example",
                             self.router_ip], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         shutil.copy(LAB_CONFIGS / "credentials.txt", self.zdir / "credentials.txt")

@@ -8,7 +8,12 @@ lost without a reset, as on a real LAN, and each side finds out by Zenoh's lease
 ``restore(host)`` plugs it back. Processes run in a host with ``ip netns exec``; the file system is
 shared (config files, sockets, recordings are where the test puts them).
 
-Needs root and iproute2 (``ip``). ``Lab.unavailable()`` says why a lab cannot be made here."""
+Needs root and iproute2 (``ip``). ``Lab.unavailable()`` says why a lab cannot be made here.
+
+Nothing of a lab outlives the process that made it: each namespace is recorded for the reaper
+(tests/reaper.py: the pytest session's, or one the Lab starts for itself, as under
+tools/bench/bench_multihost.py) before it is made, and each process started in a host is tied to
+this process (``piezod.testing.tied_popen``: SIGKILL when it dies) and recorded as a group."""
 
 from __future__ import annotations
 
@@ -16,7 +21,15 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import uuid
+from pathlib import Path
+
+from piezod.testing import record_for_reaper, tied_popen, tied_run
+
+if str(Path(__file__).resolve().parents[1]) not in sys.path:  # tests/: the reaper
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from reaper import Reaper  # noqa: E402
 
 SUBNET = "10.77.0"
 
@@ -36,7 +49,8 @@ class Lab:
         self.hosts: dict[str, str] = {}
         self.procs: list[subprocess.Popen] = []
         self._sweep_stale()
-        _ip("netns", "add", self.switch)
+        self.reaper = Reaper.ensure()
+        self._add_netns(self.switch)
         _ip("-n", self.switch, "link", "add", "br0", "type", "bridge")
         _ip("-n", self.switch, "link", "set", "br0", "up")
 
@@ -77,11 +91,16 @@ class Lab:
     def ns(self, host: str) -> str:
         return f"{self.tag}-{host}"
 
+    @staticmethod
+    def _add_netns(name: str) -> None:
+        record_for_reaper("netns", name)  # first: a kill between the two leaves nothing unrecorded
+        _ip("netns", "add", name)
+
     def add_host(self, host: str) -> str:
         """A namespace with eth0 on the switch; its address (10.77.0.N)."""
         addr = f"{SUBNET}.{len(self.hosts) + 1}"
         ns = self.ns(host)
-        _ip("netns", "add", ns)
+        self._add_netns(ns)
         _ip("link", "add", "eth0", "netns", ns, "type", "veth", "peer", "name", f"p-{host}", "netns", self.switch)
         _ip("-n", self.switch, "link", "set", f"p-{host}", "master", "br0")
         _ip("-n", self.switch, "link", "set", f"p-{host}", "up")
@@ -103,12 +122,12 @@ class Lab:
 
     def popen(self, host: str, argv: list[str], **kw) -> subprocess.Popen:
         """A process in the host (``ip netns exec`` execs it: the Popen's pid is the process's)."""
-        p = subprocess.Popen(self.argv(host, argv), start_new_session=True, **kw)
+        p = tied_popen(self.argv(host, argv), start_new_session=True, **kw)
         self.procs.append(p)
         return p
 
     def run(self, host: str, argv: list[str], **kw) -> subprocess.CompletedProcess:
-        return subprocess.run(self.argv(host, argv), **kw)
+        return tied_run(self.argv(host, argv), **kw)
 
     def close(self) -> None:
         for p in self.procs:
@@ -121,3 +140,4 @@ class Lab:
         for host in self.hosts:
             _ip("netns", "del", self.ns(host), check=False)
         _ip("netns", "del", self.switch, check=False)
+        self.reaper.close()  # a reaper of its own (no pytest session's): it finds nothing left

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from piezod.testing import tied_run
+
 ROOT = Path(__file__).resolve().parents[2]
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
 
@@ -22,8 +24,8 @@ def lint_copy(tmp_path: Path, module: str, source: str) -> subprocess.CompletedP
     base = tmp_path / "drivers" if module.startswith("piezod_") else tmp_path
     (base / Path(*module.split("."))).with_suffix(".py").write_text(source)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(tmp_path / "drivers")])}
-    return subprocess.run([str(LINT_IMPORTS), "--no-cache"], cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=120)
+    return tied_run([str(LINT_IMPORTS), "--no-cache"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                    timeout=120)
 
 
 @pytest.mark.parametrize(("module", "source", "broken", "needles"), [

@@ -11,6 +11,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from piezod.testing import tied_popen, tied_run
+
 CHILD = Path(__file__).with_name("record_child.py")
 BYTES_PER_SAMPLE = 211  # measured (README "Run recordings"); used only to size the files
 
@@ -24,8 +26,8 @@ class Killed:
 
 def record_and_kill(path: Path, n_samples: int, seed: int = 0) -> Killed:
     """Record ``n_samples`` in a child, wait for its last flush (a pipe message), SIGKILL it."""
-    proc = subprocess.Popen([sys.executable, str(CHILD), str(path), str(n_samples), str(seed)],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    proc = tied_popen([sys.executable, str(CHILD), str(path), str(n_samples), str(seed)],
+                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         for line in proc.stdout:
             if line.startswith("done"):
@@ -42,8 +44,8 @@ def record_and_kill(path: Path, n_samples: int, seed: int = 0) -> Killed:
 
 def record_and_close(path: Path, n_samples: int, seed: int = 0) -> int:
     """Record ``n_samples`` in a child that closes the recording (footer written); returns the ticks."""
-    out = subprocess.run([sys.executable, str(CHILD), str(path), str(n_samples), str(seed), "--close"],
-                         capture_output=True, text=True, check=True, timeout=300)
+    out = tied_run([sys.executable, str(CHILD), str(path), str(n_samples), str(seed), "--close"],
+                   capture_output=True, text=True, check=True, timeout=300)
     return int(out.stdout.splitlines()[-1].split()[1])
 
 

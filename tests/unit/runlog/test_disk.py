@@ -19,6 +19,7 @@ from piezod.runlog.index import RunIndex
 from piezod.runlog.read import read_run
 from piezod.runlog.recorder import RunRecorder
 from piezod.runlog.repair import has_footer, repair_rrd
+from piezod.testing import tied_run
 
 from .helpers import fill, record_and_close
 
@@ -127,7 +128,7 @@ def test_rerun_file_sink_on_a_full_disk(small_tmpfs):
     process survives and exits, the file ends mid-message (Rerun's reader refuses it) and the
     repair, once there is room, recovers every complete message before the cut."""
     path = small_tmpfs / "x-full.rrd"
-    r = subprocess.run([sys.executable, "-c", CHILD, str(path)], capture_output=True, text=True, timeout=300)
+    r = tied_run([sys.executable, "-c", CHILD, str(path)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr  # the process survives the failure and exits (no hang at exit)
     out = json.loads(r.stdout)
     assert out["errno"] == errno.ENOSPC and "disk full" in out["error"] and str(path) in out["error"]

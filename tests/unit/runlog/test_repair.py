@@ -6,7 +6,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
 import sys
 import threading
 import warnings
@@ -19,6 +18,7 @@ from rerun.chunk import RrdReader
 from piezod.runlog.index import RunIndex
 from piezod.runlog.read import read_run
 from piezod.runlog.repair import has_footer, repair_rrd, temp_path
+from piezod.testing import tied_run
 
 from .helpers import copy_to, record_and_close
 
@@ -111,7 +111,7 @@ def test_the_repair_streams_in_bounded_memory(killed_large, scratch):
             "  'children': resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024,\n"
             "  'self': next(int(x.split()[1]) * 1024 for x in open('/proc/self/status')\n"
             "               if x.startswith('VmHWM:'))}))\n")
-    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=600)
+    out = tied_run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     m = json.loads(out.stdout)
     assert m["ok"], m["why"]
