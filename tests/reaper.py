@@ -186,9 +186,10 @@ def main(argv: list[str]) -> int:
         by_themselves, signalled, removed = reap(registry)
     finally:
         shutil.rmtree(registry.parent, ignore_errors=True)
-    if by_themselves or signalled or removed:
+    if by_themselves or signalled or removed:  # (ended by themselves: a daemon's loop still seeing it gone, say)
+        left = " (left behind by the tests)" if signalled or removed else ""
         print(f"piezod test reaper: {signalled} processes signalled, {removed} network namespaces removed, "
-              f"{by_themselves} processes ended by themselves (left by the tests)", file=sys.stderr)
+              f"{by_themselves} processes ended by themselves{left}", file=sys.stderr)
     return 0
 
 

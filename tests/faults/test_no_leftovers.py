@@ -4,8 +4,10 @@ namespace with a process in it that ignores SIGTERM. Once they are up (the inner
 a datagram socket) that pytest is killed — by SIGKILL to it alone, or, under xdist, by SIGTERM to
 its whole process group as ``timeout`` does to ``make test`` — and within a bounded wait none of
 those processes is alive, the namespaces are gone, the daemon's output register reads the safe
-voltage (the loop went safe by itself: a SIGKILLed loop would leave the run's last voltage), and
-the inner session's reaper has finished and removed its registry."""
+voltage (the loop went safe by itself: a SIGKILLed loop would leave the run's last voltage), the
+inner session's reaper has finished and removed its registry, and it had no process left to
+signal (every one died of its death signal; the reaper removed the namespaces, which nothing
+else can)."""
 
 from __future__ import annotations
 
@@ -83,11 +85,12 @@ def test_a_killed_pytest_leaves_no_process_and_no_namespace(tmp_path, how):
         assert read_state(ready["state_file"])["voltage_v"] == 0.0  # the loop drove the output safe itself
         # every process died of its death signal (or, the loop, by its own check): none was left
         # for the reaper to signal; it removed the namespaces, which nothing else can
+        # (no summary at all: it found nothing left, every process gone before it looked)
         summary = [line for line in log_path.read_text().splitlines() if line.startswith("piezod test reaper:")]
-        assert len(summary) == 1 and summary[0].startswith("piezod test reaper: 0 processes signalled, "
-                                                           f"{len(ready['namespaces'])} network namespaces"), summary
+        assert all(line.startswith("piezod test reaper: 0 processes signalled, ") for line in summary), summary
         if ready["namespaces"]:
             assert "in_namespace" in pids
+            assert len(summary) == 1 and f"{len(ready['namespaces'])} network namespaces removed" in summary[0], summary
     finally:
         sock.close()
         if inner.poll() is None:
