@@ -108,8 +108,10 @@ def test_the_workers_death_is_a_failed_calibration_and_the_axis_stays_up():
             assert meta["reference"] == "voltage_v" and meta["trajectory"]["kind"] == "calibration"
             v = table.column("voltage_v").to_numpy()
             lo, hi = meta["trajectory"]["range_v"]
-            ticks = table.column("tick").to_numpy()  # a busy machine skips ticks: their rows are not there
-            assert ticks[-1] >= acc["ticks"] - 1 and np.all((v >= lo - 1e-9) & (v <= hi + 1e-9))
+            # the whole excitation is there, to its last tick (a busy machine misses ticks: fewer rows)
+            t = table.column("t_s").to_numpy()
+            assert t[-1] >= acc["duration_s"] - 2e-3, (t[-1], acc["duration_s"])
+            assert np.all((v >= lo - 1e-9) & (v <= hi + 1e-9))
             assert np.ptp(v) > 0.9 * (hi - lo)  # the excitation swept the range
     finally:
         d.close()
