@@ -1,4 +1,4 @@
-"""The status document (docs/protocol.md#status) and systemd's STATUS= line, built from one
+"""The status document (docs/protocol.md#json-messages) and systemd's STATUS= line, built from one
 snapshot of each service: the loop's shared-memory status read once (state, run and armed run
 agree), the setup snapshot, the calibration's copy. Owns no state of its own."""
 
