@@ -20,6 +20,7 @@ import pytest
 
 from piezod import runs as piezod_runs
 from piezod.client import Client, ClientError
+from piezod.runlog.repair import has_footer
 
 from .conftest import RunningDaemon
 from .disk import fill, small_tmpfs
@@ -110,6 +111,9 @@ def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agre
         assert d.terminate(timeout_s=10) == 0
     finally:
         d.close()
+    # closed on the full disk, the file may lack its footer (the disk was full to the byte) or have it
+    # (the guard stopped the recording with room for the footer left): the restart repairs the first only
+    needs_repair = not has_footer(rrd)
     filler.unlink()
     d2 = RunningDaemon(cfg)  # a restart on the same runs directory
     try:
@@ -121,8 +125,9 @@ def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agre
         assert entry["outcome"].startswith("finished") and entry["recording"].startswith("stopped at ")
         # its file, closed on the full disk without a footer, was repaired at the restart on a 16 MB disk:
         # the repair leaves rerun.min_free_mb (1 MB) free, not a fixed 256 MB
-        repaired = d2.wait_event(lambda e: e["kind"] == "recording_repaired" and e["run_id"] == run_id)
-        assert "full disk" in repaired["text"] and "crash" not in repaired["text"], repaired
+        if needs_repair:
+            repaired = d2.wait_event(lambda e: e["kind"] == "recording_repaired" and e["run_id"] == run_id)
+            assert "full disk" in repaired["text"] and "crash" not in repaired["text"], repaired
         stopped_s = float(entry["recording"].removeprefix("stopped at ").split(" s")[0])
         table = piezod_runs.load(run_id, tmpfs)
         meta = piezod_runs.properties(table)
