@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -42,3 +44,13 @@ def fill(mnt: Path) -> Path:
     st = os.statvfs(mnt)
     assert st.f_bavail * st.f_frsize < 4096, "the tmpfs is not full"
     return path
+
+
+def poll(fn, what: str, timeout_s: float = 30.0, period_s: float = 0.05):
+    """fn() until it returns something truthy, with a deadline (a condition on the daemon's state
+    or its files, not a fixed sleep); returns that value."""
+    deadline, wake = time.monotonic() + timeout_s, threading.Event()
+    while not (got := fn()):
+        assert time.monotonic() < deadline, f"no {what} within {timeout_s:g} s"
+        wake.wait(period_s)
+    return got

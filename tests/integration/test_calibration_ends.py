@@ -11,7 +11,6 @@ import queue
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from piezod.client import Client
 from piezod.testing import tied_popen
 
 from .conftest import RunningDaemon
-from .disk import fill, small_tmpfs
+from .disk import fill, poll, small_tmpfs
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
@@ -42,14 +41,6 @@ def until(events: queue.Queue, pred, timeout_s: float = 90.0) -> dict:
         ev = events.get(timeout=max(deadline - time.monotonic(), 0.01))
         if pred(ev):
             return ev
-
-
-def poll(fn, what: str, timeout_s: float = 30.0, period_s: float = 0.05) -> None:
-    """fn() until true, with a deadline (a condition on the daemon's files, not a fixed sleep)."""
-    deadline, wake = time.monotonic() + timeout_s, threading.Event()
-    while not fn():
-        assert time.monotonic() < deadline, f"no {what} within {timeout_s:g} s"
-        wake.wait(period_s)
 
 
 def identifying(run_id: str | None = None):

@@ -1,5 +1,5 @@
 """A full disk never makes the record lie (docs/runlog.md#a-full-disk), with a real daemon on a
-real 16 MB tmpfs (root: the test mounts it):
+real 64 MB tmpfs (root: the test mounts it):
 
 1. a run asked for while the runs directory is full is refused (``unrecordable``), moves nothing
    and leaves no line in the index;
@@ -11,8 +11,6 @@ real 16 MB tmpfs (root: the test mounts it):
 
 from __future__ import annotations
 
-import threading
-import time
 import uuid
 from pathlib import Path
 
@@ -23,9 +21,9 @@ from piezod.client import Client, ClientError
 from piezod.runlog.repair import has_footer
 
 from .conftest import RunningDaemon
-from .disk import fill, small_tmpfs
+from .disk import fill, poll, small_tmpfs
 
-TMPFS_MB = 16
+TMPFS_MB = 64  # above RunRecorder's own 16 MB margin: only the test's fill stops the recording
 RATE_HZ = 10_000.0  # the default rate
 # a busy machine (2 cores, the rest of the suite beside) must not turn this into a stall test
 STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
@@ -35,16 +33,6 @@ STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}
 def tmpfs(tmp_path):
     with small_tmpfs(tmp_path, TMPFS_MB) as mnt:
         yield mnt
-
-
-def poll(fn, what: str, timeout_s: float = 20.0, period_s: float = 0.05):
-    """fn() until it returns something truthy (a condition on the daemon's state, not a fixed sleep)."""
-    deadline = time.monotonic() + timeout_s
-    wake = threading.Event()
-    while (got := fn()) is None or got is False:
-        assert time.monotonic() < deadline, f"no {what} within {timeout_s:g} s"
-        wake.wait(period_s)
-    return got
 
 
 def test_a_run_on_a_full_runs_directory_is_refused_and_the_index_says_nothing(tmpfs):
@@ -123,7 +111,7 @@ def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agre
         assert [r["run_id"] for r in index] == [run_id]  # the refused run never was
         entry = index[0]
         assert entry["outcome"].startswith("finished") and entry["recording"].startswith("stopped at ")
-        # its file, closed on the full disk without a footer, was repaired at the restart on a 16 MB disk:
+        # its file, closed on the full disk without a footer, was repaired at the restart on a 64 MB disk:
         # the repair leaves rerun.min_free_mb (1 MB) free, not a fixed 256 MB
         if needs_repair:
             repaired = d2.wait_event(lambda e: e["kind"] == "recording_repaired" and e["run_id"] == run_id)
