@@ -72,20 +72,33 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.xdist_group(group))
 
 
-def traced(call, n: int) -> tuple[int, int]:
+def traced(call, n: int, rounds: int = 1) -> tuple[int, int]:
     """Bytes still allocated after n calls of call, and the most any one call held above what was
-    allocated before it (tracemalloc's peak, reset before each call). tracemalloc must be tracing."""
+    allocated before it (tracemalloc's peak, reset before each call). tracemalloc must be tracing.
+
+    tracemalloc counts every thread's allocations, and a pytest-xdist worker has one of its own (the
+    link to the controller, which allocates when the next tests arrive): each figure is the least of
+    ``rounds`` rounds of n calls. An allocation of the call's own shows in every round; another
+    thread's, now and then, in one. The tests that trace a loop long enough not to meet that thread
+    keep one round (the engine's), since the later rounds also drop the measurement's own first-call
+    overhead, which a test's baseline (a call that does nothing) is measured with."""
     reset, memory = tracemalloc.reset_peak, tracemalloc.get_traced_memory
-    start = memory()[0]
-    worst = 0
-    for _ in itertools.repeat(None, n):
-        before = memory()[0]
-        reset()
-        call()
-        held = memory()[1] - before
-        if held > worst:
-            worst = held
-    return memory()[0] - start, worst
+    best_left = best_worst = None
+    for _ in range(rounds):
+        start = memory()[0]
+        worst = 0
+        for _ in itertools.repeat(None, n):
+            before = memory()[0]
+            reset()
+            call()
+            held = memory()[1] - before
+            if held > worst:
+                worst = held
+        left = memory()[0] - start
+        best_left = left if best_left is None else min(best_left, left)
+        best_worst = worst if best_worst is None else min(best_worst, worst)
+    assert best_left is not None and best_worst is not None
+    return best_left, best_worst
 
 
 @pytest.fixture

@@ -179,8 +179,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from piezod.control import ControllerConfigError, make_controller
     from piezod.control.fl import noise_floor_nm
     from piezod.control.metrics import tracking_metrics
-    from piezod.control.trajectory import TrajectoryError, named_or_file
-    from piezod.runtime.lockstep import sim_config, simulate
+    from piezod.control.trajectory import TrajectoryError, named_or_file, validate
+    from piezod.runtime.lockstep import sim_config, simulate, trajectory_limits
 
     if not (math.isfinite(args.rate) and 0 < args.rate <= 100_000):
         return _fail("simulate", f"--rate {args.rate:g}: needs 0 < rate <= 100000 Hz (the sensor's rate)")
@@ -193,6 +193,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             if not (math.isfinite(args.duration) and args.duration > 0):
                 raise TrajectoryError("duration_s", f"--duration {args.duration:g} must be > 0")
             traj = dataclasses.replace(traj, duration_s=args.duration)
+        # the trajectory against the device's limits first: a refusal costs no compiled kernel (the
+        # controller's and the simulator's, seconds on a fresh install) and no simulator
+        validate(traj, trajectory_limits(profile, 1.0 / args.rate))
         if args.controller != "fl" and args.lam is not None:
             raise ControllerConfigError("--lambda applies to --controller fl only")
         options = ({"lambda_per_s": args.lam, "allow_lambda_dt_above_1": args.allow_lambda_dt_above_1}

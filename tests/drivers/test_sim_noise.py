@@ -75,8 +75,8 @@ def test_a_refill_allocates_nothing(traced_allocations):
         fill_normal(s, out)
     tracemalloc.start()
     try:
-        _, nothing = traced_allocations(lambda: None, 500)
-        _, refill = traced_allocations(lambda: fill_normal(s, out), 500)
+        _, nothing = traced_allocations(lambda: None, 500, rounds=3)
+        _, refill = traced_allocations(lambda: fill_normal(s, out), 500, rounds=3)
     finally:
         tracemalloc.stop()
     assert refill <= nothing

@@ -260,8 +260,8 @@ def test_the_tick_path_of_a_stage_with_modes_lag_and_latency_allocates_nothing(t
     try:
         for _ in range(500):
             tick()
-        noop_left, noop_peak = traced_allocations(lambda: None, 2000)
-        left, peak = traced_allocations(tick, 20_000)  # ~10 noise refills on the way
+        noop_left, noop_peak = traced_allocations(lambda: None, 2000, rounds=3)
+        left, peak = traced_allocations(tick, 7_000, rounds=3)  # three or four noise refills in each round
     finally:
         tracemalloc.stop()
     assert peak <= noop_peak and left <= noop_left

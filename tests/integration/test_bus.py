@@ -40,7 +40,10 @@ def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
     traj = from_spec({"kind": "trapezoid", "duration_s": 0.2})
     expect = traj.position_nm(np.clip(t - t_start - 2e-5, 0.0, None))
     np.testing.assert_allclose(res.telemetry["setpoint_nm"], expect, rtol=0, atol=1e-9)
-    assert t[0] >= t_start - 1e-9 and round((t[-1] - t_start) * 1e4) <= 2000
+    # the trajectory's last sample is its tick 2000; a busy machine that missed that tick's deadline
+    # gives it on the first tick it runs after, and the run ends there: at most one row past 0.2 s
+    run_ticks = np.round((t - t_start) * 1e4).astype(np.int64)
+    assert run_ticks[0] >= 0 and np.count_nonzero(run_ticks > 2000) <= 1
     assert 200 <= seq.size <= 2001  # the run's ticks on the clock (a missed deadline skips whole ticks)
     np.testing.assert_array_equal(np.diff(seq), 1)  # no gap, no duplicate
     # ticks are 100 µs apart; a missed deadline skips whole ticks (counted in status), never a sample

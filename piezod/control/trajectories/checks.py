@@ -7,13 +7,18 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 import reprlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from piezod import inputs
 from piezod.control.trajectories.base import TrajectoryError
+
+# a displacement field: its name ends in _nm (levels_nm[3], points[2].position_nm, center_nm[0])
+_DISPLACEMENT = re.compile(r"_nm(\[\d+\])?$")
 
 _repr = reprlib.Repr()
 _repr.maxstring = 30
@@ -56,6 +61,11 @@ def number(name: str, v: Any) -> float:
         raise TrajectoryError(name, "must be a finite number") from None
     if not math.isfinite(x):
         raise TrajectoryError(name, f"must be finite, got {x!r}")
+    if abs(x) > inputs.MAX_DISPLACEMENT_NM and _DISPLACEMENT.search(name):
+        # a bound of the input's, before any device's: no stage travels a metre, and the refusal
+        # needs neither the profile's reach (a compiled model) nor arithmetic near float's range
+        raise TrajectoryError(name, f"|{x:.6g}| nm is above the limit {inputs.MAX_DISPLACEMENT_NM:g} nm "
+                                    "of any displacement (1 m)")
     return x
 
 

@@ -93,12 +93,20 @@ def test_specs_load_from_yaml_json_and_csv(tmp_path):
         ({"kind": "staircase", "levels_nm": []}, "levels_nm", "non-empty"),
         ({"kind": "table", "points": [[0, 1], [0.1, "x"]]}, "points[1].position_nm", "number"),
         ("square", "spec", "mapping"),
+        # every displacement within 1 m (piezod.inputs.MAX_DISPLACEMENT_NM), before any device's limit
+        ({"kind": "sine", "amplitude_nm": 1e308}, "amplitude_nm", "above the limit 1e+09 nm"),
+        ({"kind": "staircase", "levels_nm": [0, -2e9]}, "levels_nm[1]", "above the limit 1e+09 nm"),
+        ({"kind": "table", "points": [[0, 1], [0.1, 1.5e9]]}, "points[1].position_nm", "1e+09 nm"),
     ],
 )
 def test_bad_specs_name_the_field(spec, field, text):
     with pytest.raises(TrajectoryError) as err:
         from_spec(spec)
     assert err.value.field == field and text in str(err.value)
+
+
+def test_a_metre_is_a_displacement_and_nothing_else_is_bound_by_it():
+    assert from_spec({"kind": "sine", "amplitude_nm": 1e9, "frequency_hz": 1e9}).spec()["amplitude_nm"] == 1e9
 
 
 @pytest.mark.parametrize(
