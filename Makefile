@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint typecheck bench faults clean
+.PHONY: demo test test-fast lint typecheck bench faults clean bluesky-demo
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ demo: $(STAMP)
 	@echo
 	$(BIN)/piezocal sweep --plot demo/sweep.png | head -1
 	@echo "Plots: demo/sweep.png, demo/trapezoid-{fl,pi,open}.png, demo/stage-xy.png"
+
+# Bluesky: a RunEngine over piezod.bluesky's ophyd-async devices against the sim (docs/bluesky.md)
+bluesky-demo: $(STAMP)
+	$(BIN)/python tools/examples/bluesky_scan.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
