@@ -274,6 +274,8 @@ class AxisPVs:
             with self._lock:
                 if not answering and self.move is not None and not self.move.done:
                     self._end_move(f"ended: piezod axis {self.link.axis} stopped answering")
+        elif not answering and self.link.unsupported is not None and self._fault_text != self.link.unsupported:
+            self.refuse(self.link.unsupported)  # learnt after the axis was first seen silent (its first status)
         elif not answering and now - self._alarm_put_at > ALARM_REFRESH_S:
             self._put_alarms()  # an output record busy in a put when the daemon went silent takes it now
         self._events(now)

@@ -93,6 +93,7 @@ def assert_complete(path: str, axis: str, ticks: int) -> None:
 
 def test_the_live_view_receives_the_run_and_the_file_is_complete(daemon_factory, tmp_path, free_tcp_port):
     server = RerunServer(free_tcp_port, tmp_path / "live.rrd")
+    d = None
     try:
         d = daemon_factory({"rerun": {"live_url": server.url}})
         with Client(d.axis, connect=[d.endpoint]) as c:
@@ -103,7 +104,12 @@ def test_the_live_view_receives_the_run_and_the_file_is_complete(daemon_factory,
         # the server saves as it receives: wait until the run's last tick is there, then close it
         tick = f"{d.axis}/position/setpoint"
         wait_for(lambda: server.save.exists() and _ticks(server.save, tick) == res.seq.size, "the live run arrived")
+        log_text = d.log_text()
     finally:
+        # the daemon first: its live stream still open, the server's Ctrl-C waited for it (> 20 s once,
+        # on a busy machine)
+        if d is not None:
+            d.close()
         server.stop()
     live = read_run(server.save)
     assert live.recording_id == res.run["run_id"] and live.application_id == "piezod"
@@ -112,7 +118,7 @@ def test_the_live_view_receives_the_run_and_the_file_is_complete(daemon_factory,
     np.testing.assert_array_equal(live.scalars[f"{d.axis}/position/setpoint"][2], res.telemetry["setpoint_nm"])
     assert f"{d.axis}/hysteresis/loop" in live.points and live.properties["trajectory"]["kind"] == "sine"
     assert any("started" in t for t in live.texts) and any("finished" in t for t in live.texts)
-    assert "live view" not in d.log_text()  # nothing to report
+    assert "live view" not in log_text  # nothing to report
 
 
 def _ticks(path: Path, entity: str) -> int:
