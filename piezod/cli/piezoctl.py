@@ -9,7 +9,7 @@
     stop | hold | estop | reset
     stream [SOURCE]                  setpoints from a file (or - for stdin), one a line
     runs                             the run index
-    replay RUN_ID [--print] [--web] [--runs-dir DIR]
+    replay RUN_ID [--print] [--web [--web-port P] [--grpc-port P]] [--runs-dir DIR]
                                      open a run's recording in the Rerun viewer
     alive                            the daemons up
     export RUN_ID --format F --out FILE [--runs-dir DIR]
@@ -178,6 +178,9 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+WEB_PORT, GRPC_PORT = 9090, 9876  # Rerun's own defaults for --serve-web
+
+
 def cmd_replay(c, args) -> int:
     from pathlib import Path
 
@@ -195,11 +198,16 @@ def cmd_replay(c, args) -> int:
     rerun = Path(sys.executable).parent / "rerun"
     exe = str(rerun) if rerun.exists() else "rerun"
     web = ["--serve-web", "--bind", "127.0.0.1"]
+    if args.web_port != WEB_PORT:
+        web += ["--web-viewer-port", str(args.web_port)]
+    if args.grpc_port != GRPC_PORT:
+        web += ["--port", str(args.grpc_port)]
     if args.print:
         print(f"rerun {' '.join(web) + ' ' if args.web else ''}{entry['file']}")
         return EXIT_OK
     if args.web:  # the browser viewer, on this host only: forward its port to look from another PC
-        print(f"piezoctl replay: the web viewer of {entry['file']} on http://127.0.0.1:9090 (Ctrl-C ends it)",
+        print(f"piezoctl replay: the web viewer of {entry['file']} on http://127.0.0.1:{args.web_port}"
+              f"/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{args.grpc_port}%2Fproxy (Ctrl-C ends it)",
               file=sys.stderr, flush=True)
         os.execvp(exe, [exe, *web, entry["file"]])
     if not has_display():
@@ -330,6 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--print", action="store_true", help="print the command instead of running it")
     rp.add_argument("--web", action="store_true", help="the browser viewer (http://127.0.0.1:9090), e.g. headless")
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
+    rp.add_argument("--web-port", type=int, default=WEB_PORT, metavar="PORT",
+                    help=f"with --web: the viewer's HTTP port (default {WEB_PORT})")
+    rp.add_argument("--grpc-port", type=int, default=GRPC_PORT, metavar="PORT",
+                    help=f"with --web: the port the viewer reads the recording from (default {GRPC_PORT})")
     sub.add_parser("alive", help="the axes whose daemons are up")
     from piezod.cli import export
 
@@ -385,7 +397,13 @@ def main(argv: list[str] | None = None) -> int:
         with Client(args.axis or "x", args.connect, args.zenoh_config, timeout_s=args.timeout) as c:
             if args.axis is None and args.command not in ("alive", "replay"):
                 up = _daemons_up(c, args.timeout)
+                if not up:  # the same answer status gives for a daemon that is not there, in one timeout
+                    where = ", ".join(args.connect or ["tcp/127.0.0.1:7447"])
+                    raise ClientError("no_daemon", f"no piezod is up at {where}: no daemon announced itself within "
+                                                   f"{args.timeout:g} s (is the daemon up, the endpoint reachable?)")
                 c.axis = up[0] if len(up) == 1 else "x"
+            if args.command == "run" and args.follow:
+                c.status()  # a daemon that is not there is named by status (no_daemon), not by what follows
             if args.command == "status":
                 _print(c.status(), args.json)
             elif args.command == "run":

@@ -52,6 +52,7 @@ class Watch:
 
     def __init__(self, profile, dt_s: float, settle_s: float) -> None:
         p = profile.params
+        self.k = p.k  # [nm/V]: the gain (the loop view's scale, piezod.runlog.recorder)
         self.kx = p.alpha * p.k
         self.kz = (1.0 - p.alpha) * p.D * p.k
         lag, delay = profile.dynamics.lag_s, profile.dynamics.delay_s

@@ -256,6 +256,8 @@ class RunLogger(threading.Thread):
         if info.start is not None:  # how it started: start_at, skew, clock synchronization
             props["start"] = info.start
         rec, recording = None, "complete"
+        watch = self.watch()
+        model = (watch.kx, watch.kz, watch.k) if watch is not None else None  # its loop beside the measured one
         if self.disk_full is not None:
             recording = f"none: {self.disk_full}"
         else:
@@ -264,7 +266,8 @@ class RunLogger(threading.Thread):
                 rec = RunRecorder(self.index.rrd_path(run_id), run_id, self.axis, props, t0,
                                   live_url=self.cfg.live_url, axes=list(self.axes),
                                   on_live_warning=lambda text: self.publish(
-                                      {"kind": "warning", "text": text, "run_id": run_id}))
+                                      {"kind": "warning", "text": text, "run_id": run_id}),
+                                  duration_s=info.duration_s, model=model)
                 rec.event(t0, f"run {info.run_id} started: {info.spec['kind']}, {info.duration_s:g} s")
             except RecordingError as exc:
                 recording = f"none: {exc}"
@@ -272,7 +275,7 @@ class RunLogger(threading.Thread):
             log.error("run %s is not recorded: %s", info.run_id, recording)
             self.publish({"kind": "warning", "run_id": info.run_id,
                           "text": f"run {info.run_id} is not recorded ({recording}); the run goes on"})
-        o = _Open(num, rec, info.run_id, t0, self.watch(), self.axes, recording)
+        o = _Open(num, rec, info.run_id, t0, watch, self.axes, recording)
         o.start_written = info.start is not None
         self.open[num] = o
         return o

@@ -78,7 +78,27 @@ SCALARS = (
 )
 
 
-def blueprint(axis: str) -> rrb.Blueprint:
+def whole_run() -> list[rrb.VisibleTimeRange]:
+    """A 2-D view's visible range: every point from the run's start up to the time cursor, on both
+    timelines (without it Rerun shows only the latest point: one dot, not the loop)."""
+    return [rrb.VisibleTimeRange("tick", start=rrb.TimeRangeBoundary.infinite(),
+                                 end=rrb.TimeRangeBoundary.cursor_relative(seq=0)),
+            rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.infinite(),
+                                 end=rrb.TimeRangeBoundary.cursor_relative())]
+
+
+LOOP_NAME = "hysteresis loop: position [nm] vs voltage [V], early (blue) to late (red); the profile's (grey)"
+SCALED_LOOP_NAME = ("hysteresis loop: position [nm] (up) vs voltage [V] (drawn k nm/V wide: y = k·v at 45°), "
+                    "early (blue) to late (red); the profile's (grey)")
+
+
+def loop_name(gain_nm_per_v: float | None) -> str:
+    return LOOP_NAME if gain_nm_per_v is None else SCALED_LOOP_NAME
+
+
+def blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
+    """A single axis's run. gain_nm_per_v: the profile's k, by which the loop view draws the
+    voltage axis (the data stay in V), so that the loop is as wide as it is tall."""
     a = axis
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -90,11 +110,37 @@ def blueprint(axis: str) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin=f"/{a}/loop", name="loop timing [us]"),
             ),
             rrb.Vertical(
-                rrb.Spatial2DView(origin=f"/{a}/hysteresis/loop", name="hysteresis loop: voltage [V] vs position [nm]"),
+                rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop",
+                                                                     f"/{a}/hysteresis/model"],
+                                  name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
                 rrb.TextLogView(origin=f"/{a}/events", name="events"),
                 row_shares=[3, 1],
             ),
             column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def calibration_blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
+    """A calibration run: the excitation (the voltage played, open loop) and the plate's answer
+    over time, beside the loop it traced (whole) and the profile's prediction of it."""
+    a = axis
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"/{a}/voltage", name="excitation: voltage played [V]"),
+                rrb.TimeSeriesView(origin=f"/{a}/position/measured", name="the plate's answer: position [nm]"),
+                rrb.TimeSeriesView(origin=f"/{a}/hysteresis/z", name="hysteresis state z"),
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop",
+                                                                     f"/{a}/hysteresis/model"],
+                                  name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
+                rrb.TextLogView(origin=f"/{a}/events", name="events"),
+                row_shares=[3, 1],
+            ),
+            column_shares=[1, 1],
         ),
         collapse_panels=True,
     )
@@ -111,7 +157,8 @@ def stage_blueprint(stage: str, axes: list[str]) -> rrb.Blueprint:
             rrb.Vertical(*per_axis),
             rrb.Vertical(
                 rrb.Spatial2DView(origin=f"/{stage}/path", name=f"path: {axes[0]} vs {axes[1]} [nm], "
-                                  "setpoint (grey) and measured (blue)"),
+                                  "setpoint (grey) and measured, early (blue) to late (red)",
+                                  time_ranges=whole_run()),
                 rrb.Vertical(*(rrb.TimeSeriesView(origin=f"/{a}/voltage", name=f"{a}: voltage [V]") for a in axes)),
                 rrb.TextLogView(origin=f"/{stage}/events", name="events"),
                 row_shares=[3, 2, 1],
@@ -120,6 +167,18 @@ def stage_blueprint(stage: str, axes: list[str]) -> rrb.Blueprint:
         ),
         collapse_panels=True,
     )
+
+
+_RAMP = np.array([[31, 119, 180], [44, 160, 44], [255, 127, 14], [214, 39, 40]], dtype=np.float64)
+
+
+def time_colours(t: np.ndarray, duration_s: float) -> np.ndarray:
+    """(n, 3) uint8: blue at the run's start through green and orange to red at its end
+    (duration_s [s]; beyond it, red)."""
+    f = np.clip(np.asarray(t, dtype=np.float64) / max(duration_s, 1e-9), 0.0, 1.0) * (len(_RAMP) - 1)
+    i = np.minimum(f.astype(np.int64), len(_RAMP) - 2)
+    w = (f - i)[:, None]
+    return np.round(_RAMP[i] * (1 - w) + _RAMP[i + 1] * w).astype(np.uint8)
 
 
 class RunRecorder:
@@ -143,15 +202,26 @@ class RunRecorder:
     def __init__(self, path: str | Path, run_id: str, axis: str, properties: dict, t0_s: float,
                  live_url: str | None = None, flush_timeout_s: float = FLUSH_TIMEOUT_S,
                  min_free_bytes: int = RECORDER_MIN_FREE_BYTES, axes: list[str] | None = None,
-                 on_live_warning: Callable[[str], None] | None = None) -> None:
+                 on_live_warning: Callable[[str], None] | None = None, duration_s: float | None = None,
+                 model: tuple[float, float, float] | None = None) -> None:
         """axis: the daemon's name (a single axis's, or the stage's); axes: a stage's axis names
         (None or one: a single axis, recorded under ``axis``); live_url: also stream the run to a
         viewer (:class:`LiveView`), whose trouble is logged and given to on_live_warning(text) (from
-        the live view's thread), or without it noted in the run's event log — never raised here."""
+        the live view's thread), or without it noted in the run's event log — never raised here;
+        duration_s: the run's length [s] (the 2-D views' colours run over it; default the
+        trajectory's ``duration_s``); model: the profile's (κx, κz, k) = (αk, (1−α)Dk, k), whose
+        prediction κx·v + κz·ẑ of each reading is drawn beside the measured loop (a single axis),
+        the loop view's voltage axis drawn k nm/V wide (a view transform: the data stay in V)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.axis = axis
         self.axes = list(axes) if axes and len(axes) > 1 else [axis]
+        given = properties.get("trajectory")
+        spec: dict = given if isinstance(given, dict) else {}
+        if duration_s is None and isinstance(spec.get("duration_s"), int | float) and spec["duration_s"] > 0:
+            duration_s = float(spec["duration_s"])
+        self.duration_s = duration_s or 10.0
+        self.model = model if len(self.axes) == 1 else None
         self.t0_s = t0_s
         self.ticks = 0
         self.flush_timeout_s = flush_timeout_s
@@ -167,10 +237,12 @@ class RunRecorder:
         self.live = LiveView(live_url, run_id, on_live_warning) if live_url else None
         self._last_t = 0.0  # run time of the last tick written (where a live-view note goes)
         props = {"axis": axis, "run_id": run_id, "version": __version__, **properties}
-        bp = blueprint(axis) if len(self.axes) == 1 else stage_blueprint(axis, self.axes)
+        gain = self.model[2] if self.model is not None else None
+        bp = (stage_blueprint(axis, self.axes) if len(self.axes) > 1 else
+              calibration_blueprint(axis, gain) if spec.get("kind") == "calibration" else blueprint(axis, gain))
         try:
             self.rec.set_sinks(rr.FileSink(str(self.path)))
-            self._both(lambda rec: _header(rec, run_id, props, bp, self.axes))
+            self._both(lambda rec: _header(rec, run_id, props, bp, self.axes, gain))
         except RuntimeError as exc:  # the sink could not write the recording's first messages
             if self.live is not None:
                 self.live.close()
@@ -228,7 +300,9 @@ class RunRecorder:
                 if ok.any():
                     sub = index if ok.all() else [rr.TimeColumn("time", duration=t[ok]),
                                                   rr.TimeColumn("tick", sequence=ticks[ok])]
-                    calls.append((f"{self.axis}/path/{entity}", sub, rr.Points2D.columns(positions=xy[ok])))
+                    colours = time_colours(t[ok], self.duration_s) if entity == "measured" else None
+                    calls.append((f"{self.axis}/path/{entity}", sub, rr.Points2D.columns(positions=xy[ok],
+                                                                                         colors=colours)))
         self._both(lambda rec: _send(rec, calls))
         self._live_notes()
 
@@ -247,7 +321,17 @@ class RunRecorder:
         if ok.any():
             pts = np.column_stack([np.asarray(cols["voltage_v"])[ok], pos[ok]])
             sub = [rr.TimeColumn("time", duration=t[ok]), rr.TimeColumn("tick", sequence=ticks[ok])]
-            calls.append((f"{a}/hysteresis/loop", sub, rr.Points2D.columns(positions=pts)))
+            calls.append((f"{a}/hysteresis/loop", sub, rr.Points2D.columns(
+                positions=pts, colors=time_colours(t[ok], self.duration_s))))
+        if self.model is not None:  # the profile's prediction of the reading from the voltage and ẑ
+            v = np.asarray(cols["voltage_v"], dtype=np.float64)
+            pred = self.model[0] * v + self.model[1] * np.asarray(cols["z"], dtype=np.float64)
+            ok = np.isfinite(pred) & np.isfinite(v)
+            if ok.any():
+                sub = index if ok.all() else [rr.TimeColumn("time", duration=t[ok]),
+                                              rr.TimeColumn("tick", sequence=ticks[ok])]
+                calls.append((f"{a}/hysteresis/model", sub,
+                              rr.Points2D.columns(positions=np.column_stack([v[ok], pred[ok]]))))
 
     def _both(self, fn: Callable[[rr.RecordingStream], None]) -> None:
         """fn on the file's stream (its errors are the recording's), then queued for the live view."""
@@ -322,8 +406,11 @@ class RunRecorder:
             raise err
 
 
-def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint, axes: list[str]) -> None:
-    """The recording's first messages: its name, properties, blueprint and the series' styles."""
+def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint, axes: list[str],
+            gain_nm_per_v: float | None = None) -> None:
+    """The recording's first messages: its name, properties, blueprint, the series' styles, and
+    how the 2-D views draw their points: position up (Rerun's 2-D y points down), the loop's
+    voltage axis gain_nm_per_v wide (a transform of the view, not of the points logged)."""
     rec.send_recording_name(run_id)
     for key, value in props.items():
         text = value if isinstance(value, str) else json.dumps(value, default=str)
@@ -334,6 +421,15 @@ def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint
         rec.log(f"{a}/position/setpoint", rr.SeriesLines(colors=[60, 60, 60], names="setpoint"), static=True)
         rec.log(f"{a}/error", rr.SeriesLines(colors=[214, 39, 40], names="error"), static=True)
         rec.log(f"{a}/voltage", rr.SeriesLines(colors=[44, 160, 44], names="voltage"), static=True)
+        rec.log(f"{a}/hysteresis/model", rr.Points2D.from_fields(colors=[[150, 150, 150]]), static=True)
+        if len(axes) == 1:
+            scale = [gain_nm_per_v or 1.0, -1.0, 1.0]
+            for entity in ("loop", "model"):
+                rec.log(f"{a}/hysteresis/{entity}", rr.Transform3D(scale=scale), static=True)
+    if len(axes) > 1:  # the stage's path: the setpoint grey under the measured path's time colours
+        rec.log(f"{props['axis']}/path/setpoint", rr.Points2D.from_fields(colors=[[150, 150, 150]]), static=True)
+        for entity in ("setpoint", "measured"):
+            rec.log(f"{props['axis']}/path/{entity}", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
 
 
 def _send(rec: rr.RecordingStream, calls: list[tuple]) -> None:

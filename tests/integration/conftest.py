@@ -150,7 +150,9 @@ class RunningDaemon:
         assert st["state"] == "fault" and st["fault"]["code"] == code, st
         return st
 
-    def terminate(self, timeout_s: float = 2.0) -> int:
+    def terminate(self, timeout_s: float = 15.0) -> int:
+        """SIGTERM, then its exit status. 15 s: the systemd unit's TimeoutStopSec; the 2 s goal of
+        a quiet machine is measured by bench_faults, not here (a busy machine is slower)."""
         self.proc.send_signal(signal.SIGTERM)
         return self.proc.wait(timeout=timeout_s)
 
