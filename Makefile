@@ -83,6 +83,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_multihost.py
 	$(BIN)/python tools/bench/bench_faults.py
 	$(BIN)/python tools/bench/bench_calibrate.py
+	$(BIN)/python tools/bench/bench_panel.py
 	$(BIN)/python tools/bench/bench_calibrate.py --realtime
 	$(BIN)/python tools/benchmarks/bouc_wen.py
 

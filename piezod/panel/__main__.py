@@ -1,0 +1,3 @@
+from piezod.panel.cli import main
+
+raise SystemExit(main())
