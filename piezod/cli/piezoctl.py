@@ -182,8 +182,6 @@ WEB_PORT, GRPC_PORT = 9090, 9876  # Rerun's own defaults for --serve-web
 
 
 def cmd_replay(c, args) -> int:
-    from pathlib import Path
-
     if args.runs_dir:
         from piezod.runlog.index import RunIndex
 
@@ -195,7 +193,11 @@ def cmd_replay(c, args) -> int:
         known = ", ".join(r["run_id"] for r in runs[-5:]) or "none"
         print(f"piezoctl replay: no recording for run {args.run_id!r}; latest runs: {known}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    rerun = Path(sys.executable).parent / "rerun"
+    from piezod.runlog.repair import rerun_cli
+
+    # the binary itself, not its Python wrapper (which would start it as a child of its own): exec'd,
+    # it keeps this process's death signal, so a viewer started by a panel or a test dies with it
+    rerun = rerun_cli()
     exe = str(rerun) if rerun.exists() else "rerun"
     web = ["--serve-web", "--bind", "127.0.0.1"]
     if args.web_port != WEB_PORT:

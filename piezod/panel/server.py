@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -65,9 +66,30 @@ class Viewer:
         from piezod.runtime.rt import die_with_parent
 
         self.close()
-        # a group of its own (piezoctl execs rerun's wrapper, which starts the viewer): ended as one
-        self.proc = subprocess.Popen(self.argv(axis, run_id), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     preexec_fn=die_with_parent(), process_group=0)
+        # a group of its own, ended as one; and it dies with the panel however the panel dies
+        # (PR_SET_PDEATHSIG, kept by piezoctl's exec of the rerun binary). Linux counts the thread
+        # that forks as the parent: this thread may be a pool's, which ends when idle, so the
+        # child is started by a thread of its own that lives as long as it does (it waits for it)
+        started = threading.Event()
+        box: dict[str, Any] = {}
+
+        def spawn() -> None:
+            try:
+                proc = subprocess.Popen(self.argv(axis, run_id), stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.DEVNULL, preexec_fn=die_with_parent(), process_group=0)
+            except OSError as exc:
+                box["error"] = exc
+                started.set()
+                return
+            box["proc"] = proc
+            started.set()
+            proc.wait()
+
+        threading.Thread(target=spawn, name="rerun-viewer", daemon=True).start()
+        started.wait(30)
+        if "error" in box:
+            raise box["error"]
+        self.proc = box.get("proc")
         return f"http://127.0.0.1:{self.port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{self.port + 1}%2Fproxy"
 
     def close(self) -> None:
