@@ -37,6 +37,10 @@ import browser  # noqa: E402
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 STARVED_OK = {"safety": {"max_gap_s": 2.0, "max_error_nm": None}, "supervision": {"loop_dead_s": 10.0}}
 TOP_BAR_PX, TIME_PANEL_PX, TITLE_PX, MARGIN_PX = 38, 34, 30, 12  # the viewer's chrome, at 1 CSS px per px
+# a software-rendered browser and Rerun's viewer take both cores for a minute or two: alone, in the
+# serial pass, so that the daemons of the tests beside them are not starved (docs/testing.md)
+pytestmark = pytest.mark.serial
+
 DRAW_DEADLINE_S = 240.0  # a loaded 2-core machine, software WebGL: the viewer may take a while
 RECORD_DEADLINE_S = 120.0
 

@@ -20,6 +20,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import pytest
 from panelharness import DAEMON_CONFIG, wait_for
 
 from piezod import runs
@@ -51,6 +52,7 @@ def positions(drv, axis: str) -> list:
     return drv.execute_script(f"return axes['{axis}'].points.map(p => p[2]).filter(v => v !== null);")
 
 
+@pytest.mark.serial  # a software-rendered browser: alone (docs/testing.md)
 def test_page_runs_estops_and_greys_a_dead_daemon(daemon_factory, panel_factory, tmp_path):
     d = daemon_factory(DAEMON_CONFIG)
     other = daemon_factory(DAEMON_CONFIG)
@@ -110,6 +112,7 @@ def test_page_runs_estops_and_greys_a_dead_daemon(daemon_factory, panel_factory,
         assert drv.find_element("css selector", f"#axis-{d.axis} button.reset").is_enabled()
 
 
+@pytest.mark.serial  # a software-rendered browser: alone (docs/testing.md)
 def test_page_says_when_the_panel_server_dies(daemon_factory, panel_factory):
     d = daemon_factory(DAEMON_CONFIG)
     panel = panel_factory([d])
