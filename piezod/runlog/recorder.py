@@ -96,6 +96,16 @@ def loop_name(gain_nm_per_v: float | None) -> str:
     return LOOP_NAME if gain_nm_per_v is None else SCALED_LOOP_NAME
 
 
+def _loop_and_events(a: str, gain_nm_per_v: float | None) -> rrb.Vertical:
+    """A single axis's right column: the loop drawn whole with the profile's prediction, the events."""
+    return rrb.Vertical(
+        rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop", f"/{a}/hysteresis/model"],
+                          name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
+        rrb.TextLogView(origin=f"/{a}/events", name="events"),
+        row_shares=[3, 1],
+    )
+
+
 def blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
     """A single axis's run. gain_nm_per_v: the profile's k, by which the loop view draws the
     voltage axis (the data stay in V), so that the loop is as wide as it is tall."""
@@ -109,13 +119,7 @@ def blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin=f"/{a}/hysteresis/z", name="hysteresis state z"),
                 rrb.TimeSeriesView(origin=f"/{a}/loop", name="loop timing [us]"),
             ),
-            rrb.Vertical(
-                rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop",
-                                                                     f"/{a}/hysteresis/model"],
-                                  name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
-                rrb.TextLogView(origin=f"/{a}/events", name="events"),
-                row_shares=[3, 1],
-            ),
+            _loop_and_events(a, gain_nm_per_v),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
@@ -133,13 +137,7 @@ def calibration_blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.
                 rrb.TimeSeriesView(origin=f"/{a}/position/measured", name="the plate's answer: position [nm]"),
                 rrb.TimeSeriesView(origin=f"/{a}/hysteresis/z", name="hysteresis state z"),
             ),
-            rrb.Vertical(
-                rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop",
-                                                                     f"/{a}/hysteresis/model"],
-                                  name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
-                rrb.TextLogView(origin=f"/{a}/events", name="events"),
-                row_shares=[3, 1],
-            ),
+            _loop_and_events(a, gain_nm_per_v),
             column_shares=[1, 1],
         ),
         collapse_panels=True,

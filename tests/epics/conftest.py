@@ -8,7 +8,6 @@ ends, so every test's client speaks to its own IOC only."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -35,19 +34,9 @@ else:
 from piezod.epics.net import ports_env  # noqa: E402
 from piezod.testing import tied_popen  # noqa: E402
 
-
-def _integration_conftest():
-    """tests/integration/conftest.py (RunningDaemon, free_port), loaded by its path."""
-    name = "piezod_tests_integration_conftest"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parent.parent / "integration" / "conftest.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        assert spec is not None and spec.loader is not None
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
+if str(Path(__file__).resolve().parent.parent) not in sys.path:  # tests/: the shared loader
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from integration_conftest import load as _integration_conftest  # noqa: E402
 
 _it = _integration_conftest()
 RunningDaemon = _it.RunningDaemon

@@ -6,7 +6,6 @@ with SIGSTOP always continued at teardown."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -17,17 +16,9 @@ from pathlib import Path
 
 import yaml
 
-
-def _integration_conftest():
-    name = "piezod_tests_integration_conftest"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parent.parent / "integration" / "conftest.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
+if str(Path(__file__).resolve().parent.parent) not in sys.path:  # tests/: the shared loader
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from integration_conftest import load as _integration_conftest  # noqa: E402
 
 _it = _integration_conftest()
 RunningDaemon = _it.RunningDaemon

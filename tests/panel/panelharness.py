@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -16,18 +15,9 @@ from pathlib import Path
 
 from piezod.testing import tied_popen
 
-
-def _integration_conftest():
-    name = "piezod_tests_integration_conftest"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parent.parent / "integration" / "conftest.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        assert spec is not None and spec.loader is not None
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
+if str(Path(__file__).resolve().parent.parent) not in sys.path:  # tests/: the shared loader
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from integration_conftest import load as _integration_conftest  # noqa: E402
 
 _it = _integration_conftest()
 RunningDaemon = _it.RunningDaemon
