@@ -246,11 +246,26 @@ def cmd_calibrate(c, args) -> int:
             print(f"calibration {run_id}: collecting {acc['duration_s']:.3g} s of excitation, open loop",
                   file=sys.stderr)
         bar = None
+        silent, last = 0, None
         while True:
             try:
                 ev = events.get(timeout=max(60.0, 3 * acc["duration_s"]))
             except queue.Empty:
-                print(f"piezoctl: no calibration event for {run_id} for a long time; see status", file=sys.stderr)
+                # a silent minute is a busy machine (the worker's start and first PSO iteration on a
+                # loaded CPU) as long as the daemon still names this calibration as in progress; ten
+                # silent minutes without its phase or iteration moving are a stalled worker
+                cal = c.status().get("calibration")
+                if isinstance(cal, dict) and cal.get("run_id") == run_id:
+                    now = (cal.get("phase"), cal.get("iteration"))
+                    silent = silent + 1 if now == last else 0
+                    last = now
+                    if silent < 10:
+                        continue
+                    print(f"piezoctl: calibration {run_id} is {now[0]} but has not moved for ten minutes "
+                          "(a stalled worker?); see status", file=sys.stderr)
+                    return EXIT_FAILED
+                print(f"piezoctl: calibration {run_id} is no longer in progress and no event said how it "
+                      "ended; see piezoctl runs", file=sys.stderr)
                 return EXIT_FAILED
             if ev["kind"] == "shutdown":  # the daemon ended without a word on this calibration (an older one)
                 if bar is not None:

@@ -11,54 +11,49 @@ from piezod.client import Client, ClientError, concat
 from piezod.control.trajectory import from_spec
 from piezod.testing import tied_run
 
-
-def settled_after_skips(tick: np.ndarray, n: int) -> np.ndarray:
-    """True for the samples whose n preceding ticks all ran (no missed deadline among them)."""
-    ok = np.zeros(tick.size, dtype=bool)
-    run = 0
-    for i in range(1, tick.size):
-        run = run + 1 if tick[i] - tick[i - 1] == 1 else 0
-        ok[i] = run >= n
-    return ok
+from .tracking import settled_rms
 
 
 def client_for(d) -> Client:
     return Client(d.axis, connect=[d.endpoint])
 
 
+@pytest.mark.serial  # its tracking figure needs stretches of ticks the loop kept (docs/testing.md)
 def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
     d = daemon_factory()
+    spec = {"kind": "trapezoid", "duration_s": 0.2}
+    traj = from_spec(spec)
+
+    def check(res) -> None:
+        assert res.finished and res.end_event["cause"] == "trajectory finished"
+        seq = res.seq
+        t = res.telemetry["t_s"]
+        # the run keeps to the clock: sample i belongs to the start tick + i, so every setpoint is the
+        # trajectory at (t - t_start) plus the reference offset (lab-plate: -(20 µs mod 100 µs)), however
+        # many ticks a busy machine missed. The reference has one sample past the run's ticks 0 … 2000
+        # (the last tick's feed-forward y_m(t + T), piezod.control.trajectories.limits.loop_times_s),
+        # the loop's last: a busy machine that missed its tick gives it on the first tick it runs after,
+        # and the run ends there — at most one row past 0.2 s, holding sample 2001
+        t_start = next(e for e in res.events if e["kind"] == "run_started")["t_s"]
+        run_ticks = np.round((t - t_start) * 1e4).astype(np.int64)
+        assert run_ticks[0] >= 0 and np.count_nonzero(run_ticks > 2000) <= 1
+        expect = traj.position_nm(np.clip(np.minimum(run_ticks, 2001) * 1e-4 - 2e-5, 0.0, None))
+        np.testing.assert_allclose(res.telemetry["setpoint_nm"], expect, rtol=0, atol=1e-9)
+        assert 200 <= seq.size <= 2001  # the run's ticks on the clock (a missed deadline skips whole ticks)
+        np.testing.assert_array_equal(np.diff(seq), 1)  # no gap, no duplicate
+        # ticks are 100 µs apart; a missed deadline skips whole ticks (counted in status), never a sample
+        steps = np.diff(res.telemetry["t_s"]) / 1e-4
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+        assert np.all(np.round(steps) >= 1)
+
     with client_for(d) as c:
-        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
-    assert res.finished and res.end_event["cause"] == "trajectory finished"
-    seq = res.seq
-    t = res.telemetry["t_s"]
-    # the run keeps to the clock: sample i belongs to the start tick + i, so every setpoint is the
-    # trajectory at (t - t_start) plus the reference offset (lab-plate: -(20 µs mod 100 µs)), however
-    # many ticks a busy machine missed; and nothing runs past the trajectory's 0.2 s
-    t_start = next(e for e in res.events if e["kind"] == "run_started")["t_s"]
-    traj = from_spec({"kind": "trapezoid", "duration_s": 0.2})
-    expect = traj.position_nm(np.clip(t - t_start - 2e-5, 0.0, None))
-    np.testing.assert_allclose(res.telemetry["setpoint_nm"], expect, rtol=0, atol=1e-9)
-    # the trajectory's last sample is its tick 2000; a busy machine that missed that tick's deadline
-    # gives it on the first tick it runs after, and the run ends there: at most one row past 0.2 s
-    run_ticks = np.round((t - t_start) * 1e4).astype(np.int64)
-    assert run_ticks[0] >= 0 and np.count_nonzero(run_ticks > 2000) <= 1
-    assert 200 <= seq.size <= 2001  # the run's ticks on the clock (a missed deadline skips whole ticks)
-    np.testing.assert_array_equal(np.diff(seq), 1)  # no gap, no duplicate
-    # ticks are 100 µs apart; a missed deadline skips whole ticks (counted in status), never a sample
-    steps = np.diff(res.telemetry["t_s"]) / 1e-4
-    np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
-    assert np.all(np.round(steps) >= 1)
-    err = res.telemetry["error_nm"]
-    # FL through the daemon is lockstep's FL wherever the clock did not skip: a missed tick is a
-    # reference step the law meets in the next tick (docs/control.md), and 20 ticks after the last skip (and
-    # 20 ms after the start) the error is at the noise floor — lockstep's 0.401 nm rms
-    # (README "Tracking"), bounded here at 0.6 nm, which no missed tick excuses
-    # (a busy machine leaves fewer such ticks: 30 still put the rms within ±0.06 nm of its value)
-    settled = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 20) & (t >= t[0] + 0.02)
-    assert settled.sum() >= 30
-    assert np.sqrt(np.nanmean(err[settled] ** 2)) < 0.6
+        # FL through the daemon is lockstep's FL wherever the clock did not skip: a missed tick is a
+        # reference step the law meets in the ticks after it (docs/control.md), and 20 ticks after the
+        # last skip (and 20 ms after the start) the error is at the noise floor — lockstep's 0.401 nm
+        # rms (README "Tracking"), bounded here at 0.6 nm, which no missed tick excuses (30 samples
+        # put the rms within ±0.06 nm of its value; a busy stretch without them costs another run)
+        rms = settled_rms(lambda: c.run_and_wait(spec), check, n=20, need=30)
+    assert rms < 0.6
 
 
 def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):

@@ -19,7 +19,7 @@ from piezod.client import Client, ClientError
 from piezod.model.profile import load_profile, write_profile
 from piezod.testing import tied_run
 
-from .test_bus import settled_after_skips
+from .tracking import settled_rms
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 # a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
@@ -27,11 +27,11 @@ PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
 
 
-def settled_rms(res) -> float:
-    t, err = res.telemetry["t_s"], res.telemetry["error_nm"]
-    ok = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 20) & (t >= t[0] + 0.02)
-    assert ok.sum() >= 200
-    return float(np.sqrt(np.nanmean(err[ok] ** 2)))
+def tracking_rms(c: Client) -> float:
+    """The settled error's RMS [nm] of the 0.5 s trapezoid (tracking.settled_rms: 200 samples 20
+    ticks after a missed one, over as many runs as a busy machine takes)."""
+    return settled_rms(lambda: c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5}),
+                       lambda res: None, n=20, need=200)
 
 
 def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_path):
@@ -46,7 +46,7 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     with Client(d.axis, connect=[d.endpoint]) as watcher:
         watcher.on_telemetry(lambda b: seqs.append((b.first_seq, b.n)))
         r = tied_run([str(PIEZOCTL), "--axis", d.axis, "--connect", d.endpoint, "--json", "calibrate",
-                      "--seed", "3"], capture_output=True, text=True, timeout=300)
+                      "--seed", "3"], capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stderr
         done = json.loads(r.stdout)
         n_batches = len(seqs)
@@ -70,9 +70,9 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     assert abs(st["setpoint_nm"] - st["position_nm"]) < 5.0
     with Client(d.axis, connect=[d.endpoint]) as c:
         c.profile_use("exact")
-        exact = settled_rms(c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5}))
+        exact = tracking_rms(c)
         c.profile_use(done["name"])
-        calibrated = settled_rms(c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5}))
+        calibrated = tracking_rms(c)
         entry = c.runs()[-1]
     assert calibrated == pytest.approx(exact, rel=0.10)
     assert entry["profile_store_name"] == done["name"]

@@ -7,13 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from piezod.client import Client
 from piezod.model.dynamic import StageMode
 from piezod.model.profile import Dynamics, load_profile, write_profile
 
-from .test_bus import settled_after_skips
+from .tracking import settled_rms
 
 MODE = {"frequency_hz": 2500.0, "damping_ratio": 0.03}
 
@@ -25,15 +23,16 @@ def test_a_dynamic_profile_runs_through_the_daemon_and_tracks(daemon_factory, tm
     d = daemon_factory({"profile": str(path), "driver_config": {"profile": "lab-plate", "stage": MODE}})
     st = d.status()
     assert st["profile"] == "lab-stage", st
-    with Client(d.axis, connect=[d.endpoint]) as c:
-        res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
-    assert res.finished and res.end_event["cause"] == "trajectory finished"
-    t, err = res.telemetry["t_s"], res.telemetry["error_nm"]
+
+    def finished(res) -> None:
+        assert res.finished and res.end_event["cause"] == "trajectory finished"
+
     # 3 ms after a missed tick (the mode's 1/(zeta omega) = 2.1 ms) and 20 ms after the start, the
     # dynamic FL is back at lockstep's figure (0.54 nm rms, bounded here at 2 nm); a static profile
     # on this stage diverges to hundreds of nm, which no missed tick excuses either way
-    settled = settled_after_skips(np.round(t / 1e-4).astype(np.int64), 30) & (t >= t[0] + 0.02)
-    assert settled.sum() >= 100
-    assert np.sqrt(np.nanmean(err[settled] ** 2)) < 2.0
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        rms = settled_rms(lambda: c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5}), finished,
+                          n=30, need=100)
+    assert rms < 2.0
     assert d.terminate(timeout_s=10.0) == 0
     assert d.output()["voltage_v"] == 0.0
