@@ -17,7 +17,7 @@ from piezod.client import Client
 from piezod.model.params import NormalizedParams
 from piezod.model.profile import load_profile, write_profile
 
-from .test_calibrate import settled_rms
+from .tracking import settled_rms
 
 STEP_S = 8.0  # of loop time: the first run ends well before it, even on a busy machine
 # a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
@@ -55,6 +55,17 @@ def past_the_step(d, timeout_s=60.0):
         time.sleep(0.05)
 
 
+def tracking_rms(c, first) -> float:
+    """The settled error's RMS [nm] of the 0.5 s trapezoid: the run `first`, then as many more as a
+    busy machine takes to leave 200 samples 20 ticks after a missed one (tracking.settled_rms)."""
+    given = [first]
+
+    def run():
+        return given.pop() if given else c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+
+    return settled_rms(run, lambda res: None, n=20, need=200)
+
+
 def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_factory, tmp_path):
     twin = load_profile("sim-twin")
     store = tmp_path / "store"
@@ -85,7 +96,11 @@ def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_facto
         c.on_events(events.put)
         acc = c.calibrate(seed=1)
         while True:
-            ev = events.get(timeout=120)
+            try:
+                ev = events.get(timeout=120)
+            except queue.Empty:  # a nice-19 worker beside a busy machine: as long as status names it
+                assert (d.status()["calibration"] or {}).get("run_id") == acc["run_id"], "the calibration ended unheard"
+                continue
             if ev.get("run_id") == acc["run_id"] and ev["kind"].startswith("calibration_"):
                 break
         assert ev["kind"] == "calibration_done", ev
@@ -99,6 +114,10 @@ def test_a_drifted_actuator_is_reported_and_a_new_profile_clears_it(daemon_facto
         assert m3["model_rms_nm"] < 1.5 * SIGMA and d.status()["model_drift"] is None
         c.profile_use("twin-warm")  # the drifted device's exact profile: the reference figure
         past_the_step(d)
-        exact = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
-    assert settled_rms(calibrated) == pytest.approx(settled_rms(exact), rel=0.10)
+        exact_run = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.5})
+        exact = tracking_rms(c, exact_run)
+        c.profile_use(ev["name"])
+        past_the_step(d)
+        calibrated_rms = tracking_rms(c, calibrated)
+    assert calibrated_rms == pytest.approx(exact, rel=0.10)
     assert d.terminate(timeout_s=10.0) == 0
