@@ -1,5 +1,9 @@
-"""The panel's view of the daemons: one piezod.client.Client per axis, its status polled a few
-times a second, its telemetry decimated as it arrives, its events and runs kept. Nothing here
+"""The panel's view of the daemons: one piezod.client.Client per axis, its telemetry decimated as
+it arrives, its events and runs kept, its status polled once a second — five times a second while
+no telemetry comes (a daemon whose loop is down still answers), and at once after any event (a
+state change shows without waiting for the next poll). A daemon is answering while either its
+telemetry or its status answers are fresh: the telemetry that flows anyway is the liveness
+signal, so the panel asks a daemon for little more than a plain subscriber does. Nothing here
 sends a command on its own; commands go through ``Hub.command``/``Hub.run`` with the panel's
 own credential (the Client's session), so the daemon's access rules decide as for piezoctl."""
 
@@ -17,10 +21,12 @@ import zenoh
 from piezod.bus import keys
 from piezod.client import Client, ClientError
 
-POLL_S = 0.2  # status queries: 5 Hz
+POLL_S = 1.0  # status queries while telemetry flows: 1 Hz
+FAST_POLL_S = 0.2  # … and while it does not: 5 Hz
+TELEMETRY_STALE_S = 0.3  # no batch for this long: telemetry is not flowing (batches come every 10-100 ms)
 STATUS_TIMEOUT_S = 0.5  # a status query answered later than this counts as no answer
-DEAD_AFTER_S = 0.7  # no status answer for this long: the daemon is "not answering" (the page: within 1 s)
-RUNS_EVERY_S = 3.0  # the run index, refreshed (and at once after a run's end)
+DEAD_AFTER_S = 0.7  # neither telemetry nor a status answer for this long: "not answering" (the page: within 1 s)
+RUNS_EVERY_S = 30.0  # the run index, refreshed (and at once after a run's start or end)
 PLOT_HZ = 50.0  # decimation: 50 telemetry samples per second of loop time reach the browser (2 per 40 ms)
 PLOT_KEEP = 600  # points kept per axis (12 s at 50 Hz)
 EVENTS_KEEP = 20
@@ -35,6 +41,9 @@ class AxisView:
         self.lock = threading.Lock()
         self.status: dict | None = None
         self.last_ok = 0.0  # monotonic time of the last status answer
+        self.last_batch = 0.0  # monotonic time of the last telemetry batch
+        self.wake = threading.Event()  # an event came: poll the status now
+        self.live: dict = {}  # the last telemetry sample's position, setpoint, voltage (fresher than status)
         self.token = False  # its liveliness token is present
         self.error: str | None = None  # why the last status query failed
         self.points: deque[list] = deque(maxlen=PLOT_KEEP)  # [id, unix_s, pos, setpoint, err, volt]
@@ -47,19 +56,32 @@ class AxisView:
 
     def answering(self, now: float | None = None) -> bool:
         now = time.monotonic() if now is None else now
-        return self.last_ok > 0 and now - self.last_ok < DEAD_AFTER_S
+        return self.last_ok > 0 and now - max(self.last_ok, self.last_batch) < DEAD_AFTER_S
+
+    def telemetry_flows(self, now: float) -> bool:
+        return now - self.last_batch < TELEMETRY_STALE_S
+
+    def gone(self) -> None:
+        """Its liveliness token went: not answering now, not after the timeout."""
+        past = time.monotonic() - DEAD_AFTER_S
+        with self.lock:
+            self.last_ok = min(self.last_ok, past) if self.last_ok else 0.0
+            self.last_batch = min(self.last_batch, past)
 
     def on_batch(self, batch) -> None:
         """Decimate a telemetry batch (called on Zenoh's thread: cheap, never blocks long): per bucket
         of 2/PLOT_HZ of loop time, the samples at the lowest and the highest position (in time
         order), as a scope's peak detect does — a fast trapezoid is not aliased into a flat line."""
+        self.last_batch = time.monotonic()
         if not batch.n:
             return
         cols = batch.axis(batch.axes[0]) if batch.axes else batch.columns
         t = batch.columns["t_s"]
         pos = cols["position_nm"]
         bucket = 2.0 / PLOT_HZ
+        last = {k: _num(cols[k][-1]) for k in ("position_nm", "setpoint_nm", "voltage_v")}
         with self.lock:
+            self.live = last
             for i in _bucket_picks(t, pos, bucket):
                 self.points.append([self.next_id, float(batch.t0_unix + t[i]), _num(pos[i]),
                                     _num(cols["setpoint_nm"][i]), _num(cols["error_nm"][i]),
@@ -69,15 +91,20 @@ class AxisView:
     def on_event(self, ev: dict) -> None:
         with self.lock:
             self.events.append(ev)
+            if ev.get("kind") == "state" and self.status is not None and isinstance(ev.get("to"), str):
+                self.status = {**self.status, "state": ev["to"]}  # until the poll this wakes answers
             if isinstance(ev.get("fault"), dict):
                 self.last_fault = {**ev["fault"], "unix_s": ev.get("unix_s")}
             if ev.get("kind") in ("run_finished", "run_ended", "run_started"):
                 self.runs_due = 0.0
+        self.wake.set()
 
     def snapshot(self, since: int, now: float) -> dict:
         with self.lock:
             pts = [p for p in self.points if p[0] >= since] if since >= 0 else list(self.points)
             st = self.status
+            if st is not None and self.live and self.telemetry_flows(now):
+                st = {**st, **self.live}  # the numbers as of the last batch, not of the last poll
             return {"name": self.name, "answering": self.answering(now), "token": self.token,
                     "error": self.error, "since_ok_s": None if not self.last_ok else round(now - self.last_ok, 3),
                     "status": _trim(st) if st else None, "points": pts,
@@ -148,7 +175,7 @@ class Hub:
         if view is not None:
             view.token = present
             if not present:  # the daemon's session closed: no need to wait for the status timeout
-                view.last_ok = min(view.last_ok, time.monotonic() - DEAD_AFTER_S) if view.last_ok else 0.0
+                view.gone()
                 view.error = "its liveliness token is gone (the daemon stopped, or its session closed)"
 
     def add(self, name: str) -> AxisView:
@@ -189,7 +216,9 @@ class Hub:
                         runs = client.runs()
                         with view.lock:
                             view.runs = runs
-            self.stop_flag.wait(max(0.0, POLL_S - (time.monotonic() - t0)))
+            period = POLL_S if view.telemetry_flows(time.monotonic()) else FAST_POLL_S
+            view.wake.wait(max(0.0, period - (time.monotonic() - t0)))
+            view.wake.clear()
         client.close()
 
     def client(self, name: str) -> Client:
@@ -204,6 +233,8 @@ class Hub:
 
     def close(self) -> None:
         self.stop_flag.set()
+        for v in list(self.views.values()):
+            v.wake.set()
         for th in self.threads:
             th.join(timeout=2.0)
         with contextlib.suppress(Exception):

@@ -11,6 +11,9 @@ Entities (all scalars on the ``time`` [s, run time] and ``tick`` [the run's tick
 ``<axis>/voltage``           the voltage written [V]
 ``<axis>/hysteresis/z``      the observer's ẑ
 ``<axis>/hysteresis/loop``   one point (voltage [V], position [nm]) per tick: the hysteresis loop
+``<axis>/hysteresis/model``  the profile's prediction κx·v + κz·ẑ [nm] against the voltage [V]
+``<axis>/tracking/measured`` one point (setpoint [nm], position [nm]) per tick of a tracking run
+``<axis>/tracking/ideal``    the line position = setpoint over the setpoint's range so far (static)
 ``<axis>/loop/lateness_us``  how late each tick started [µs]
 ``<axis>/loop/compute_us``   each tick's duration [µs]
 ``<axis>/events``            text log: run started, finished, faults
@@ -39,6 +42,7 @@ import ctypes
 import errno
 import json
 import logging
+import math
 import queue
 import socket
 import threading
@@ -96,14 +100,23 @@ def loop_name(gain_nm_per_v: float | None) -> str:
     return LOOP_NAME if gain_nm_per_v is None else SCALED_LOOP_NAME
 
 
-def _loop_and_events(a: str, gain_nm_per_v: float | None) -> rrb.Vertical:
-    """A single axis's right column: the loop drawn whole with the profile's prediction, the events."""
-    return rrb.Vertical(
-        rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=[f"/{a}/hysteresis/loop", f"/{a}/hysteresis/model"],
-                          name=loop_name(gain_nm_per_v), time_ranges=whole_run()),
-        rrb.TextLogView(origin=f"/{a}/events", name="events"),
-        row_shares=[3, 1],
-    )
+TRACKING_NAME = ("tracking: position [nm] (up) vs setpoint [nm], early (blue) to late (red); "
+                 "the line position = setpoint that FL aims for (grey)")
+
+
+def _loop_and_events(a: str, gain_nm_per_v: float | None, tracking: bool = False) -> rrb.Vertical:
+    """A single axis's right column: the loop drawn whole with the profile's prediction; for a
+    tracking run the position against its setpoint beside the straight line FL aims for (open loop
+    the same plane shows the hysteresis left uncompensated); the events."""
+    views: list = [rrb.Spatial2DView(origin=f"/{a}/hysteresis",
+                                     contents=[f"/{a}/hysteresis/loop", f"/{a}/hysteresis/model"],
+                                     name=loop_name(gain_nm_per_v), time_ranges=whole_run())]
+    if tracking:
+        views.append(rrb.Spatial2DView(origin=f"/{a}/tracking",
+                                       contents=[f"/{a}/tracking/measured", f"/{a}/tracking/ideal"],
+                                       name=TRACKING_NAME, time_ranges=whole_run()))
+    views.append(rrb.TextLogView(origin=f"/{a}/events", name="events"))
+    return rrb.Vertical(*views, row_shares=[3, 3, 1] if tracking else [3, 1])
 
 
 def blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
@@ -119,7 +132,7 @@ def blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin=f"/{a}/hysteresis/z", name="hysteresis state z"),
                 rrb.TimeSeriesView(origin=f"/{a}/loop", name="loop timing [us]"),
             ),
-            _loop_and_events(a, gain_nm_per_v),
+            _loop_and_events(a, gain_nm_per_v, tracking=True),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
@@ -220,6 +233,10 @@ class RunRecorder:
             duration_s = float(spec["duration_s"])
         self.duration_s = duration_s or 10.0
         self.model = model if len(self.axes) == 1 else None
+        # a single axis's tracking run (not a calibration's voltage playback, whose setpoint is NaN):
+        # the setpoint's range so far [nm], over which the ideal line position = setpoint is drawn
+        self.tracking = len(self.axes) == 1 and spec.get("kind") != "calibration"
+        self._sp_range = (math.inf, -math.inf)
         self.t0_s = t0_s
         self.ticks = 0
         self.flush_timeout_s = flush_timeout_s
@@ -321,6 +338,8 @@ class RunRecorder:
             sub = [rr.TimeColumn("time", duration=t[ok]), rr.TimeColumn("tick", sequence=ticks[ok])]
             calls.append((f"{a}/hysteresis/loop", sub, rr.Points2D.columns(
                 positions=pts, colors=time_colours(t[ok], self.duration_s))))
+        if self.tracking:
+            self._tracking(calls, a, cols, pos, t, ticks)
         if self.model is not None:  # the profile's prediction of the reading from the voltage and ẑ
             v = np.asarray(cols["voltage_v"], dtype=np.float64)
             pred = self.model[0] * v + self.model[1] * np.asarray(cols["z"], dtype=np.float64)
@@ -330,6 +349,24 @@ class RunRecorder:
                                               rr.TimeColumn("tick", sequence=ticks[ok])]
                 calls.append((f"{a}/hysteresis/model", sub,
                               rr.Points2D.columns(positions=np.column_stack([v[ok], pred[ok]]))))
+
+    def _tracking(self, calls: list, a: str, cols: dict[str, np.ndarray], pos: np.ndarray, t: np.ndarray,
+                  ticks: np.ndarray) -> None:
+        """(setpoint, position) per tick, and the ideal line re-drawn (static) when the setpoint
+        leaves the range it covered so far."""
+        sp = np.asarray(cols["setpoint_nm"], dtype=np.float64)
+        ok = np.isfinite(sp) & np.isfinite(pos)
+        if not ok.any():
+            return
+        sub = [rr.TimeColumn("time", duration=t[ok]), rr.TimeColumn("tick", sequence=ticks[ok])]
+        calls.append((f"{a}/tracking/measured", sub, rr.Points2D.columns(
+            positions=np.column_stack([sp[ok], pos[ok]]), colors=time_colours(t[ok], self.duration_s))))
+        lo, hi = min(self._sp_range[0], float(sp[ok].min())), max(self._sp_range[1], float(sp[ok].max()))
+        if (lo, hi) != self._sp_range:
+            self._sp_range = (lo, hi)
+            pad = max(0.05 * (hi - lo), 1.0)  # a held setpoint still draws a short line
+            line = rr.LineStrips2D([[[lo - pad, lo - pad], [hi + pad, hi + pad]]], colors=[[150, 150, 150]])
+            self._both(lambda rec: rec.log(f"{a}/tracking/ideal", line, static=True))
 
     def _both(self, fn: Callable[[rr.RecordingStream], None]) -> None:
         """fn on the file's stream (its errors are the recording's), then queued for the live view."""
@@ -395,13 +432,36 @@ class RunRecorder:
         if self.live is not None:
             self.live.close()  # it finishes on its own thread: never waited for here
         if not self.wedged:
+            clean = err is None and self.failed is None  # a failure seen earlier was raised then
+            failure = self._disconnect()
+            if failure is not None and clean:
+                err = failure
+        if err is not None:
+            raise err
+
+    def _disconnect(self) -> RecordingError | None:
+        """Disconnect the file sink (it writes the footer), waiting at most ``flush_timeout_s``: on a
+        disk that filled since the last flush the sink's last write can block for ever (rerun-sdk
+        0.41: the daemon's run logger hung in it, so no later run was recorded or indexed). A sink
+        that does not finish in time is left to its thread and the stream abandoned (``_abandon``)."""
+        done = threading.Event()
+        failed: list[RuntimeError] = []
+
+        def disconnect() -> None:
             try:
                 self.rec.disconnect()
             except RuntimeError as exc:
-                if err is None and self.failed is None:
-                    err = self._fail(f"closing failed: {exc}")
-        if err is not None:
-            raise err
+                failed.append(exc)
+            finally:
+                done.set()
+
+        threading.Thread(target=disconnect, name=f"rrd-close-{self.path.stem}", daemon=True).start()
+        if not done.wait(self.flush_timeout_s):
+            free = disk_free_bytes(self.path.parent)
+            return self._fail(f"the file writer did not close the file in {self.flush_timeout_s:g} s; "
+                              f"{self.bytes_on_disk} bytes on disk" + (", disk full" if free < FULL_DISK_BYTES else ""),
+                              errno.ENOSPC if free < FULL_DISK_BYTES else errno.EIO, wedged=True)
+        return self._fail(f"closing failed: {failed[0]}") if failed else None
 
 
 def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint, axes: list[str],
@@ -424,6 +484,8 @@ def _header(rec: rr.RecordingStream, run_id: str, props: dict, bp: rrb.Blueprint
             scale = [gain_nm_per_v or 1.0, -1.0, 1.0]
             for entity in ("loop", "model"):
                 rec.log(f"{a}/hysteresis/{entity}", rr.Transform3D(scale=scale), static=True)
+            for entity in ("measured", "ideal"):  # position up, as in the loop view
+                rec.log(f"{a}/tracking/{entity}", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
     if len(axes) > 1:  # the stage's path: the setpoint grey under the measured path's time colours
         rec.log(f"{props['axis']}/path/setpoint", rr.Points2D.from_fields(colors=[[150, 150, 150]]), static=True)
         for entity in ("setpoint", "measured"):

@@ -79,6 +79,16 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     assert d.terminate(timeout_s=10.0) == 0
 
 
+def next_event(events: queue.Queue, d, run_id: str) -> dict:
+    """The next event; a silent minute is a busy machine (the calibration's nice-19 worker beside
+    CPU hogs takes minutes to start) as long as the daemon's status names the calibration."""
+    while True:
+        try:
+            return events.get(timeout=60)
+        except queue.Empty:
+            assert (d.status()["calibration"] or {}).get("run_id") == run_id, "the calibration ended unheard"
+
+
 def test_calibrate_refusals_and_cancel_leave_the_axis_safe(daemon_factory):
     d = daemon_factory(STARVED_OK)
     with Client(d.axis, connect=[d.endpoint]) as c:
@@ -102,7 +112,7 @@ def test_calibrate_refusals_and_cancel_leave_the_axis_safe(daemon_factory):
         acc = c.calibrate(points=200, cycles=1)
         got_iteration = threading.Event()
         while True:
-            ev = events.get(timeout=60)
+            ev = next_event(events, d, acc["run_id"])
             if ev.get("run_id") == acc["run_id"] and ev["kind"] == "calibration" and ev.get("iteration"):
                 got_iteration.set()
                 break

@@ -69,7 +69,7 @@ class RerunServer:
         """Ctrl-C: the server closes its file (with its footer)."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-            self.proc.wait(timeout=20)
+            self.proc.wait(timeout=90)  # beside a CPU hog and the other worker's tests: > 20 s once
         self.log.close()
 
     def kill(self) -> None:

@@ -59,6 +59,11 @@ def test_a_run_is_recorded_once_per_tick_with_properties_and_timelines(daemon_fa
     loop_tick, loop_pts = f.points[f"{a}/hysteresis/loop"]
     assert loop_tick.size == n
     np.testing.assert_array_equal(loop_pts[:, 0], res.telemetry["voltage_v"].astype(np.float32))
+    # the tracking plane: (setpoint, position) for every tick with a reading (the sim reads every tick)
+    trk_tick, trk = f.points[f"{a}/tracking/measured"]
+    np.testing.assert_array_equal(trk_tick, loop_tick)
+    np.testing.assert_array_equal(trk[:, 0], res.telemetry["setpoint_nm"].astype(np.float32))
+    np.testing.assert_array_equal(trk[:, 1], res.telemetry["position_nm"].astype(np.float32))
     assert any("started" in x for x in f.texts) and any("finished" in x for x in f.texts)
     entry = next(r for r in runs if r["run_id"] == res.run["run_id"])
     assert entry["outcome"].startswith("finished") and entry["ticks"] == n and entry["file"] == str(path)

@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import threading
 
 import numpy as np
 import pytest
@@ -145,3 +146,30 @@ def test_rerun_file_sink_on_a_full_disk(small_tmpfs):
     tick = read_run(path).scalars["x/position/setpoint"][0]
     np.testing.assert_array_equal(tick, np.arange(tick.size))
     assert tick.size >= out["flushed_ticks"]  # all that was flushed, and any complete message after
+
+
+def test_a_close_whose_sink_never_returns_gives_up_and_abandons_the_stream(tmp_path):
+    """The run logger's thread must never hang in a recording's close: on a disk that filled since
+    the last flush Rerun's file sink can block in its last write for ever (the daemon's logger hung
+    there, and no later run was indexed). Here the sink's disconnect blocks until the test ends."""
+    from piezod.runlog.recorder import _ABANDONED
+
+    rec = RunRecorder(tmp_path / "x-stuck.rrd", "x-stuck", "x", {}, 0.0, min_free_bytes=0, flush_timeout_s=0.2)
+    rec.write({k: np.zeros(10) for k in ("position_nm", "setpoint_nm", "error_nm", "voltage_v", "z",
+                                         "lateness_us", "compute_us")} | {"t_s": np.arange(10) * 1e-4})
+    release, entered = threading.Event(), threading.Event()
+
+    def stuck() -> None:  # a sink that never finishes (until the test lets it)
+        entered.set()
+        release.wait()
+
+    rec.rec.disconnect = stuck
+    try:
+        with pytest.raises(RecordingError, match="did not close the file in 0.2 s") as exc:
+            rec.close()
+        assert entered.is_set() and rec.closed and rec.wedged
+        assert exc.value.errno == errno.EIO  # tmp_path's disk is not full
+        assert any(s is rec.rec for s in _ABANDONED)  # never flushed again, not even at exit
+        rec.close()  # a second close does nothing
+    finally:
+        release.set()
