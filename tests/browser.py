@@ -34,8 +34,10 @@ def missing() -> str | None:
 
 
 @contextmanager
-def chromium(width: int = WINDOW[0], height: int = WINDOW[1]) -> Iterator:
-    """A headless Chromium (selenium.webdriver.Chrome), quit at the end whatever happens."""
+def chromium(width: int = WINDOW[0], height: int = WINDOW[1], webgl: bool = True) -> Iterator:
+    """A headless Chromium (selenium.webdriver.Chrome), quit at the end whatever happens. webgl
+    False: no GPU emulation at all (``--disable-gpu``: the page is rastered on the CPU, as a
+    browser without a usable GPU does) for pages that draw no WebGL, such as the panel's."""
     why = missing()
     if why:
         pytest.skip(why)
@@ -45,8 +47,9 @@ def chromium(width: int = WINDOW[0], height: int = WINDOW[1]) -> Iterator:
     profile = tempfile.mkdtemp(prefix="pzd-chromium-")
     opts = webdriver.ChromeOptions()
     opts.binary_location = shutil.which("chromium") or "chromium"
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
-                "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", f"--window-size={width},{height}",
+    gpu = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist") if webgl else \
+        ("--disable-gpu",)
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", *gpu, f"--window-size={width},{height}",
                 f"--user-data-dir={profile}", "--no-first-run", "--disable-extensions",
                 "--disable-background-networking", "--disable-component-update"):
         opts.add_argument(arg)

@@ -1,5 +1,5 @@
 """The panel's HTTP side (Starlette): the page, a Server-Sent Events stream of the daemons' state
-(5 Hz, decimated telemetry: only the points the page has not had), and the actions.
+(2 Hz, decimated telemetry: only the points the page has not had), and the actions.
 
 Every action is a POST with JSON and the header ``X-Piezod-Panel: 1``: a browser sends neither
 from another site's page without a CORS preflight, which this app never answers, so a foreign page
@@ -37,7 +37,7 @@ from piezod.client import ClientError
 from piezod.panel.hub import Hub
 
 STATIC = Path(__file__).parent / "static"
-PUSH_S = 0.2  # the page's updates: 5 Hz
+PUSH_S = 0.5  # the page's updates: 2 Hz
 KINDS = ("trapezoid", "square", "sine", "triangle")  # the standard trajectories the page offers
 COMMANDS = ("estop", "hold", "reset", "stop")
 HEADER = "x-piezod-panel"

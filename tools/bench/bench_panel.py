@@ -110,6 +110,21 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def group_cpu_s(pgid: int) -> float:
+    """CPU time so far [s] of the live processes of a process group (a browser and its helpers)."""
+    total = 0.0
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
 def missed(daemons: list[RunningDaemon]) -> list[int]:
     return [int(d.status()["loop"]["missed"]) for d in daemons]
 
@@ -117,7 +132,7 @@ def missed(daemons: list[RunningDaemon]) -> list[int]:
 def deadlines(daemons: list[RunningDaemon], log_dir: Path, window_s: float, rounds: int) -> dict[str, list]:
     """Per round: plain subscribers (no panel process), then a panel process with no page open,
     then the panel with a browser showing its page."""
-    out: dict[str, list] = {"plain": [], "panel_only": [], "panel": [], "panel_cpu": []}
+    out: dict[str, list] = {"plain": [], "panel_only": [], "panel": [], "panel_cpu": [], "browser_cpu": []}
     for _ in range(rounds):
         clients = [Client(d.axis, connect=[d.endpoint]) for d in daemons]
         got = [threading.Event() for _ in daemons]
@@ -136,18 +151,43 @@ def deadlines(daemons: list[RunningDaemon], log_dir: Path, window_s: float, roun
             m0 = missed(daemons)
             threading.Event().wait(window_s)
             out["panel_only"].append([b - a for a, b in zip(m0, missed(daemons), strict=True)])
-            with browser.chromium() as drv:
+            with browser.chromium(webgl=False) as drv:
                 drv.get(panel.url)
                 wait_for(lambda: drv.execute_script(
                     "return document.querySelectorAll('section.axis[data-answering=true]').length;") == len(daemons),
                     "the page shows every daemon", 60)
-                m0, c0 = missed(daemons), cpu_s(panel.proc.pid)
+                pgid = drv.service.process.pid  # chromedriver leads the browser's process group (tests/browser.py)
+                m0, c0, b0 = missed(daemons), cpu_s(panel.proc.pid), group_cpu_s(pgid)
                 threading.Event().wait(window_s)
                 out["panel"].append([b - a for a, b in zip(m0, missed(daemons), strict=True)])
                 out["panel_cpu"].append((cpu_s(panel.proc.pid) - c0) / window_s)
+                out["browser_cpu"].append((group_cpu_s(pgid) - b0) / window_s)
         finally:
             panel.close()
     return out
+
+
+def report(what: str, daemons: list[RunningDaemon], dl: dict[str, list], args) -> None:
+    print(f"missed deadlines per daemon over {args.window_s:g} s, {args.rounds} rounds interleaved; {what}:")
+    for k, label in (("plain", "plain subscriber"), ("panel_only", "panel, no page"),
+                     ("panel", "panel + browser page")):
+        print(f"  {label:22s} " + "; ".join(", ".join(str(x) for x in r) for r in dl[k]))
+    print(f"  the panel process's CPU while the page is open: "
+          f"{', '.join(f'{100 * x:.1f} %' for x in dl['panel_cpu'])} of one core; the browser's (every "
+          f"process of it): {', '.join(f'{100 * x:.1f} %' for x in dl['browser_cpu'])}")
+    per = {k: [statistics.mean(col) for col in zip(*dl[k], strict=True)] for k in ("plain", "panel_only", "panel")}
+
+    def ratio(q: float, p: float) -> str:
+        return f"{q / p:.2f}" if p else ("1.00" if q == 0 else "inf (plain 0)")
+
+    for i, d in enumerate(daemons):
+        p, q, r = per["plain"][i], per["panel_only"][i], per["panel"][i]
+        print(f"  daemon {i} ({d.axis}): per window plain {p:.1f}, panel without page {q:.1f}, with page {r:.1f}; "
+              f"ratios to plain {ratio(q, p)}, {ratio(r, p)}")
+    tot = {k: sum(per[k]) for k in per}
+    print(f"  all 3 daemons: plain {tot['plain']:.1f}, panel without page {tot['panel_only']:.1f}, with page "
+          f"{tot['panel']:.1f} per window; ratios {ratio(tot['panel_only'], tot['plain'])}, "
+          f"{ratio(tot['panel'], tot['plain'])}")
 
 
 def main() -> int:
@@ -157,6 +197,8 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--rate-hz", type=float, default=1000.0,
                     help="the daemons' loop rate (1 kHz: three loops and a browser share a 2-core machine)")
+    ap.add_argument("--priority", type=int, default=80,
+                    help="the loops' SCHED_FIFO priority for the deployed case (the example config's 80)")
     args = ap.parse_args()
     why = browser.missing()
     if why:
@@ -184,22 +226,17 @@ def main() -> int:
               f"{med['page'] / med['client']:.2f}; page median {'within' if med['page'] <= 50 else 'ABOVE'} 50 ms")
         panel.close()
         panel = None
-        dl = deadlines(daemons, log_dir, args.window_s, args.rounds)
-        print(f"missed deadlines per daemon over {args.window_s:g} s, {args.rounds} rounds interleaved:")
-        for k, label in (("plain", "plain subscriber"), ("panel_only", "panel, no page"),
-                         ("panel", "panel + browser page")):
-            print(f"  {label:22s} " + "; ".join(", ".join(str(x) for x in r) for r in dl[k]))
-        print(f"  the panel process's CPU while the page is open: "
-              f"{', '.join(f'{100 * x:.1f} %' for x in dl['panel_cpu'])} of one core")
-        per = {k: [statistics.mean(col) for col in zip(*dl[k], strict=True)] for k in ("plain", "panel_only", "panel")}
-
-        def ratio(q: float, p: float) -> str:
-            return f"{q / p:.2f}" if p else ("1.00" if q == 0 else "inf (plain 0)")
-
-        for i, d in enumerate(daemons):
-            p, q, r = per["plain"][i], per["panel_only"][i], per["panel"][i]
-            print(f"  daemon {i} ({d.axis}): per window plain {p:.1f}, panel without page {q:.1f}, with page {r:.1f}; "
-                  f"ratios to plain {ratio(q, p)}, {ratio(r, p)}")
+        for d in daemons:
+            d.close()
+        daemons = []
+        for priority, what in ((args.priority, f"as deployed: the loops at SCHED_FIFO {args.priority} "
+                                               "(tools/config/axis-example.yaml)"),
+                               (0, "no real-time priority (a PC without the unit's LimitRTPRIO)")):
+            daemons = [RunningDaemon(dict(cfg, realtime={"priority": priority})) for _ in range(3)]
+            report(what, daemons, deadlines(daemons, log_dir, args.window_s, args.rounds), args)
+            for d in daemons:
+                d.close()
+            daemons = []
         return 0
     finally:
         if panel is not None:

@@ -1,4 +1,4 @@
-// piezod panel: one EventSource for the daemons' state (5 Hz), fetch() POSTs for the actions.
+// piezod panel: one EventSource for the daemons' state (2 Hz), fetch() POSTs for the actions.
 // No library: the plot is a canvas. docs/panel.md.
 "use strict";
 const PARAMS = {
@@ -9,7 +9,7 @@ const PARAMS = {
   triangle: {low_nm: -100, high_nm: 100, period_s: 1, duration_s: 5},
 };
 const WINDOW_S = 10;          // the plot's span
-const SERVER_DEAD_MS = 1000;  // no update for this long: the panel's server is not answering
+const SERVER_DEAD_MS = 1500;  // no update for this long (three pushes): the panel's server is not answering
 const axes = {};              // name -> {el, points: [], last}
 let lastMsg = 0;
 window.panelLog = [];         // [what, performance.now()] for the benchmark
