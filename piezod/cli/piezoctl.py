@@ -193,8 +193,11 @@ def cmd_replay(c, args) -> int:
         known = ", ".join(r["run_id"] for r in runs[-5:]) or "none"
         print(f"piezoctl replay: no recording for run {args.run_id!r}; latest runs: {known}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    from piezod.runlog.disk import fit_path
     from piezod.runlog.repair import rerun_cli
 
+    # a calibration run's fitted model, in its companion file: the same recording in the viewer
+    files = [entry["file"]] + ([str(fit_path(entry["file"]))] if fit_path(entry["file"]).is_file() else [])
     # the binary itself, not its Python wrapper (which would start it as a child of its own): exec'd,
     # it keeps this process's death signal, so a viewer started by a panel or a test dies with it
     rerun = rerun_cli()
@@ -205,20 +208,20 @@ def cmd_replay(c, args) -> int:
     if args.grpc_port != GRPC_PORT:
         web += ["--port", str(args.grpc_port)]
     if args.print:
-        print(f"rerun {' '.join(web) + ' ' if args.web else ''}{entry['file']}")
+        print(f"rerun {' '.join(web) + ' ' if args.web else ''}{' '.join(files)}")
         return EXIT_OK
     if args.web:  # the browser viewer, on this host only: forward its port to look from another PC
         print(f"piezoctl replay: the web viewer of {entry['file']} on http://127.0.0.1:{args.web_port}"
               f"/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{args.grpc_port}%2Fproxy (Ctrl-C ends it)",
               file=sys.stderr, flush=True)
-        os.execvp(exe, [exe, *web, entry["file"]])
+        os.execvp(exe, [exe, *web, *files])
     if not has_display():
         print(f"piezoctl replay: no display is available here (neither DISPLAY nor WAYLAND_DISPLAY is set), so the "
               f"Rerun viewer cannot open a window. Use --web for the browser viewer on http://127.0.0.1:9090, or "
               f"--print for the command to run where there is a display (with the file: {entry['file']})",
               file=sys.stderr)
         return EXIT_BAD_INPUT
-    os.execvp(exe, [exe, entry["file"]])
+    os.execvp(exe, [exe, *files])
     return EXIT_FAILED
 
 

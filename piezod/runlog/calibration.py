@@ -39,6 +39,24 @@ def settled(data, hold: int):
                                settings={**data.settings, "samples": int(keep.size), "hold_ticks": hold})
 
 
+def _fitted_file(data, profile, run_id: str, axis: str) -> str | None:
+    """The fitted model's loop beside the run's recording (``piezod.runlog.recorder.write_fitted``:
+    the model's rate-independent output at each held sample's voltage, from z = 0 as the
+    identification starts it); None, with the reason logged, when it cannot be written (a full
+    disk): the calibration's result does not depend on it."""
+    import logging
+
+    from piezod.model.simulate import simulate
+    from piezod.runlog.recorder import write_fitted
+
+    try:
+        fitted = simulate(profile.params, data.voltage_v).y_nm
+        return str(write_fitted(data.path, run_id, axis, data.voltage_v, fitted))
+    except Exception as exc:  # noqa: BLE001 - a picture for the replay, never the calibration's failure
+        logging.getLogger("piezod.calibration").error("run %s: the fitted model's recording: %s", run_id, exc)
+        return None
+
+
 def identify_run(runs_dir: str, axis: str, run_id: str, hold: int, settings: dict, store_dir: str, conn,
                  avoid_cpu: int | None = None) -> None:
     """The worker process's body (module docstring); sends its result on conn and returns. It runs
@@ -86,7 +104,8 @@ def _identify(runs_dir, axis, run_id, hold, settings, store_dir, conn):
     check = check_profile(profile)
     doc = {"run_id": run_id, "csv": str(csv), "fit": ident.fit, "fit_ok": ident.fit_ok,
            "class": ident.stability.bw_class, "bibo_stable": check.ok, "verdict": check.verdict,
-           "normalized": ident.normalized.as_dict(), "wall_s": ident.wall_s}
+           "normalized": ident.normalized.as_dict(), "wall_s": ident.wall_s,
+           "fit_file": _fitted_file(data, profile, run_id, axis)}
     store = ProfileStore(store_dir)
     header = f"# identified by piezoctl calibrate from run {run_id}; see provenance\n"
     if check.ok and ident.fit_ok:

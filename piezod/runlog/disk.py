@@ -69,3 +69,9 @@ class DiskGuard:
     def check(self) -> None:
         if not self.ok():
             raise RecordingError(self.path, f"recording refused: {self.why()}", _errno.ENOSPC)
+
+
+def fit_path(rrd: str | Path) -> Path:
+    """A calibration run's companion recording of its fitted model (``piezod.runlog.recorder
+    .write_fitted``): ``<run_id>.fit.rrd`` beside ``<run_id>.rrd``."""
+    return Path(rrd).with_suffix(".fit.rrd")

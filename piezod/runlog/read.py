@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from rerun.chunk import RrdReader
@@ -20,6 +20,7 @@ class RunFile:
     points: dict[str, tuple[np.ndarray, np.ndarray]]  # entity → (tick, (n, 2) positions)
     texts: list[str]
     timelines: set[str]
+    static_points: dict[str, np.ndarray] = field(default_factory=dict)  # entity → (n, 2): logged static
 
 
 def read_run(path) -> RunFile:
@@ -33,6 +34,7 @@ def read_run(path) -> RunFile:
     props: dict = {}
     scal: dict[str, list] = {}
     pts: dict[str, list] = {}
+    static_pts: dict[str, np.ndarray] = {}
     texts: list[str] = []
     timelines: set[str] = set()
     for ch in reader.stream():
@@ -53,6 +55,10 @@ def read_run(path) -> RunFile:
             tick = np.asarray(rb.column(names.index("tick")).to_numpy(), dtype=np.int64)
             t = rb.column(names.index("time")).cast("int64").to_numpy() * 1e-9
             scal.setdefault(path_, []).append((tick, t, vals))
+        elif "Points2D:positions" in names and "tick" not in names:
+            rows = rb.column(names.index("Points2D:positions")).to_pylist()
+            if rows and rows[-1]:  # the last static write wins
+                static_pts[path_] = np.array(rows[-1], dtype=float)
         elif "Points2D:positions" in names:
             tick = np.asarray(rb.column(names.index("tick")).to_numpy(), dtype=np.int64)
             pos = np.array([p[0] for p in rb.column(names.index("Points2D:positions")).to_pylist()], dtype=float)
@@ -71,4 +77,4 @@ def read_run(path) -> RunFile:
         order = np.argsort(tick, kind="stable")
         points[k] = (tick[order], np.concatenate([p[1] for p in parts])[order])
     return RunFile(recording_id=store.recording_id, application_id=store.application_id, properties=props,
-                   scalars=scalars, points=points, texts=texts, timelines=timelines)
+                   scalars=scalars, points=points, texts=texts, timelines=timelines, static_points=static_pts)

@@ -43,6 +43,7 @@ import errno
 import json
 import logging
 import math
+import os
 import queue
 import socket
 import threading
@@ -56,7 +57,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from piezod import __version__
-from piezod.runlog.disk import DiskGuard, RecordingError, disk_free_bytes
+from piezod.runlog.disk import DiskGuard, RecordingError, disk_free_bytes, fit_path
 
 FLUSH_TIMEOUT_S = 2.0  # a flush of 1 s of 10 kHz samples (~2 MB) takes milliseconds
 RECORDER_MIN_FREE_BYTES = 16_000_000  # the recorder's own last line; the logger stops at rerun.min_free_mb
@@ -96,6 +97,34 @@ SCALED_LOOP_NAME = ("hysteresis loop: position [nm] (up) vs voltage [V] (drawn k
                     "early (blue) to late (red); the profile's (grey)")
 
 
+FITTED_ENTITY = "hysteresis/loop/fitted"  # under the loop: drawn with its transform (the view's k nm/V)
+
+
+def write_fitted(rrd: str | Path, run_id: str, axis: str, voltage_v: np.ndarray, fitted_nm: np.ndarray) -> Path:
+    """Write the fitted model's loop of a calibration run beside its recording (``fit_path``): the
+    same application and recording id, so that Rerun's viewer, given both files (``piezoctl
+    replay`` passes both), shows one recording — the fitted model (static points (voltage [V],
+    predicted position [nm]) at each held sample, ``<axis>/hysteresis/loop/fitted``) over the loop
+    the excitation traced. Written to a temporary name and renamed: a viewer never loads half a
+    file. The run's own recording is closed and never touched again."""
+    path = fit_path(rrd)
+    part = path.with_name(path.name + ".part")
+    pts = np.column_stack([np.asarray(voltage_v, dtype=np.float64), np.asarray(fitted_nm, dtype=np.float64)])
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    rec = rr.RecordingStream("piezod", recording_id=run_id)
+    try:
+        rec.set_sinks(rr.FileSink(str(part)))
+        rec.log(f"{axis}/{FITTED_ENTITY}", rr.Points2D(pts, colors=[[0, 0, 0]], radii=rr.Radius.ui_points(1.5)),
+                static=True)
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        rec.disconnect()
+    except RuntimeError as exc:
+        part.unlink(missing_ok=True)
+        raise RecordingError(path, f"the fitted model's recording was not written: {exc}", errno.EIO) from exc
+    os.replace(part, path)
+    return path
+
+
 def loop_name(gain_nm_per_v: float | None) -> str:
     return LOOP_NAME if gain_nm_per_v is None else SCALED_LOOP_NAME
 
@@ -104,13 +133,22 @@ TRACKING_NAME = ("tracking: position [nm] (up) vs setpoint [nm], early (blue) to
                  "the line position = setpoint that FL aims for (grey)")
 
 
-def _loop_and_events(a: str, gain_nm_per_v: float | None, tracking: bool = False) -> rrb.Vertical:
-    """A single axis's right column: the loop drawn whole with the profile's prediction; for a
+CALIBRATION_LOOP_NAME = ("loop traced by the excitation: position [nm] (up) vs voltage [V], early (blue) to late "
+                         "(red); the profile in use (grey); the fitted model (black), once identified")
+
+
+def _loop_and_events(a: str, gain_nm_per_v: float | None, tracking: bool = False,
+                     calibration: bool = False) -> rrb.Vertical:
+    """A single axis's right column: the loop drawn whole with the profile's prediction (a
+    calibration's also with the fitted model's, from its companion file ``fit_path``); for a
     tracking run the position against its setpoint beside the straight line FL aims for (open loop
     the same plane shows the hysteresis left uncompensated); the events."""
-    views: list = [rrb.Spatial2DView(origin=f"/{a}/hysteresis",
-                                     contents=[f"/{a}/hysteresis/loop", f"/{a}/hysteresis/model"],
-                                     name=loop_name(gain_nm_per_v), time_ranges=whole_run())]
+    contents = [f"/{a}/hysteresis/loop", f"/{a}/hysteresis/model"]
+    if calibration:
+        contents.append(f"/{a}/{FITTED_ENTITY}")
+    views: list = [rrb.Spatial2DView(origin=f"/{a}/hysteresis", contents=contents,
+                                     name=CALIBRATION_LOOP_NAME if calibration else loop_name(gain_nm_per_v),
+                                     time_ranges=whole_run())]
     if tracking:
         views.append(rrb.Spatial2DView(origin=f"/{a}/tracking",
                                        contents=[f"/{a}/tracking/measured", f"/{a}/tracking/ideal"],
@@ -150,7 +188,7 @@ def calibration_blueprint(axis: str, gain_nm_per_v: float | None = None) -> rrb.
                 rrb.TimeSeriesView(origin=f"/{a}/position/measured", name="the plate's answer: position [nm]"),
                 rrb.TimeSeriesView(origin=f"/{a}/hysteresis/z", name="hysteresis state z"),
             ),
-            _loop_and_events(a, gain_nm_per_v),
+            _loop_and_events(a, gain_nm_per_v, calibration=True),
             column_shares=[1, 1],
         ),
         collapse_panels=True,

@@ -12,6 +12,7 @@ why.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -19,7 +20,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from piezod.runlog.disk import RecordingError
+from piezod.runlog.disk import RecordingError, fit_path
 from piezod.runlog.index import RunIndex
 from piezod.runlog.repair import has_footer
 
@@ -116,6 +117,8 @@ def apply_retention(index: RunIndex, max_total_bytes: int | None = DEFAULT_MAX_T
             except OSError as exc:
                 log.error("retention: %s not deleted: %s", files[rid], exc.strerror)
                 return
+            with contextlib.suppress(OSError):  # a calibration's fitted model goes with its recording
+                os.unlink(fit_path(files[rid]))
         total -= sizes[rid]
         deleted.append(rid)
         try:

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from piezod.cli import piezoctl
+from piezod.runlog.disk import fit_path
 from piezod.runlog.index import RunIndex
 from piezod.testing import tied_run
 
@@ -82,6 +83,17 @@ def test_replay_on_a_headless_machine_says_so_and_offers_web_and_print(tmp_path)
     p = tied_run([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--print", "--web"],
                  env=env, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and p.stdout.startswith("rerun --serve-web --bind 127.0.0.1 ")
+
+
+def test_replay_of_a_calibration_gives_the_viewer_its_fitted_model_too(tmp_path):
+    run_id = recorded_run(tmp_path)
+    rrd = RunIndex(tmp_path / "runs", "x").rrd_path(run_id)
+    cmd = [str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--print"]
+    alone = tied_run(cmd, capture_output=True, text=True, timeout=60)
+    assert alone.returncode == 0 and alone.stdout.split() == ["rerun", str(rrd)]
+    fit_path(rrd).write_bytes(b"")  # the identification wrote the companion file
+    both = tied_run(cmd, capture_output=True, text=True, timeout=60)
+    assert both.returncode == 0 and both.stdout.split() == ["rerun", str(rrd), str(fit_path(rrd))]
 
 
 def test_replay_of_an_unknown_run_lists_the_latest(tmp_path):

@@ -16,7 +16,10 @@ import numpy as np
 import pytest
 
 from piezod.client import Client, ClientError
+from piezod.identify.data import read_csv
 from piezod.model.profile import load_profile, write_profile
+from piezod.runlog.disk import fit_path
+from piezod.runlog.read import read_run
 from piezod.testing import tied_run
 
 from .tracking import settled_rms
@@ -55,6 +58,16 @@ def test_calibrate_through_the_daemon_then_use_the_profile(daemon_factory, tmp_p
     for k in ("rho", "sigma", "kappa_x", "kappa_w"):
         assert done["normalized"][k] == pytest.approx(truth[k], rel=0.01), k
     assert Path(done["csv"]).is_file() and (store / f"{done['name']}.yaml").is_file()
+    # the fitted model's loop beside the recording, the same recording for the viewer: at each held
+    # sample's voltage, the model's output, which leaves the data the fit's own rms
+    assert done["fit_file"] == str(fit_path(Path(done["csv"]).with_suffix(".rrd")))
+    fitted = read_run(done["fit_file"])
+    assert fitted.recording_id == done["run_id"] and fitted.application_id == "piezod"
+    pts = fitted.static_points[f"{d.axis}/hysteresis/loop/fitted"]
+    data = read_csv(done["csv"])
+    np.testing.assert_allclose(pts[:, 0], data.voltage_v, rtol=1e-6)  # float32 in the file
+    resid = pts[:, 1] - data.displacement_nm
+    assert np.sqrt(np.mean(resid**2)) == pytest.approx(done["fit"]["rmse_nm"], rel=0.25)
     stored = load_profile(store / f"{done['name']}.yaml")
     lab = load_profile("lab-plate").dynamics  # the rig's lag and latency, kept from the profile in use
     assert (stored.dynamics.lag_s, stored.dynamics.delay_s) == (lab.lag_s, lab.delay_s)

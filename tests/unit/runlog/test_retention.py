@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from piezod.runlog.disk import fit_path
 from piezod.runlog.index import RunIndex
 from piezod.runlog.repair import FOOTER_MAGIC, has_footer
 from piezod.runlog.retention import DEFAULT_MAX_AGE_S, DEFAULT_MAX_TOTAL_BYTES, RetentionPolicy, apply_retention
@@ -113,3 +114,12 @@ def test_files_already_gone_and_bad_limits(tmp_path):
         apply_retention(index, -1, None)
     with pytest.raises(ValueError, match="max_age_s"):
         apply_retention(index, None, -1.0)
+
+
+def test_a_calibrations_fitted_model_goes_with_its_recording(tmp_path):
+    index = make_runs(tmp_path, [1] * 4, [4, 3, 2, 1])
+    for rid in ("x-0", "x-3"):  # two calibration runs: their fitted models beside them
+        fit_path(index.rrd_path(rid)).write_bytes(b"fit")
+    gone = apply_retention(index, 2.5 * MB, None, keep=set(), keep_newest=1, now_unix=NOW)
+    assert gone == ["x-0", "x-1"]
+    assert not fit_path(index.rrd_path("x-0")).exists() and fit_path(index.rrd_path("x-3")).exists()
