@@ -25,6 +25,7 @@ import pytest
 
 from piezod.client import Client
 from piezod.runlog import recorder
+from piezod.runlog.disk import fit_path
 from piezod.runlog.index import RunIndex
 from piezod.testing import tied_popen
 
@@ -114,9 +115,19 @@ def serve(runs_dir: Path, axis: str, run_id: str):
     return proc, f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
 
 
-def check_viewer(runs_dir: Path, axis: str, run_id: str, bp, shot_name: str, tmp_path: Path) -> None:
+def black(img: np.ndarray, box) -> int:
+    """Near-black pixels inside a view (below its title bar): the fitted model's points (the loop
+    view draws nothing else that dark: 0 such pixels before the fit was drawn)."""
+    x0, y0, x1, y1 = (int(round(v)) for v in box)
+    px = img[y0 + TITLE_PX:y1 - MARGIN_PX, x0 + MARGIN_PX:x1 - MARGIN_PX, :3].astype(np.int32)
+    return int((px.max(axis=2) <= 40).sum())
+
+
+def check_viewer(runs_dir: Path, axis: str, run_id: str, bp, shot_name: str, tmp_path: Path,
+                 black_in: str | None = None) -> None:
     """Serve the run, open it in Chromium, poll screenshots until every view of ``bp`` has drawn
-    (and the picture has stopped changing), else fail naming the views that stayed empty."""
+    (and the picture has stopped changing), else fail naming the views that stayed empty.
+    black_in: the name of a view that must also show the fitted model (``black``)."""
     from PIL import Image
     from selenium.common.exceptions import WebDriverException
 
@@ -138,6 +149,9 @@ def check_viewer(runs_dir: Path, axis: str, run_id: str, bp, shot_name: str, tmp
                 views = view_rects(bp.root_container, (0.0, TOP_BAR_PX, float(w), float(h - TIME_PANEL_PX)))
                 got = {name: (drawn(img, cls, box), needed(cls, box)) for name, cls, box in views}
                 empty = {n: g for n, g in got.items() if g[0] < g[1]}
+                for name, _, box in views:
+                    if name == black_in and (k := black(img, box)) < 150:
+                        empty[f"{name}: the fitted model (black)"] = (k, 150)
                 stable = last is not None and np.array_equal(last, img)
                 if (not empty and stable) or time.monotonic() > deadline:
                     break
@@ -179,8 +193,13 @@ def test_a_calibration_run_shows_its_excitation(daemon_factory, tmp_path):
     with Client(d.axis, connect=[d.endpoint]) as c:
         run_id = c.calibrate(cycles=1, points=500, rate_hz=2000.0, seed=0)["run_id"]
     runs = d.dir / "runs"
-    wait_recorded(runs, d.axis, run_id)
-    check_viewer(runs, d.axis, run_id, recorder.calibration_blueprint(d.axis), "replay-calibration.png", tmp_path)
+    entry = wait_recorded(runs, d.axis, run_id)
+    # identified: the fitted model's companion file, which piezoctl replay hands the viewer too
+    done = d.wait_event(lambda e: e.get("run_id") == run_id and e["kind"] in ("calibration_done",
+                                                                            "calibration_rejected"), 600)
+    assert done.get("fit_file") == str(fit_path(entry["file"])), done
+    bp = recorder.calibration_blueprint(d.axis)
+    check_viewer(runs, d.axis, run_id, bp, "replay-calibration.png", tmp_path, black_in=recorder.CALIBRATION_LOOP_NAME)
 
 
 @pytest.fixture(autouse=True)
