@@ -187,6 +187,9 @@ class RunRecorder:
         try:
             self.rec.set_sinks(rr.FileSink(str(self.path)))
             self._both(lambda rec: _header(rec, run_id, props, bp, self.axes, gain))
+            # the properties on disk before any sample: a run killed in its first second still says
+            # what it was (a kill -9 beside a CPU hog once left 5 000 ticks in a file without them)
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
         except RuntimeError as exc:  # the sink could not write the recording's first messages
             if self.live is not None:
                 self.live.close()

@@ -27,7 +27,7 @@ from piezod.client import Client
 from piezod.runlog import recorder
 from piezod.runlog.read import read_run
 from piezod.runlog.recorder import RunRecorder
-from piezod.runlog.repair import rerun_cli
+from piezod.runlog.repair import repair_rrd, rerun_cli
 from piezod.runtime.ring import COLUMNS
 from piezod.testing import tied_popen
 
@@ -66,10 +66,18 @@ class RerunServer:
         return f"rerun+http://127.0.0.1:{self.port}/proxy"
 
     def stop(self) -> None:
-        """Ctrl-C: the server closes its file (with its footer)."""
+        """Ctrl-C: the server closes its file (with its footer). Beside a CPU hog it once ignored
+        the Ctrl-C for more than 90 s (nothing in its log): then it is killed — the tests read its
+        file as it is (repaired: the complete messages before the kill), after waiting for its
+        last tick."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
-            self.proc.wait(timeout=90)  # beside a CPU hog and the other worker's tests: > 20 s once
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=20)
+                repair_rrd(self.save, min_free_after_bytes=0)  # a message cut by the kill: the complete ones
         self.log.close()
 
     def kill(self) -> None:
