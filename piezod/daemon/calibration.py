@@ -147,6 +147,11 @@ class CalibrationService:
         self.events.publish({"kind": kind, "run_id": run_id, "unix_s": time.time(), **doc})
 
     def _end(self, run_id: str, kind: str, text: str, /, **doc) -> None:
+        """The calibration's end: out of the status first, then the event — a client that reads
+        status on the event must not see it still in progress (a test once did)."""
+        with self._lock:
+            if self._current is not None and self._current["run_id"] == run_id:
+                self._current = None
         self._event(run_id, kind, **{**doc, "text": f"calibration {run_id}: {text}"})
 
     def _follow(self, run_id: str, hold: int, settings: dict) -> None:
@@ -160,7 +165,8 @@ class CalibrationService:
                 if self._current is not None and self._current["run_id"] == run_id:
                     self._current = None
                 self._logged.pop(run_id, None)
-                self._worker = None
+                if self._current is None:  # not a calibration started since this one's end
+                    self._worker = None
 
     def _collect_then_identify(self, run_id: str, hold: int, settings: dict) -> None:
         from piezod.runlog.calibration import identify_run
