@@ -17,56 +17,12 @@ from pathlib import Path
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
+from piezod.cli._report import fmt, json_safe, print_check, print_identification
 from piezod.driver import Driver, DriverConfigError, DriverNotFoundError, UnsupportedError, create_driver
 from piezod.errors import ProfileError
 from piezod.model.check import ProfileCheck, check_profile
 from piezod.model.profile import load_profile
 from piezod.yamlfile import YamlFileError, load_mapping
-
-
-def _fmt(v: float | None, unit: str = "") -> str:
-    if v is None:
-        return "-"
-    return f"{v:.6g}{(' ' + unit) if unit else ''}"
-
-
-def _print_check(c: ProfileCheck) -> None:
-    s, p = c.stability, c.profile
-    lo, hi = p.voltage_range_v
-    print(f"{p.path} ({p.name})")
-    print(f"  class       {s.bw_class or 'none'}")
-    print(f"  z0, z1      {_fmt(s.z0)}, {_fmt(s.z1)}")
-    print(f"  Omega       {s.omega_text}")
-    print(f"  bound |z|   {_fmt(s.bound)}   from z(0) = {s.z_init:g}")
-    if c.loop is not None:
-        lp = c.loop
-        y_lo, y_hi = lp.reach_nm
-        print(f"  hysteresis  {100 * lp.ratio:.3g} % (loop width {lp.width_nm:.6g} nm over a "
-              f"{lp.range_nm:.6g} nm range)")
-        print(f"  reach       {y_lo:.6g} .. {y_hi:.6g} nm over {lo:g} .. {hi:g} V")
-    else:
-        print(f"  hysteresis  - (z escapes at x = {_fmt(c.escape_voltage_v, 'V')})")
-    dyn = c.dynamics
-    for i, mode in enumerate(dyn["modes"]):
-        share = "" if len(dyn["modes"]) == 1 else f", residue {mode['residue']:.4g}"
-        label = "mode       " if len(dyn["modes"]) == 1 else f"mode {i + 1}     "
-        print(f"  {label} f_n = {mode['frequency_hz']:.6g} Hz, zeta = {mode['damping_ratio']:.4g}{share} "
-              f"(resonance x{mode['peak_gain']:.3g} at {mode['peak_hz']:.6g} Hz)")
-    if not dyn["modes"]:
-        print("  mode        none (static model)")
-    if dyn["modes"] or dyn["lag_s"] or dyn["delay_s"]:
-        print(f"  latency     {1e6 * dyn['delay_s']:.4g} us, lag {1e6 * dyn['lag_s']:.4g} us")
-    print(f"  verdict     {c.verdict}")
-
-
-def _json_safe(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return "inf" if obj > 0 else "-inf"
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -83,12 +39,12 @@ def cmd_check(args: argparse.Namespace) -> int:
             "errors": errors,
             "all_stable": not errors and all(c.ok for c in checks),
         }
-        print(json.dumps(_json_safe(doc), indent=2))
+        print(json.dumps(json_safe(doc), indent=2))
     else:
         for i, c in enumerate(checks):
             if i:
                 print()
-            _print_check(c)
+            print_check(c)
     for e in errors:
         print(f"piezocal check: error: {e}", file=sys.stderr)
     if errors:
@@ -163,10 +119,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     elif modes:
         b = analysis.base
         print(f"base mode    {b.frequency_hz / 1e3:.2f} kHz   {b.magnitude_nm:.4g} nm at "
-              f"{result.drive_amplitude_v:g} V   Q ~ {_fmt(b.q_estimate)}")
+              f"{result.drive_amplitude_v:g} V   Q ~ {fmt(b.q_estimate)}")
         for m in analysis.modes[1:]:
             print(f"other mode   {m.frequency_hz / 1e3:.2f} kHz   {m.magnitude_nm:.4g} nm   "
-                  f"Q ~ {_fmt(m.q_estimate)}")
+                  f"Q ~ {fmt(m.q_estimate)}")
     if not modes:
         print("piezocal sweep: no mode found in the scanned range", file=sys.stderr)
         return EXIT_FAILED
@@ -231,7 +187,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                       f"noise {noise:.3g} nm rms")
         doc["plot"] = args.plot
     if args.json:
-        print(json.dumps(_json_safe(doc), indent=2,
+        print(json.dumps(json_safe(doc), indent=2,
                          default=lambda o: o.item() if isinstance(o, np.generic) else str(o)))
     else:
         def nm(v):
@@ -366,10 +322,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
         rec.close()
         doc["rrd"] = args.rrd
     if args.json:
-        print(json.dumps(_json_safe({k: v for k, v in doc.items() if k != "history_rmse_nm"} |
+        print(json.dumps(json_safe({k: v for k, v in doc.items() if k != "history_rmse_nm"} |
                                     {"history_rmse_nm": doc.get("history_rmse_nm")}), indent=2))
     else:
-        _print_identification(args, ident)
+        print_identification(args, ident)
     if not ident.fit_ok:
         print(f"piezocal identify: the model leaves {rmse:.3g} nm rms, twice the data's noise ({noise:.3g} nm): "
               "the fit is poor", file=sys.stderr)
@@ -422,46 +378,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
           f"wrote {args.out}: {t.size} samples, {doc['model']} model, displacement "
           f"{doc['displacement_nm'][0]:.6g} .. {doc['displacement_nm'][1]:.6g} nm")
     return EXIT_OK
-
-
-def _print_identification(args: argparse.Namespace, ident) -> None:
-    q, rmse, ratio = ident.normalized, ident.rmse_nm, ident.hysteresis_ratio
-    st = ident.settings
-    print(f"\nidentified {args.out} in {ident.wall_s:.2f} s ({args.model} model, {args.space} space, "
-          f"{st['particles']} particles x {st['iters']})")
-    print(f"  fit          RMSE {rmse:.4g} nm, NRMSE {ident.nrmse:.3g}; noise floor in the data "
-          f"{ident.noise_floor_nm:.4g} nm")
-    if args.space != "paper":
-        print(f"  swarm        RMSE {ident.report['pso_rmse_nm']:.4g} nm; polished {rmse:.4g} nm")
-        print("  normalized   " + ", ".join(f"{k} = {v:.6g} (+-{100 * ident.std_errors.get(k, 0):.2g} %)"
-                                           for k, v in q.as_dict().items() if k in ident.std_errors or k == "n"))
-        if ident.weak:
-            print(f"  weakly identified by this excitation: {', '.join(ident.weak)}")
-    if ident.modes:
-        se, rep = ident.std_errors, ident.report
-        orders = ", ".join(f"{o['modes']}: {o['rmse_nm']:.4g} nm (BIC {o['bic']:.6g})" for o in rep["orders"])
-        print(f"  modes        {len(ident.modes)}, chosen by Schwarz's criterion over {orders}")
-        for i, m in enumerate(ident.modes):
-            print(f"  mode {i + 1}       f_n = {m.frequency_hz:.6g} Hz (+-{100 * se.get(f'f{i}', 0):.2g} %), "
-                  f"zeta = {m.damping_ratio:.6g} (+-{100 * se.get(f'zeta{i}', 0):.2g} %), residue {m.residue:.4g}; "
-                  f"{100 * rep['band_power_near_modes'][i]:.3g} % of the drive's power within an octave")
-        lag_note = " (insignificant, set to 0)" if rep["lag_dropped"] else ""
-        print(f"  latency      {1e6 * ident.delay_s:.4g} us (+-{1e6 * se.get('delay_s', 0):.2g}), "
-              f"lag {1e6 * (ident.lag_s or 0.0):.4g} us (+-{1e6 * se.get('lag_s', 0):.2g}){lag_note}")
-        print(f"  noise        {ident.noise_floor_nm:.4g} nm (second difference "
-              f"{rep['noise_estimates_nm']['second_difference']:.4g}, residual spectrum "
-              f"{rep['noise_estimates_nm']['residual_spectrum']:.4g})")
-        if rep["at_bound"]:
-            print(f"  at a search bound (range widened once): {', '.join(rep['at_bound'])}")
-        if len(rep["starts"]) > 1:
-            worst = max(((k, v) for k, v in rep["spread"].items() if not k.endswith("_s")), key=lambda kv: kv[1],
-                        default=("-", 0.0))
-            rmses = ", ".join(f"{s['rmse_nm']:.5g}" for s in rep["starts"])
-            print(f"  starts       {len(rep['starts'])}: RMSE {rmses} nm; largest spread {worst[0]} "
-                  f"{100 * worst[1]:.2g} %, latency {1e6 * rep['spread'].get('delay_s', 0):.2g} us")
-    print("  paper form   " + ", ".join(f"{k} = {v:.6g}" for k, v in ident.params.as_dict().items()))
-    bw_class = ident.stability.bw_class
-    print(f"  class        {bw_class}; hysteresis ratio {100 * ratio:.3g} %" if ratio else f"  class        {bw_class}")
 
 
 def build_parser() -> argparse.ArgumentParser:
