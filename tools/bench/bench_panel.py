@@ -194,7 +194,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--window-s", type=float, default=15.0)
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of each case (5: two rounds could not tell 2 missed ticks in 45 000 from noise)")
     ap.add_argument("--rate-hz", type=float, default=1000.0,
                     help="the daemons' loop rate (1 kHz: three loops and a browser share a 2-core machine)")
     ap.add_argument("--priority", type=int, default=80,

@@ -22,6 +22,12 @@ function h(tag, attrs = {}, ...kids) {
   for (const k of kids) e.append(k);
   return e;
 }
+// The page touches the DOM only where a value changed: every write, even of the same text, makes the
+// browser recompute style and repaint, and on a 2-core lab PC its CPU is the loops' (docs/panel.md).
+function setText(e, t) { if (e.textContent !== t) e.textContent = t; }
+function setData(e, k, v) { if (e.dataset[k] !== v) e.dataset[k] = v; }
+function setClass(e, c) { if (e.className !== c) e.className = c; }
+function setDisabled(list, d) { for (const b of list) if (b.disabled !== d) b.disabled = d; }
 const fmt = (v, d = 1, u = "") => (v === null || v === undefined || Number.isNaN(v)) ? "—" : `${Number(v).toFixed(d)}${u}`;
 
 async function post(url, body) {
@@ -97,10 +103,10 @@ function drawPlot(ax, nowUnix) {
   const W = c.width, H = c.height, top = H * 0.62;
   g.clearRect(0, 0, W, H);
   const pts = ax.points.filter((p) => p[1] >= nowUnix - WINDOW_S);
-  c.dataset.npoints = String(ax.points.length);
+  setData(c, "npoints", String(ax.points.length));
   const last = ax.points[ax.points.length - 1];
-  c.dataset.lastPosition = last ? String(last[2]) : "";
-  c.dataset.lastT = last ? String(last[1]) : "";
+  setData(c, "lastPosition", last ? String(last[2]) : "");
+  setData(c, "lastT", last ? String(last[1]) : "");
   if (!pts.length) return;
   const x = (t) => (t - (nowUnix - WINDOW_S)) / WINDOW_S * W;
   const strip = (i0, i1, y0, y1, cols) => {
@@ -146,46 +152,51 @@ function renderRuns(name, ax, runs) {
 function update(doc) {
   lastMsg = performance.now();
   const conn = document.getElementById("conn");
-  conn.className = "ok"; conn.textContent = "live";
+  setClass(conn, "ok"); setText(conn, "live");
   for (const [name, a] of Object.entries(doc.axes)) {
     if (!axes[name]) card(name);
     const ax = axes[name], el = ax.el, st = a.status || {};
+    const grew = a.points.length > 0;
     ax.points.push(...a.points);
     const cut = doc.unix_s - WINDOW_S - 1;
     while (ax.points.length && ax.points[0][1] < cut) ax.points.shift();
+    const was = el.className;
     el.classList.remove("stale");
     el.classList.toggle("dead", !a.answering);
-    el.dataset.answering = String(a.answering);
-    el.dataset.state = a.answering ? (st.state || "") : "not_answering";
-    el.querySelector(".banner").textContent = a.answering ? "" :
-      `piezod ${name} is not answering${a.since_ok_s !== null ? " (last answer " + a.since_ok_s.toFixed(1) + " s ago)" : ""}: ${a.error || ""} — the values below are its last, not live`;
-    for (const b of el.querySelectorAll("button.act, select.kind, input.param")) b.disabled = !a.answering;
-    const s = el.querySelector(".state"); s.textContent = st.state || "—"; s.className = `state live ${st.state || ""}`;
-    el.querySelector(".run").textContent = st.run ? `${st.run.run_id} (${st.run.tick}/${st.run.ticks})` : (st.armed ? `armed ${st.armed}` : "none");
-    el.querySelector(".position").textContent = fmt(st.position_nm, 2, " nm");
-    el.querySelector(".setpoint").textContent = fmt(st.setpoint_nm, 2, " nm");
-    el.querySelector(".voltage").textContent = fmt(st.voltage_v, 3, " V");
-    el.querySelector(".voltage").dataset.value = st.voltage_v === undefined ? "" : String(st.voltage_v);
-    el.querySelector(".missed").textContent = st.loop ? String(st.loop.missed) : "—";
-    el.querySelector(".profile").textContent = st.profile || "—";
+    setData(el, "answering", String(a.answering));
+    setData(el, "state", a.answering ? (st.state || "") : "not_answering");
+    const q = (sel) => el.querySelector(sel);
+    setText(q(".banner"), a.answering ? "" :
+      `piezod ${name} is not answering${a.since_ok_s !== null ? " (last answer " + a.since_ok_s.toFixed(1) + " s ago)" : ""}: ${a.error || ""} — the values below are its last, not live`);
+    setDisabled(el.querySelectorAll("button.act, select.kind, input.param"), !a.answering);
+    const s = q(".state"); setText(s, st.state || "—"); setClass(s, `state live ${st.state || ""}`);
+    setText(q(".run"), st.run ? `${st.run.run_id} (${st.run.tick}/${st.run.ticks})` : (st.armed ? `armed ${st.armed}` : "none"));
+    setText(q(".position"), fmt(st.position_nm, 2, " nm"));
+    setText(q(".setpoint"), fmt(st.setpoint_nm, 2, " nm"));
+    setText(q(".voltage"), fmt(st.voltage_v, 3, " V"));
+    setData(q(".voltage"), "value", st.voltage_v === undefined ? "" : String(st.voltage_v));
+    setText(q(".missed"), st.loop ? String(st.loop.missed) : "—");
+    setText(q(".profile"), st.profile || "—");
     const f = a.last_fault;
-    el.querySelector(".fault").textContent = f ? `${f.code}: ${f.text || ""}${st.fault ? "" : " (cleared)"}` : "none";
+    setText(q(".fault"), f ? `${f.code}: ${f.text || ""}${st.fault ? "" : " (cleared)"}` : "none");
     renderRuns(name, ax, a.runs || []);
-    drawPlot(ax, doc.unix_s);
+    // the plot scrolls with time: drawn when a point arrived or the card's look changed (an axis with
+    // no new telemetry keeps its last picture; its banner says why)
+    if (grew || was !== el.className || !ax.drawn) { drawPlot(ax, doc.unix_s); ax.drawn = true; }
   }
 }
 
 function watchdog() {
   if (performance.now() - lastMsg <= SERVER_DEAD_MS) return;
   const conn = document.getElementById("conn");
-  conn.className = "bad";
-  conn.textContent = lastMsg ? `panel server not answering (no update for ${((performance.now() - lastMsg) / 1000).toFixed(1)} s): nothing below is live` : "connecting…";
-  document.body.dataset.server = "dead";
+  setClass(conn, "bad");
+  setText(conn, lastMsg ? `panel server not answering (no update for ${((performance.now() - lastMsg) / 1000).toFixed(1)} s): nothing below is live` : "connecting…");
+  setData(document.body, "server", "dead");
   for (const [name, ax] of Object.entries(axes)) {
     ax.el.classList.add("stale");
-    ax.el.dataset.answering = "unknown";
-    ax.el.querySelector(".banner").textContent = `the panel server is not answering: ${name}'s values below are old, not live`;
-    for (const b of ax.el.querySelectorAll("button.act, select.kind, input.param")) b.disabled = true;
+    setData(ax.el, "answering", "unknown");
+    setText(ax.el.querySelector(".banner"), `the panel server is not answering: ${name}'s values below are old, not live`);
+    setDisabled(ax.el.querySelectorAll("button.act, select.kind, input.param"), true);
   }
 }
 
@@ -197,7 +208,7 @@ async function main() {
   } catch (e) { /* the stream's watchdog says the server is not answering */ }
   document.getElementById("estop-all").addEventListener("click", () => { for (const n of Object.keys(axes)) command(n, "estop"); });
   const es = new EventSource("/api/stream");
-  es.onmessage = (e) => { document.body.dataset.server = "live"; update(JSON.parse(e.data)); };
+  es.onmessage = (e) => { setData(document.body, "server", "live"); update(JSON.parse(e.data)); };
   setInterval(watchdog, 200);
 }
 main();
