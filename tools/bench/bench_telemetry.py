@@ -181,6 +181,7 @@ def live_runs(rounds: int, duration_s: float) -> None:
     faults: list = []
     rows: dict[str, list] = {"no viewer": [], "viewer up": [], "viewer killed mid-run": [], "viewer down": []}
     servers: list[subprocess.Popen] = []  # killed at the end whatever happens
+    stuck: list[str] = []  # viewers that ignored their Ctrl-C for 30 s and were killed
     try:
         with Client("live", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=10) as c:
             c.run_and_wait(spec)  # warm-up, not counted: the first run after the start pays for its caches
@@ -223,7 +224,12 @@ def live_runs(rounds: int, duration_s: float) -> None:
                     if srv is not None and srv.poll() is None:  # the viewer that stayed: Ctrl-C, once it has the run
                         _wait_logged(c, res.run["run_id"])
                         srv.send_signal(signal.SIGINT)
-                        srv.wait(timeout=30)
+                        try:
+                            srv.wait(timeout=30)
+                        except subprocess.TimeoutExpired:  # `rerun --save` has ignored its Ctrl-C for
+                            srv.kill()                     # minutes (tests/integration/test_live_view.py);
+                            srv.wait()                     # its file is not what this bench measures
+                            stuck.append(case)
                     entry = _wait_logged(c, res.run["run_id"])
                     rf = read_run(entry["file"])
                     tick = rf.scalars[f"{cfg.axis}/position/setpoint"][0]
@@ -250,7 +256,8 @@ def live_runs(rounds: int, duration_s: float) -> None:
               f"{statistics.median(r[5] for r in rs):>9g}{statistics.median(r[6] for r in rs):>9g}"
               f"{sum(r[2] for r in rs):>21}/{len(rs):<4}{1e3 * statistics.median(r[4] for r in rs):>15.0f}")
     print(f"ticks per run {rows['no viewer'][0][1]}; faults between runs (reset): "
-          f"{', '.join(f['code'] for f in faults) or 'none'}")
+          f"{', '.join(f['code'] for f in faults) or 'none'}; viewers killed after ignoring Ctrl-C for 30 s: "
+          f"{len(stuck)}")
 
 
 def _wait_logged(c, run_id: str, timeout_s: float = 30.0) -> dict:
