@@ -22,6 +22,7 @@ lines on stdin/stdout), run on a lab host or in the root namespace. Without netw
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import shutil
@@ -361,7 +362,12 @@ def main() -> None:
     if why is not None:
         print(f"bench_multihost: skipped, no network namespaces here: {why}")
         return
-    from conftest import Deployment, daemon_config
+    # by its path: netns puts tests/ first on sys.path, where another conftest.py is
+    spec = importlib.util.spec_from_file_location("multihost_conftest", ROOT / "tests" / "multihost" / "conftest.py")
+    assert spec is not None and spec.loader is not None
+    lab_conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lab_conftest)
+    Deployment, daemon_config = lab_conftest.Deployment, lab_conftest.daemon_config
 
     base = Path(tempfile.mkdtemp(prefix="pzmh-bench-"))
     lab = Lab()

@@ -50,11 +50,11 @@ import time
 import numpy as np
 
 from piezod.config import DaemonConfig, axis_configs
+from piezod.control.metrics import SETTLE_S
 from piezod.control.paths import stage_from_spec, validate_stage
 from piezod.daemon import APPROACH_MIN_NM, APPROACH_MIN_S, APPROACH_NM_PER_S
 from piezod.driver import create_driver
 from piezod.model.profile import load_profile
-from piezod.runlog.logger import SETTLE_S
 from piezod.runtime.clock import SteppedClock
 from piezod.runtime.engine import Engine, build_controller
 from piezod.runtime.link import CommandRecord, Link
