@@ -20,8 +20,8 @@ reading; on fast stretches the envelope's first-order lag is only an approximati
 modes, and a missed tick holds the drive for longer than the recursion knows — both would make
 an exact profile look drifted (measured on the sim plate's trapezoid: 0.97 nm over all ticks with
 the exact profile, against its 0.33 nm noise). A drift of the hysteresis shows on the holds as
-much as anywhere. ``Watch`` keeps the recursion's state across the logger's batches (scipy
-``lfilter`` with carried initial conditions), off the loop path. A profile with a mechanical mode
+much as anywhere. ``Watch`` keeps the recursion's state across the logger's batches (a compiled first-order
+recursion, ``first_order_into``), off the loop path. A profile with a mechanical mode
 is not watched (its prediction needs the mode's state as well).
 
 **The hysteresis width the data show**, against the profile's: the readings and the predictions
@@ -39,12 +39,24 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
-from scipy.signal import lfilter
 
 QUIET_TICKS = 10
 QUIET_NM = 0.5
 WIDTH_BINS = 32
+
+
+@nb.njit(cache=True)
+def first_order_into(a: float, e_prev: float, F: np.ndarray, out: np.ndarray) -> None:
+    """out[k] = e_k = a e_{k−1} + (1 − a) F_k, from e_{−1} = e_prev (the envelope's lag above).
+
+    Compiled (and cached on disk) rather than scipy.signal.lfilter: importing scipy.signal costs
+    the daemon's run logger ~0.5 s of its start, which a SIGTERM just after READY waited for."""
+    g = 1.0 - a
+    for k in range(F.shape[0]):
+        e_prev = g * F[k] + a * e_prev
+        out[k] = e_prev
 
 
 class Watch:
@@ -76,6 +88,7 @@ class Watch:
         self.v_lo, self.v_hi = profile.voltage_range_v
         self.bins = np.zeros((2, 3, WIDTH_BINS))  # [rising, falling] × [count, Σ reading, Σ prediction]
         self.v_prev2 = math.nan  # x_{k−2} for the first tick of a batch
+        first_order_into(self.a, 0.0, np.zeros(1), np.empty(1))  # compiled (or loaded) now, not in a run's pass
 
     def add(self, t_s: np.ndarray, voltage_v: np.ndarray, z: np.ndarray, position_nm: np.ndarray,
             setpoint_nm: np.ndarray) -> None:
@@ -108,7 +121,8 @@ class Watch:
                 return
         Ff = np.where(np.isfinite(F), F, self.env)
         # e_k = a e_{k−1} + (1 − a) F_k, from e_{k−1} = self.env; e_prev[k] = e_{k−1}
-        env, _ = lfilter([1.0 - self.a], [1.0, -self.a], Ff, zi=[self.a * self.env])
+        env = np.empty_like(Ff)
+        first_order_into(self.a, self.env, Ff, env)
         e_prev = np.concatenate([[self.env], env[:-1]])
         self.env = float(env[-1])
         allF = np.concatenate([self.tail_F, Ff])

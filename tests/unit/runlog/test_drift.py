@@ -78,3 +78,30 @@ def test_the_loop_width_the_data_show_against_the_profiles():
     assert w_data > 5.0 and w_model == pytest.approx(w_data, rel=0.15)
     d_data, d_model = figure(run_on(kw_moved(20.0), 0.0)).widths_nm()
     assert (d_data / d_model) / (w_data / w_model) == pytest.approx(1.2, abs=0.08)
+
+
+@pytest.mark.parametrize("a", [0.0, 0.3, 0.99, 0.99999])
+def test_the_envelope_recursion_is_scipys_lfilter_bit_for_bit(a):
+    # the recursion scipy.signal.lfilter([1 − a], [1, −a], F, zi=[a e₀]) computes, which the watch
+    # used before; the seed and sizes are arbitrary, the comparison exact
+    from scipy.signal import lfilter
+
+    from piezod.runlog.drift import first_order_into
+
+    rng = np.random.default_rng(7)
+    F, e0 = 100 * rng.normal(size=5000), float(rng.normal())
+    out = np.empty_like(F)
+    first_order_into(a, e0, F, out)
+    assert np.array_equal(out, lfilter([1.0 - a], [1.0, -a], F, zi=[a * e0])[0])
+
+
+def test_a_watch_does_not_import_scipy_signal():
+    # importing scipy.signal took ~0.5 s of the run logger's start, and a SIGTERM just after READY
+    # waited for it (bench_faults: 718 ms to exit idle against 315 ms before the watch was built there)
+    import subprocess
+    import sys
+
+    code = ("import sys; from piezod.model.profile import load_profile; from piezod.runlog.drift import Watch; "
+            "Watch(load_profile('sim-twin'), 1e-4, 0.02); print('scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False"
