@@ -11,6 +11,8 @@ real 64 MB tmpfs (root: the test mounts it):
 
 from __future__ import annotations
 
+import queue
+import time
 import uuid
 from pathlib import Path
 
@@ -56,6 +58,25 @@ def test_a_run_on_a_full_runs_directory_is_refused_and_the_index_says_nothing(tm
         assert index[0]["recording"] == "complete" and index[0]["outcome"].startswith("finished")
     finally:
         d.close()
+
+
+def repaired_text(d: RunningDaemon, run_id: str, timeout_s: float = 30.0) -> str:
+    """Why the restart repaired run_id's file: its ``recording_repaired`` event, or — when the
+    background repair of a small file finished before this client's subscription reached the
+    daemon (events are not kept for late subscribers) — the same text in the daemon's log, which
+    it writes just before publishing the event."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            e = d.events.get(timeout=0.2)
+        except queue.Empty:
+            e = None
+        if e is not None and e["kind"] == "recording_repaired" and e["run_id"] == run_id:
+            return str(e["text"])
+        line = next((ln for ln in d.log_text().splitlines() if f"run {run_id}: " in ln and "footer" in ln), None)
+        if line is not None:
+            return line.split(f"run {run_id}: ", 1)[1]
+    raise AssertionError(f"no recording_repaired for {run_id} within {timeout_s} s; log:\n{d.log_text()[-3000:]}")
 
 
 def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agree(tmpfs):
@@ -114,8 +135,8 @@ def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agre
         # its file, closed on the full disk without a footer, was repaired at the restart on a 64 MB disk:
         # the repair leaves rerun.min_free_mb (1 MB) free, not a fixed 256 MB
         if needs_repair:
-            repaired = d2.wait_event(lambda e: e["kind"] == "recording_repaired" and e["run_id"] == run_id)
-            assert "full disk" in repaired["text"] and "crash" not in repaired["text"], repaired
+            text = repaired_text(d2, run_id)
+            assert "full disk" in text and "crash" not in text, text
         stopped_s = float(entry["recording"].removeprefix("stopped at ").split(" s")[0])
         table = piezod_runs.load(run_id, tmpfs)
         meta = piezod_runs.properties(table)

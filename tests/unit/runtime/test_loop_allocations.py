@@ -9,12 +9,20 @@ What this needed (piezod.runtime.loop's docstring): the kernels compiled without
 (a call wrapped each array argument in a 48-byte record), the tick's counters as floats (an int
 above 256 is a new object), arrays read by kernels or float memoryviews (``a[i]`` makes a numpy
 scalar), no ``for`` over a list, ``min`` or enum member read from its class on the tick path,
-and the sim's noise drawn in compiled code (piezod_sim/noise.py)."""
+and the sim's noise drawn in compiled code (piezod_sim/noise.py).
+
+Each measurement runs in a fresh interpreter (this file run as a script): tracemalloc counts every
+thread's allocations, and a test process's other threads — the xdist worker's link, whatever an
+earlier test left running — allocated a few hundred bytes in every window on a busy CI worker."""
 
 from __future__ import annotations
 
 import gc
+import json
+import subprocess
+import sys
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -54,10 +62,10 @@ STAGE = {"x": {"driver": "sim", "driver_config": {"coupling": {"y": 0.01}}},
          "y": {"driver": "sim", "driver_config": {"coupling": {"x": -0.01}}}}
 
 
-@pytest.mark.parametrize(("rate_hz", "axes"), [(10_000.0, None), (20_000.0, None), (10_000.0, STAGE)],
-                         ids=["10kHz", "20kHz", "stage-of-2-coupled"])
-def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes, traced_allocations):
-    traced = traced_allocations
+def measure(rate_hz: float, axes: dict | None) -> dict:
+    """The figures of one engine's steady state (in this process: run it in a fresh one)."""
+    from conftest import traced  # tests/conftest.py, on sys.path when run as a script
+
     engine, link, drivers = build(rate_hz, axes)
     try:
         dt = 1.0 / rate_hz
@@ -75,10 +83,10 @@ def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes, traced_
         # this a window still sees a tuple or two made once, that then stays on its free list
         for _ in range(60_000):
             engine.tick_once()
-        assert link.daemon.status().state == int(State.RUNNING)
+        running_before = link.daemon.status().state == int(State.RUNNING)
         gc.collect()
         gc.freeze()
-        collections = []
+        collections: list[str] = []
         gc.callbacks.append(cb := lambda phase, info: collections.append(phase))
         tracemalloc.start()
         try:
@@ -87,19 +95,37 @@ def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes, traced_
             # the measurement's own allocations (its tuples and ints) are measured on a tick that does nothing
             noop_left, noop_peak = traced(lambda: None, 2000)
             # three windows of 15 000 ticks, the least of each figure: a tick's own allocation shows in
-            # every window, the xdist worker's link thread (busy when tests are handed out) in one
+            # every window
             left, peak = traced(engine.tick_once, 15_000, rounds=3)
         finally:
             tracemalloc.stop()
             gc.callbacks.remove(cb)
             gc.unfreeze()
-        print(f"\ntraced, least of 3 windows of 15 000 ticks: {left} B left, {peak} B the most one "
-              f"tick held (a tick that does nothing: {noop_left} B, {noop_peak} B)")
-        assert link.daemon.status().state == int(State.RUNNING)
-        assert peak <= noop_peak  # no tick allocates, even for a moment
-        assert left <= noop_left  # 15 000 ticks leave nothing behind
-        assert collections == []  # the collector (enabled here) never ran: nothing was made for it
+        return {"running_before": running_before, "running_after": link.daemon.status().state == int(State.RUNNING),
+                "left": left, "peak": peak, "noop_left": noop_left, "noop_peak": noop_peak,
+                "collections": collections}
     finally:
         for drv in drivers:
             drv.close()
         link.close()
+
+
+@pytest.mark.parametrize(("rate_hz", "axes"), [(10_000.0, None), (20_000.0, None), (10_000.0, STAGE)],
+                         ids=["10kHz", "20kHz", "stage-of-2-coupled"])
+def test_a_running_tick_allocates_nothing_in_steady_state(rate_hz, axes):
+    out = subprocess.run([sys.executable, __file__, json.dumps({"rate_hz": rate_hz, "axes": axes})],
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    f = json.loads(out.stdout.strip().splitlines()[-1])
+    print(f"\ntraced, least of 3 windows of 15 000 ticks: {f['left']} B left, {f['peak']} B the most one "
+          f"tick held (a tick that does nothing: {f['noop_left']} B, {f['noop_peak']} B)")
+    assert f["running_before"] and f["running_after"]
+    assert f["peak"] <= f["noop_peak"]  # no tick allocates, even for a moment
+    assert f["left"] <= f["noop_left"]  # 15 000 ticks leave nothing behind
+    assert f["collections"] == []  # the collector (enabled here) never ran: nothing was made for it
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # tests/: conftest's traced
+    args = json.loads(sys.argv[1])
+    print(json.dumps(measure(args["rate_hz"], args["axes"])))
