@@ -11,8 +11,6 @@ real 64 MB tmpfs (root: the test mounts it):
 
 from __future__ import annotations
 
-import queue
-import time
 import uuid
 from pathlib import Path
 
@@ -65,18 +63,16 @@ def repaired_text(d: RunningDaemon, run_id: str, timeout_s: float = 30.0) -> str
     background repair of a small file finished before this client's subscription reached the
     daemon (events are not kept for late subscribers) — the same text in the daemon's log, which
     it writes just before publishing the event."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            e = d.events.get(timeout=0.2)
-        except queue.Empty:
-            e = None
-        if e is not None and e["kind"] == "recording_repaired" and e["run_id"] == run_id:
-            return str(e["text"])
+
+    def found() -> str | None:
+        while not d.events.empty():
+            e = d.events.get_nowait()
+            if e["kind"] == "recording_repaired" and e["run_id"] == run_id:
+                return str(e["text"])
         line = next((ln for ln in d.log_text().splitlines() if f"run {run_id}: " in ln and "footer" in ln), None)
-        if line is not None:
-            return line.split(f"run {run_id}: ", 1)[1]
-    raise AssertionError(f"no recording_repaired for {run_id} within {timeout_s} s; log:\n{d.log_text()[-3000:]}")
+        return None if line is None else line.split(f"run {run_id}: ", 1)[1]
+
+    return poll(found, f"recording_repaired for {run_id} (event or log line)", timeout_s)
 
 
 def test_a_disk_filling_mid_run_then_a_restart_status_events_index_and_load_agree(tmpfs):
