@@ -1,5 +1,17 @@
 """Entry points: thin layers that parse, call the core, and print. Exit codes: 0 ok, 1 the
-check or verdict failed, 2 bad input."""
+check or verdict failed, 2 bad input.
+
+Importing this package (every CLI does, before numpy) sets two thread defaults for the process and
+the processes it starts (the daemon's loop and calibration worker), unless the environment sets
+them (docs/identify.md#threads): ``OPENBLAS_NUM_THREADS=1`` — the matrices are small, and a second
+BLAS thread only spins for the core the loop or another process holds (an identification took 69 s
+beside a busy core with it, 23 s without) — and ``OMP_WAIT_POLICY=PASSIVE``, so that numba's
+parallel kernels (OpenMP threads) sleep between calls instead of spinning (23 → 13 s)."""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 EXIT_OK = 0
 EXIT_FAILED = 1
