@@ -6,7 +6,8 @@ open loop as a run, then identified from that run's recording in a worker proces
 ``calibration_rejected`` (the profile failed the check), ``calibration_cancelled`` (stop, or the
 daemon shutting down: SIGTERM), or ``calibration_failed`` (the excitation did not finish — a fault,
 the loop's death —, its recording stopped on a full disk, the worker died, or a defect), each with
-a ``text`` that says why. A client waiting for the end gets it at once.
+a ``text`` that says why. A client waiting for the end gets it at once. An excitation whose
+recording stops (a full disk) is stopped there: its data is all it is played for.
 
 Owns: the calibration in progress (a dict under ``_lock``; ``snapshot()`` copies it), the worker
 process and the thread that follows it.
@@ -27,6 +28,8 @@ from piezod.daemon.events import Events
 from piezod.daemon.loop import LoopService
 from piezod.daemon.profiles import ProfileService
 from piezod.daemon.runs import RunService
+from piezod.runtime.link import CommandRecord
+from piezod.runtime.states import Command, Refusal
 
 log = logging.getLogger("piezod")
 ITERS = 40
@@ -47,6 +50,7 @@ class CalibrationService:
         self._thread: threading.Thread | None = None
         self._stopping: str | None = None  # why the daemon stops every calibration (shutdown)
         self._cancelled: str | None = None  # why the one in progress was cancelled (stop)
+        self._unrecorded: dict[str, str] = {}  # run_id → how its recording stopped (a full disk)
 
     def snapshot(self) -> dict | None:
         with self._lock:
@@ -118,6 +122,28 @@ class CalibrationService:
             entry[1].append(recording)
             entry[0].set()
 
+    def on_recording_stopped(self, run_id: str, recording: str) -> bool:
+        """A running run's recording stopped (the run logger's thread: a full disk). A calibration's
+        excitation is played for its data alone: it is stopped now, not played to its end for
+        nothing (a thread posts the stop: the logger does not wait on the loop). True if it was
+        the calibration's excitation."""
+        with self._lock:
+            cur = self._current
+            if cur is None or cur["run_id"] != run_id or cur["phase"] != "collecting":
+                return False
+            self._unrecorded[run_id] = recording
+        threading.Thread(target=self._stop_excitation, args=(run_id,), name="calibration-stop", daemon=True).start()
+        return True
+
+    def _stop_excitation(self, run_id: str) -> None:
+        try:
+            result = self.loop.command(CommandRecord(Command.STOP))
+        except RequestError as exc:  # the loop is dead or stalled: its own fault path says so
+            log.warning("calibration %s: stopping its excitation: %s", run_id, exc)
+            return
+        if result is not Refusal.OK:  # it had just ended: the recording's state still decides
+            log.info("calibration %s: the excitation had ended before its stop (%s)", run_id, result.name)
+
     def cancel(self) -> bool:
         """stop during a calibration's identification: the worker is terminated. True if one was
         (its event, ``calibration_cancelled``, comes from the following thread)."""
@@ -165,6 +191,7 @@ class CalibrationService:
                 if self._current is not None and self._current["run_id"] == run_id:
                     self._current = None
                 self._logged.pop(run_id, None)
+                self._unrecorded.pop(run_id, None)
                 if self._current is None:  # not a calibration started since this one's end
                     self._worker = None
 
@@ -175,6 +202,12 @@ class CalibrationService:
         final.wait()
         if self._stopping is not None:
             self._end(run_id, "calibration_cancelled", f"{self._stopping}; nothing identified")
+            return
+        with self._lock:
+            unrecorded = self._unrecorded.pop(run_id, None)
+        if unrecorded is not None:
+            self._end(run_id, "calibration_failed", f"its recording is not complete ({unrecorded}): the "
+                      "excitation was stopped there; nothing identified")
             return
         info = next((r for r in self.runs.runs.all() if r.run_id == run_id), None)
         if info is None or info.state != "finished":

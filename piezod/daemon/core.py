@@ -113,7 +113,8 @@ class Daemon:
 
             self.logger = logger = RunLogger(cfg, index, self.samples, self.registry, self.run_properties,
                                              self.events.publish, watch=self.profiles.model_watch,
-                                             on_logged=self._logged)
+                                             on_logged=self._logged,
+                                             on_stopped=self.calibration.on_recording_stopped)
             self.runs.logger = logger
             self.events.listen(logger.on_event)
             logger.start()

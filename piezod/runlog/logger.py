@@ -77,11 +77,13 @@ class _Open:
 
 class RunLogger(threading.Thread):
     def __init__(self, cfg, index: RunIndex, source, runs: RunRegistry, properties, publish, watch=None,
-                 on_logged=None) -> None:
+                 on_logged=None, on_stopped=None) -> None:
         """cfg: the daemon's config (axis, rerun, rate); source: the sample source; runs: the run
         registry; properties(): the recording properties common to every run; publish(doc): events;
         watch(): a new run's model-error watch (``piezod.runlog.drift.Watch``) or None;
-        on_logged(run_id, metrics): a run's figures are final."""
+        on_logged(run_id, metrics): a run's figures are final; on_stopped(run_id, recording): a
+        running run's recording stopped (a full disk) — True if the run is stopped for it (a
+        calibration's excitation, played for its data alone), False if it goes on."""
         super().__init__(name="run-logger", daemon=True)
         self.cfg = cfg.rerun
         self.axis = cfg.axis
@@ -93,6 +95,7 @@ class RunLogger(threading.Thread):
         self.publish = publish
         self.watch = watch or (lambda: None)
         self.on_logged = on_logged
+        self.on_stopped = on_stopped
         self.open: dict[int, _Open] = {}
         self.events: queue.Queue = queue.Queue()
         self.stopping = threading.Event()
@@ -184,8 +187,15 @@ class RunLogger(threading.Thread):
             t = o.t_last - o.t0  # the run's time of the last tick in the file [s]
             o.recording = f"stopped at {t:.3f} s: {why.removeprefix('recording stopped: ')}"
             self._close_file(o, f"recording stopped at {t:.3f} s: {why}")
+            stopped = False
+            if self.on_stopped is not None:
+                try:
+                    stopped = bool(self.on_stopped(o.run_id, o.recording))
+                except Exception:  # noqa: BLE001 - the recording's stop is reported whatever the callback does
+                    log.exception("on_stopped(%s)", o.run_id)
+            then = "the calibration stops its excitation" if stopped else "the run goes on"
             self.publish({"kind": "warning", "run_id": o.run_id,
-                          "text": f"run {o.run_id}: its recording stopped at {t:.3f} s ({why}); the run goes on"})
+                          "text": f"run {o.run_id}: its recording stopped at {t:.3f} s ({why}); {then}"})
 
     def _close_file(self, o: _Open, text: str) -> None:
         rec, o.recorder = o.recorder, None

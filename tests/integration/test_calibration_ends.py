@@ -131,13 +131,26 @@ def test_a_disk_full_during_the_excitation_is_a_failed_calibration(tmp_path):
             events: queue.Queue = queue.Queue()
             with Client(d.axis, connect=[d.endpoint]) as c:
                 c.on_events(events.put)
-                acc = c.calibrate(cycles=3, points=4000)  # ~12 s: the disk fills long before its end
+                acc = c.calibrate(cycles=3, points=4000)  # 47 s at 1 kHz: the disk fills long before its end
+                assert acc["duration_s"] > 40
                 until(events, lambda e: e["kind"] == "run_started" and e["run_id"] == acc["run_id"])
                 rrd = Path(acc["file"])
                 poll(lambda: rrd.is_file() and rrd.stat().st_size > 100_000, "the excitation's first samples on disk")
                 fill(mnt)
-                end = until(events, lambda e: e["kind"] in END and e["run_id"] == acc["run_id"])
+                seen: list[dict] = []
+                end = until(events, lambda e: seen.append(e) or (e["kind"] in END and e["run_id"] == acc["run_id"]))
                 assert end["kind"] == "calibration_failed" and "recording is not complete" in end["text"], end
-                assert c.status()["calibration"] is None
+                assert "the excitation was stopped there" in end["text"], end
+                st = c.status()
+                assert st["calibration"] is None
+                # stopped at once, not played on for its 47 s with nothing recorded: the run ended by
+                # the stop, the loop's clock far short of the excitation's end
+                ended = [e for e in seen if e.get("run_id") == acc["run_id"] and e["kind"].startswith("run_")
+                         and e["kind"] != "run_started"]
+                assert ended and ended[-1]["kind"] != "run_finished", ended
+                assert st["loop"]["ticks"] / 10_000 < 0.5 * acc["duration_s"], st["loop"]
+                warned = [e["text"] for e in seen if e["kind"] == "warning" and e.get("run_id") == acc["run_id"]]
+                assert any("the calibration stops its excitation" in w for w in warned), warned
+                assert st["state"] in ("holding", "idle", "stopping"), st["state"]
         finally:
             d.close()
