@@ -72,8 +72,13 @@ def drawn(img: np.ndarray, cls: str, box) -> int:
     px = img[y0 + TITLE_PX:y1 - MARGIN_PX, x0 + MARGIN_PX:x1 - MARGIN_PX, :3].reshape(-1, 3).astype(np.int32)
     if px.size == 0:
         return 0
-    colours, counts = np.unique(px, axis=0, return_counts=True)
-    bg = colours[np.argmax(counts)]
+    # the commonest colour, counted on one number per pixel (0xRRGGBB: the rows' own order, so the
+    # same colour wins a tie as a count over (r, g, b) rows would; 100× cheaper than np.unique's
+    # axis=0 on a megapixel, which took the browser's core for seconds each screenshot)
+    packed = (px[:, 0] << 16) | (px[:, 1] << 8) | px[:, 2]
+    colours, counts = np.unique(packed, return_counts=True)
+    top = int(colours[np.argmax(counts)])
+    bg = np.array([top >> 16, (top >> 8) & 0xFF, top & 0xFF], dtype=np.int32)
     far = np.abs(px - bg).sum(axis=1) > 90
     if "TextLog" not in cls:
         far &= (px.max(axis=1) - px.min(axis=1)) >= 50
