@@ -56,8 +56,9 @@ def pytest_collection_modifyitems(config, items):
     """Under xdist (``make test``: ``--dist loadgroup``), the tests that share one of the project's
     fixtures of module or session scope run in one worker, so that it is made once and not once
     per worker: an identified zoo stage, a daemon a module's tests share, a large killed
-    recording. The group: the test's file for a module-scoped fixture, the fixture itself for a
-    session-scoped one (the first such fixture a test uses decides). pytest's own fixtures
+    recording. The group: the test's file for a module-scoped fixture (and the parameter, for a
+    parametrized one: each zoo stage is identified once, the stages on every worker), the fixture
+    itself for a session-scoped one (the first such fixture a test uses decides). pytest's own fixtures
     (tmp_path_factory, …) are cheap and do not count; a test with a group of its own keeps it."""
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
@@ -73,6 +74,9 @@ def pytest_collection_modifyitems(config, items):
                 group = f"{fd.baseid}::{name}"
             elif fd.scope == "module":
                 group = item.nodeid.split("::")[0]
+                spec = getattr(item, "callspec", None)
+                if spec is not None and name in spec.params:  # parametrized: one instance, so one group, per value
+                    group += f"::{name}={spec.params[name]}"
             if group:
                 break
         if group:

@@ -19,7 +19,7 @@ from piezod.model.profile import load_profile, write_profile
 
 from .tracking import settled_rms
 
-STEP_S = 8.0  # of loop time: the first run ends well before it, even on a busy machine
+STEP_S = 5.0  # of loop time: the first run (0.5 s, started at READY) ends well before it, even on a busy machine
 # a loop starved by a busy machine (no real-time priority in tests) is a loop_stall fault after
 # 0.1 s: right for a rig, beside the point here — these tests are about drift and calibration
 STARVED_OK = {"safety": {"max_gap_s": 2.0}, "supervision": {"loop_dead_s": 10.0}}
