@@ -26,6 +26,11 @@ from piezod.testing import tied_popen
 
 PIEZOD = Path(sys.executable).parent / "piezod"
 START_TIMEOUT_S = 90.0
+# In the parallel pass (an xdist worker) a test's daemon sleeps to each deadline instead of spinning
+# its last 60 µs (realtime.spin_us 0, unless the test sets realtime itself): a spinning loop takes
+# a fifth of a core from the tests beside it, for a lateness no test there measures. The serial
+# pass, which measures timing, runs in pytest's own process and keeps the shipped spin.
+QUIET_LOOP = {"realtime": {"spin_us": 0.0}} if os.environ.get("PYTEST_XDIST_WORKER") else {}
 
 
 def free_port() -> int:
@@ -43,7 +48,8 @@ class RunningDaemon:
         self.axis = "t" + uuid.uuid4().hex[:8]
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
         self.state_file = self.dir / "sim-output.bin"  # the sim's output register (piezod_sim.read_state)
-        cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs")}
+        cfg = {"axis": self.axis, "zenoh": {"listen": [self.endpoint]}, "runs_dir": str(self.dir / "runs"),
+               **QUIET_LOOP}
         cfg.update(config or {})
         self.axis = cfg["axis"]
         if cfg.get("driver", "sim") == "sim":
