@@ -16,6 +16,7 @@ Owns: the link, the loop process and its pipe, the generation count, the dead/fa
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import multiprocessing as mp
@@ -76,6 +77,7 @@ class LoopService:
         self.exit_code = 0
         self.cmd_lock = threading.Lock()
         self.death_lock = threading.Lock()
+        self.conn_lock = threading.Lock()  # the pipe: read and closed by one thread at a time
         self._beat = _Heartbeat()
 
     @property
@@ -130,21 +132,26 @@ class LoopService:
         self._beat = _Heartbeat()
 
     def drain_messages(self) -> None:
-        """The loop's warnings (as events) and its start-up error."""
-        while self.conn is not None and not self.conn.closed:
-            try:
-                if not self.conn.poll():
+        """The loop's warnings (as events) and its start-up error. The serve thread and a death's
+        recovery (an estop's thread) both drain: the pipe is read and closed under ``conn_lock``
+        — two threads meeting its end together closed its descriptor twice, and the second
+        close's EBADF ended the recovery before the output was driven safe."""
+        with self.conn_lock:
+            while self.conn is not None and not self.conn.closed:
+                try:
+                    if not self.conn.poll():
+                        return
+                    msg = self.conn.recv()
+                except (EOFError, OSError):  # the loop process is gone: nothing more will come
+                    with contextlib.suppress(OSError):  # a descriptor already gone is as closed
+                        self.conn.close()
                     return
-                msg = self.conn.recv()
-            except (EOFError, OSError):  # the loop process is gone: nothing more will come
-                self.conn.close()
-                return
-            if msg[0] == "warning":
-                log.warning("loop: %s", msg[1])
-                self.events.publish({"kind": "warning", "text": msg[1]})
-            elif msg[0] == "error":
-                self.loop_error = msg[1]
-                log.error("loop process failed: %s\n%s", msg[1], msg[2])
+                if msg[0] == "warning":
+                    log.warning("loop: %s", msg[1])
+                    self.events.publish({"kind": "warning", "text": msg[1]})
+                elif msg[0] == "error":
+                    self.loop_error = msg[1]
+                    log.error("loop process failed: %s\n%s", msg[1], msg[2])
 
     def safe_outputs(self) -> list[float]:
         """The recovery path, for every axis: a fresh driver instance opens the device and drives its
@@ -221,8 +228,11 @@ class LoopService:
     def _handle_death(self, why: str) -> None:
         self.dead = True
         t_dead = time.monotonic()
-        self.drain_messages()
-        self.on_events()
+        try:  # what the loop said last; nothing here may keep the output from the recovery path
+            self.drain_messages()
+            self.on_events()
+        except Exception:  # noqa: BLE001
+            log.exception("reading the dead loop's last messages and events")
         st = self.d.status()
         safe_v, recovery = math.nan, ""
         try:
@@ -372,7 +382,8 @@ class LoopService:
         if self.proc is not None:
             self.p.join(timeout=0.5)
         if self.conn is not None:
-            self.conn.close()
+            with self.conn_lock, contextlib.suppress(OSError):
+                self.conn.close()
         for link in (*self.old_links, *([self.link] if self.link is not None else [])):
             link.close()
 
@@ -387,7 +398,8 @@ class LoopService:
                 except Exception:  # noqa: BLE001
                     log.exception("recovery after a failed start")
         if self.conn is not None:
-            self.conn.close()
+            with self.conn_lock, contextlib.suppress(OSError):
+                self.conn.close()
         if self.link is not None:
             self.link.close()
 

@@ -5,6 +5,8 @@ event, the status document, the events' fan-out."""
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import threading
 
 import pytest
@@ -182,3 +184,25 @@ def test_a_failing_listener_does_not_stop_the_others_and_warnings_are_rate_limit
         ev.warn("disk", "low")
     assert [d["kind"] for d in got[1:]] == ["warning"]  # one a period; the rest counted
     assert ev.warnings.admit("disk") is None
+
+
+def test_a_pipe_closed_under_its_reader_still_lets_the_recovery_drive_the_output_safe(services):
+    """The serve thread and an estop's recovery both drain the loop's pipe; when both met its end
+    at once its descriptor was closed twice, and the second close's EBADF ended the recovery before
+    the output was driven safe (a fresh-clone run's estop of a stopped loop answered ``internal:
+    OSError: [Errno 9] Bad file descriptor``). Here the descriptor is closed under the reader, as
+    the other thread's close left it."""
+    s = services()
+    reader, writer = multiprocessing.Pipe(duplex=False)
+    writer.close()
+    os.close(reader.fileno())  # the other thread's close
+    s.loop.conn = reader
+    driven: list[bool] = []
+    s.loop.safe_outputs = lambda: driven.append(True) or [0.0]
+    s.loop.on_death("the loop did not acknowledge estop within 0.25 s; it was killed")
+    assert driven == [True]
+    assert s.loop.dead and s.loop.dead_status["voltage_v"] == 0.0
+    assert any(e["kind"] == "output_safe" and e["voltage_v"] == 0.0 for e in s.published), s.published
+    assert any(e["kind"] == "state" and e.get("to") == "fault" for e in s.published)
+    assert reader.closed
+    s.loop.drain_messages()  # and again, from the serve thread: nothing left to read, no error
