@@ -212,7 +212,10 @@ class RunService:
         if self.loop.link is None:
             return
         with self._events_lock:
-            for row in self.loop.d.new_events():
+            rows = list(self.loop.d.new_events())
+            if rows:  # what the loop said before these events (a driver's own words at its fault) is
+                self.loop.drain_messages()  # in the pipe already: logged and published first
+            for row in rows:
                 self.events.publish(self.describe_event(row))
 
     def describe_event(self, row) -> dict:
