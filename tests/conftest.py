@@ -5,15 +5,12 @@ session's reaper; an xdist worker dies with the controller that started it, so i
 (tied to it by ``piezod.testing.tied_popen``/``tied_run``) die with it. tests/ is on sys.path, so a
 test imports ``reaper`` and ``zoo`` by name."""
 
-# ruff: noqa: E402
-import os
-
-# the CLIs' thread defaults (piezod/cli/__init__.py), before anything imports numpy: the tests'
-# own identifications beside the daemons' loops are as cheap as a CLI's
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# the CLIs' thread defaults (piezod/cli/__init__.py sets them on import), before anything imports
+# numpy: the tests' own identifications beside the daemons' loops are as cheap as a CLI's
+import piezod.cli  # noqa: F401, I001
 
 import itertools
+import os
 import signal
 import sys
 import tracemalloc

@@ -4,9 +4,10 @@ check or verdict failed, 2 bad input.
 Importing this package (every CLI does, before numpy) sets two thread defaults for the process and
 the processes it starts (the daemon's loop and calibration worker), unless the environment sets
 them (docs/identify.md#threads): ``OPENBLAS_NUM_THREADS=1`` — the matrices are small, and a second
-BLAS thread only spins for the core the loop or another process holds (an identification took 69 s
-beside a busy core with it, 23 s without) — and ``OMP_WAIT_POLICY=PASSIVE``, so that numba's
-parallel kernels (OpenMP threads) sleep between calls instead of spinning (23 → 13 s)."""
+BLAS thread only spins for the core the loop or another process holds — and
+``OMP_WAIT_POLICY=PASSIVE``, so that numba's parallel kernels (OpenMP threads) sleep between calls
+instead of spinning. Together: an identification beside the test suite 69 → 13 s, quiet 13.0 →
+10.2 s (the docs' table)."""
 
 import os
 
