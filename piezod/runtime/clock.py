@@ -20,11 +20,16 @@ Every missed deadline of the real-time clock is put in one class (docs/daemon.md
 from what the clock measures when it finds deadlines gone — the CPU time the previous tick's work
 took (the thread's own clock, CLOCK_THREAD_CPUTIME_ID) and how many deadlines went by:
 
-* ``overrun``: that work used more than a period of CPU — the tick's own work is too long;
-* ``host_stall``: no overrun, and more than ``STALL_PERIODS`` deadlines gone at once — the whole
+* ``overrun``: as many of the deadlines as that work alone would have missed — a tick that
+  starts ``lateness`` after its deadline and computes for cpu_s, not preempted, leaves
+  floor((lateness + cpu_s) / dt) − 1 deadlines behind it — the tick's own work is too long;
+* ``host_stall``: the deadlines gone beyond those, when more than ``STALL_PERIODS`` — the whole
   process (a VM: the whole machine) was not running;
 * ``late_wake``: the rest — the loop was preempted, or woke late from its sleep, by up to
   ``STALL_PERIODS`` periods.
+
+A stall that catches the loop inside a tick that overran is thus a few overruns and a stall, not
+thousands of overruns: the CPU the thread used explains only the deadlines it covers.
 """
 
 from __future__ import annotations
@@ -84,7 +89,7 @@ class RealTimeClock:
         deadline = self._t0 + self.tick * dt
         now = time.perf_counter()
         if now - deadline > dt:  # missed: skip to the next deadline still ahead
-            deadline = self._skip(now, deadline, overrun=time.thread_time() - self._woke_cpu_s > dt)
+            deadline = self._skip(now, deadline, time.thread_time() - self._woke_cpu_s)
         sleep_for = deadline - now - self.spin_s
         if sleep_for > 0:
             time.sleep(sleep_for)
@@ -93,26 +98,30 @@ class RealTimeClock:
             if now >= deadline:
                 break
         if now - deadline > dt:  # woke more than a period late: the deadlines slept through are
-            deadline = self._skip(now, deadline, overrun=False)  # missed now, this tick the newest due
+            deadline = self._skip(now, deadline, 0.0)  # missed now, this tick the newest due
         self.lateness_s = now - deadline
         self._woke_cpu_s = time.thread_time()
         t = self.tick * dt
         self.tick += 1.0
         return t
 
-    def _skip(self, now: float, deadline: float, overrun: bool) -> float:
+    def _skip(self, now: float, deadline: float, work_cpu_s: float) -> float:
         """Count the deadlines gone by ``now`` as missed, in their class (module docstring), skip
-        the ticks past them; the newest deadline due. Only on a tick that missed."""
-        skip = int((now - deadline) / self.dt_s)
+        the ticks past them; the newest deadline due. ``work_cpu_s`` [s] is the CPU time the work
+        since the last wake used (0 for a wake late from the sleep). Only on a tick that missed."""
+        dt = self.dt_s
+        skip = int((now - deadline) / dt)
         self.missed += skip
-        if overrun:
-            self.missed_overrun += skip
-        elif skip > STALL_PERIODS:
-            self.missed_host_stall += skip
+        # what the work alone, from the tick's own late start, would have missed
+        overrun = min(skip, max(0, int((self.lateness_s + work_cpu_s) / dt) - 1))
+        self.missed_overrun += overrun
+        rest = skip - overrun  # the periods the thread was not running
+        if rest > STALL_PERIODS:
+            self.missed_host_stall += rest
         else:
-            self.missed_late_wake += skip
+            self.missed_late_wake += rest
         self.tick += skip
-        return deadline + skip * self.dt_s
+        return deadline + skip * dt
 
 
 class DriverClock:

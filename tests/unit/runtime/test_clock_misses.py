@@ -97,6 +97,27 @@ def test_exactly_stall_periods_gone_is_still_a_late_wake(fake):
     assert classes(c) == (0, STALL_PERIODS, 0)
 
 
+def test_a_stall_that_catches_a_tick_overrunning_is_a_few_overruns_and_a_stall(fake):
+    """SIGSTOP landing inside a tick whose work took 2.5 periods of CPU (the CI failure of
+    e003869: a 0.5 s stop counted as ~5 000 overruns): the work alone would have missed one
+    deadline; the other 499 gone while the thread did not run are the host's."""
+    c = RealTimeClock(DT, spin_us=20)
+    c.wait()
+    fake.work(2.5 * DT)
+    fake.away(499 * DT)
+    c.wait()  # 501.5 periods after the tick's start: the tick runs on the 501st, 500 missed
+    assert c.missed == 500 and classes(c) == (1, 0, 499)
+
+
+def test_a_short_overrun_then_a_preemption_is_split_by_the_cpu_it_used(fake):
+    c = RealTimeClock(DT, spin_us=20)
+    c.wait()
+    fake.work(3.5 * DT)  # alone: two deadlines missed, the tick after it half a period late
+    fake.away(2.0 * DT)
+    c.wait()  # 5.5 periods: 4 missed, two of them the work's, two the preemption's
+    assert c.missed == 4 and classes(c) == (2, 2, 0)
+
+
 def test_the_classes_add_up_to_the_missed_deadlines(fake):
     import random
 
