@@ -86,18 +86,20 @@ def test_a_deferred_pause_stops_at_the_next_point_and_resume_finishes_the_scan(R
 def test_ctrl_c_twice_during_a_move_holds_the_axis_where_it_was(RE, docs, axis, axis_daemon):
     """Bluesky's SIGINT handler: the first Ctrl-C asks for a pause at the next checkpoint, a second
     one (at least 0.1 s later, as a person presses it) pauses at once — and the RunEngine stops
-    (holds) every axis it moved."""
+    (holds) every axis it moved. The move is slow (10 nm in 2.5 s) and the second press comes a
+    fifth of the way in, so the hold has 2 s to reach the daemon before the move would end: on a
+    loaded machine the RunEngine's stop took more than the 0.25 s an earlier version left it."""
     d = axis_daemon
-    x = axis(speed_nm_per_s=20.0)  # 10 nm in 0.5 s
+    x = axis(speed_nm_per_s=4.0)  # 10 nm in 2.5 s
     batches: queue.Queue = queue.Queue()
     pressed: list[dict] = []
 
     def press_ctrl_c_twice(c: Client):
         run = nth_run_started(d, 2)  # the move from 0 to 10 nm
         os.kill(os.getpid(), signal.SIGINT)
-        while True:  # the second press: when the move is half-way (0.25 s later)
+        while True:  # the second press: a fifth of the way (0.5 s later)
             b = batches.get(timeout=30)
-            if b.n and b["setpoint_nm"][-1] >= 5.0:
+            if b.n and b["setpoint_nm"][-1] >= 2.0:
                 break
         os.kill(os.getpid(), signal.SIGINT)
         pressed.append(d.wait_event(lambda e: e.get("run_id") == run["run_id"] and e["kind"].startswith("run_")))
@@ -111,7 +113,7 @@ def test_ctrl_c_twice_during_a_move_holds_the_axis_where_it_was(RE, docs, axis, 
         t.join(30)
     assert pressed and pressed[0]["kind"] == "run_ended" and "hold" in pressed[0]["cause"], pressed
     st = d.status()
-    assert st["state"] == "holding" and 5.0 <= st["setpoint_nm"] < 10.0, st
+    assert st["state"] == "holding" and 2.0 <= st["setpoint_nm"] < 10.0, st
     RE.abort("Ctrl-C")
     (stop,) = docs.of("stop")
     assert stop["exit_status"] == "abort"
