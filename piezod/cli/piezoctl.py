@@ -9,7 +9,7 @@
     stop | hold | estop | reset
     stream [SOURCE]                  setpoints from a file (or - for stdin), one a line
     runs                             the run index
-    replay RUN_ID [--print] [--web [--web-port P] [--grpc-port P]] [--runs-dir DIR]
+    replay RUN_ID [--print] [--web [--web-port P] [--data-port P]] [--runs-dir DIR]
                                      open a run's recording in the Rerun viewer
     alive                            the daemons up
     export RUN_ID --format F --out FILE [--runs-dir DIR]
@@ -36,6 +36,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 
 from piezod import __version__
 from piezod.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, join_ranges
@@ -178,7 +179,7 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-WEB_PORT, GRPC_PORT = 9090, 9876  # Rerun's own defaults for --serve-web
+WEB_PORT, DATA_PORT = 9090, 9876  # Rerun's own defaults for --serve-web (its viewer, its gRPC server)
 
 
 def cmd_replay(c, args) -> int:
@@ -198,23 +199,33 @@ def cmd_replay(c, args) -> int:
 
     # a calibration run's fitted model, in its companion file: the same recording in the viewer
     files = [entry["file"]] + ([str(fit_path(entry["file"]))] if fit_path(entry["file"]).is_file() else [])
-    # the binary itself, not its Python wrapper (which would start it as a child of its own): exec'd,
-    # it keeps this process's death signal, so a viewer started by a panel or a test dies with it
+    # the binary itself, not its Python wrapper (which would start it as a child of its own): exec'd
+    # (the native viewer) it keeps this process's death signal; the web viewer is a child that dies
+    # with this process (piezod.runlog.webview) — either way a viewer started by a panel or a test dies with it
     rerun = rerun_cli()
     exe = str(rerun) if rerun.exists() else "rerun"
     web = ["--serve-web", "--bind", "127.0.0.1"]
     if args.web_port != WEB_PORT:
         web += ["--web-viewer-port", str(args.web_port)]
-    if args.grpc_port != GRPC_PORT:
-        web += ["--port", str(args.grpc_port)]
-    if args.print:
+    if args.data_port != DATA_PORT:
+        web += ["--port", str(args.data_port)]
+    if args.print:  # what to run by hand (Rerun's own server: docs/runlog.md#the-web-viewer)
         print(f"rerun {' '.join(web) + ' ' if args.web else ''}{' '.join(files)}")
         return EXIT_OK
-    if args.web:  # the browser viewer, on this host only: forward its port to look from another PC
-        print(f"piezoctl replay: the web viewer of {entry['file']} on http://127.0.0.1:{args.web_port}"
-              f"/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{args.grpc_port}%2Fproxy (Ctrl-C ends it)",
-              file=sys.stderr, flush=True)
-        os.execvp(exe, [exe, *web, *files])
+    if args.web:  # the browser viewer, on this host only: forward both ports to look from another PC
+        from piezod.runlog import webview
+
+        def announce(url: str) -> None:
+            print(f"piezoctl replay: the web viewer of {entry['file']} on {url} (Ctrl-C ends it)",
+                  file=sys.stderr, flush=True)
+
+        try:
+            rc = webview.serve(exe, [Path(f) for f in files], args.web_port, args.data_port, announce)
+        except OSError as exc:
+            print(f"piezoctl replay: cannot serve the web viewer: {exc} (--web-port {args.web_port}, "
+                  f"--data-port {args.data_port})", file=sys.stderr)
+            return EXIT_FAILED
+        return EXIT_OK if rc == 0 else EXIT_FAILED
     if not has_display():
         print(f"piezoctl replay: no display is available here (neither DISPLAY nor WAYLAND_DISPLAY is set), so the "
               f"Rerun viewer cannot open a window. Use --web for the browser viewer on http://127.0.0.1:9090, or "
@@ -360,8 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--runs-dir", metavar="DIR", help="read the run index here instead of asking the daemon")
     rp.add_argument("--web-port", type=int, default=WEB_PORT, metavar="PORT",
                     help=f"with --web: the viewer's HTTP port (default {WEB_PORT})")
-    rp.add_argument("--grpc-port", type=int, default=GRPC_PORT, metavar="PORT",
-                    help=f"with --web: the port the viewer reads the recording from (default {GRPC_PORT})")
+    rp.add_argument("--data-port", "--grpc-port", dest="data_port", type=int, default=DATA_PORT, metavar="PORT",
+                    help=f"with --web: the port the viewer reads the recording from (default {DATA_PORT}; "
+                         f"--grpc-port: its older name)")
     sub.add_parser("alive", help="the axes whose daemons are up")
     from piezod.cli import export
 

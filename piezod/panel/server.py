@@ -60,7 +60,7 @@ class Viewer:
             argv += ["--connect", e]
         if self.config_file:
             argv += ["--zenoh-config", self.config_file]
-        return argv + ["replay", run_id, "--web", "--web-port", str(self.port), "--grpc-port", str(self.port + 1)]
+        return argv + ["replay", run_id, "--web", "--web-port", str(self.port), "--data-port", str(self.port + 1)]
 
     def open(self, axis: str, run_id: str) -> str:
         from piezod.runtime.rt import die_with_parent

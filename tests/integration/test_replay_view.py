@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import signal
 import socket
 import sys
@@ -101,23 +102,29 @@ def wait_recorded(runs_dir: Path, axis: str, run_id: str) -> dict:
         time.sleep(0.1)
 
 
-def serve(runs_dir: Path, axis: str, run_id: str):
-    """``piezoctl replay --web`` on ports of its own; (process, the viewer's URL) once it listens."""
-    web, grpc = free_port(), free_port()
+def serve(runs_dir: Path, axis: str, run_id: str, log: Path):
+    """``piezoctl replay --web`` on ports of its own; (process, the viewer's URL it printed) once
+    both ports listen."""
+    web, data = free_port(), free_port()
     proc = tied_popen([str(PIEZOCTL), "--axis", axis, "--connect", f"tcp/127.0.0.1:{free_port()}", "replay", run_id,
-                       "--web", "--runs-dir", str(runs_dir), "--web-port", str(web), "--grpc-port", str(grpc)],
-                      own_group=True, stdout=open(os.devnull, "w"), stderr=open(os.devnull, "w"))
+                       "--web", "--runs-dir", str(runs_dir), "--web-port", str(web), "--data-port", str(data)],
+                      own_group=True, stdout=open(os.devnull, "w"), stderr=log.open("w"))
     deadline = time.monotonic() + 60.0
     while True:
-        assert proc.poll() is None, f"piezoctl replay --web ended: {proc.returncode}"
+        assert proc.poll() is None, f"piezoctl replay --web ended: {proc.returncode}: {log.read_text()}"
+        printed = re.search(r"the web viewer of \S+ on (http://\S+) \(Ctrl-C ends it\)", log.read_text())
         try:
             socket.create_connection(("127.0.0.1", web), timeout=1.0).close()
-            socket.create_connection(("127.0.0.1", grpc), timeout=1.0).close()
-            break
+            socket.create_connection(("127.0.0.1", data), timeout=1.0).close()
+            if printed:
+                break
         except OSError:
-            assert time.monotonic() < deadline, "the web viewer never listened"
-            time.sleep(0.1)
-    return proc, f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+            pass
+        assert time.monotonic() < deadline, f"the web viewer never listened: {log.read_text()}"
+        time.sleep(0.1)
+    url = printed.group(1)
+    assert url.startswith(f"http://127.0.0.1:{web}/?url=http%3A%2F%2F127.0.0.1%3A{data}%2F"), url
+    return proc, url
 
 
 def check_viewer(runs_dir: Path, axis: str, run_id: str, bp, shot_name: str, tmp_path: Path) -> None:
@@ -126,7 +133,7 @@ def check_viewer(runs_dir: Path, axis: str, run_id: str, bp, shot_name: str, tmp
     from PIL import Image
     from selenium.common.exceptions import WebDriverException
 
-    proc, url = serve(runs_dir, axis, run_id)
+    proc, url = serve(runs_dir, axis, run_id, tmp_path / "replay.log")
     try:
         with browser.chromium() as driver:
             deadline = time.monotonic() + DRAW_DEADLINE_S
