@@ -103,3 +103,20 @@ def test_replay_web_serves_the_run_idles_and_ends_with_its_viewer_on_sigterm(tmp
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_a_data_port_already_taken_is_said_with_the_port_and_exit_1(tmp_path):
+    index = RunIndex(tmp_path / "runs", "x")
+    run_id = "x-20261224T090000-0002"
+    index.started(run_id, "x", {"kind": "square"}, 0.1, {})
+    index.rrd_path(run_id).write_bytes(b"RRF2")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = tied_popen([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--web",
+                           "--web-port", str(free_port()), "--data-port", str(port)],
+                          stdout=open(os.devnull, "w"), stderr=(tmp_path / "err").open("w"))
+        assert proc.wait(timeout=60) == 1
+    err = (tmp_path / "err").read_text()
+    assert "cannot serve the web viewer" in err and f"--data-port {port}" in err and "Traceback" not in err
