@@ -106,10 +106,14 @@ def test_a_scan_holds_both_axes_in_every_tick_of_telemetry_and_recording(stage, 
 
 
 def test_a_fault_on_y_brings_x_to_its_safe_output_in_the_same_tick(stage, tmp_path):
-    # y's sensor drops out at loop time 3 s, in the middle of a 20 s scan
+    # y's sensor drops out at loop time 3 s, in the middle of a 20 s scan. The scan stays 20–100 nm
+    # from 0 on both axes (centred at 60 nm), so x is away from its safe 0 V whenever the trip
+    # comes: about the origin, as an earlier version scanned, the trip found x within 0.05 V of 0
+    # at one of its zero crossings now and then (a CI run), and the same-tick ramp could not be told
     d = stage({"faults": [{"kind": "dropout", "start_s": 3.0, "duration_s": 1.0}]})
     q, sub = collect_telemetry(d)
-    slow = {"kind": "lissajous", "amplitude_nm": [60.0, 60.0], "frequency_hz": [5.0, 4.0], "duration_s": 20.0}
+    slow = {"kind": "lissajous", "center_nm": [60.0, 60.0], "amplitude_nm": [40.0, 40.0], "frequency_hz": [5.0, 4.0],
+            "duration_s": 20.0}
     accepted = d.get("run", {"schema": 1, "trajectory": slow})
     assert accepted["ok"], accepted
     ev = d.wait_event(lambda e: e["kind"] == "state" and e.get("to") == "fault", 30.0)
