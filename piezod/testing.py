@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -243,6 +244,13 @@ def record_for_reaper(kind: str, *fields: object) -> None:
         os.write(fd, (" ".join(map(str, (kind, *fields))) + "\n").encode())
     finally:
         os.close(fd)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the OS's pick): the tests' and tools' unique ports."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def tied_popen(argv: Sequence[str], *, death_signal: int = signal.SIGKILL, own_group: bool = False,

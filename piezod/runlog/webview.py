@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import http.server
+import os
 import shutil
 import signal
 import subprocess
@@ -92,7 +93,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
         except OSError:
             return self._refuse(404)  # retention deleted it since
         with fh:
-            size = path.stat().st_size
+            size = os.fstat(fh.fileno()).st_size  # the file opened, not a name retention may move
             self.send_response(200)
             self._cors()
             self.send_header("Content-Type", "application/octet-stream")

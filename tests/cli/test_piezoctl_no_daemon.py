@@ -3,25 +3,18 @@ exit 2, within the status timeout — never ``no_telemetry`` after the run's wai
 
 from __future__ import annotations
 
-import socket
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from piezod.testing import tied_run
+from piezod.testing import free_port, tied_run
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 TIMEOUT_S = 2.0
 # the process's own start (Python, zenoh) on a loaded machine, beyond the status timeout(s) it waits
 SLACK_S = 20.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.parametrize("axis", [None, "x"], ids=["any-daemon", "named-axis"])

@@ -14,7 +14,7 @@ import urllib.request
 from pathlib import Path
 
 from piezod.runlog.index import RunIndex
-from piezod.testing import tied_popen
+from piezod.testing import free_port, tied_popen
 
 PIEZOCTL = Path(sys.executable).parent / "piezoctl"
 IDLE_WINDOW_S = 2.0
@@ -22,12 +22,6 @@ IDLE_WINDOW_S = 2.0
 # ~2 s of CPU in such a window (one core, all of it); idle, piezoctl and the viewer's page server
 # take a few ms. Far from both, so a loaded machine moves neither across it.
 IDLE_CPU_LIMIT_S = 0.5
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def tree(pid: int) -> list[int]:

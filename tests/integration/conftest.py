@@ -22,7 +22,7 @@ import pytest
 import yaml
 
 from piezod.bus.session import open_session
-from piezod.testing import tied_popen
+from piezod.testing import free_port, tied_popen
 
 PIEZOD = Path(sys.executable).parent / "piezod"
 START_TIMEOUT_S = 90.0
@@ -31,12 +31,6 @@ START_TIMEOUT_S = 90.0
 # a fifth of a core from the tests beside it, for a lateness no test there measures. The serial
 # pass, which measures timing, runs in pytest's own process and keeps the shipped spin.
 QUIET_LOOP = {"realtime": {"spin_us": 0.0}} if os.environ.get("PYTEST_XDIST_WORKER") else {}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class RunningDaemon:

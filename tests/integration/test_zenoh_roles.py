@@ -37,7 +37,7 @@ import zenoh
 from piezod.bus import keys
 from piezod.bus.session import make_config
 from piezod.client import Client, ClientError
-from piezod.testing import tied_popen
+from piezod.testing import free_port, tied_popen
 
 ROOT = Path(__file__).resolve().parents[2]
 ZDIR = ROOT / "tools" / "zenoh"
@@ -302,12 +302,6 @@ def check(config: str, roles: list[Role]) -> None:
 
 
 # -- rendering shipped configs for a test ------------------------------------------------------------
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def render(src: Path, out: Path, replace: dict[str, str]) -> Path:
     """A shipped config with its endpoints and paths replaced (each replacement must apply)."""
     text = src.read_text()
