@@ -4,6 +4,7 @@ piezod/runlog/webview.py), and a SIGTERM — how the panel ends it — ends it a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -12,6 +13,8 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+
+import pytest
 
 from piezod.runlog.index import RunIndex
 from piezod.testing import free_port, tied_popen
@@ -51,9 +54,9 @@ def cpu_s(pids: list[int]) -> float:
     return total
 
 
-def test_replay_web_serves_the_run_idles_and_ends_with_its_viewer_on_sigterm(tmp_path):
+def start_replay(tmp_path: Path, run_id: str):
+    """``piezoctl replay --web`` of a small recorded run: (process, rrd, web port, data port, log)."""
     index = RunIndex(tmp_path / "runs", "x")
-    run_id = "x-20261224T090000-0001"
     index.started(run_id, "x", {"kind": "square"}, 0.1, {})
     rrd = index.rrd_path(run_id)
     rrd.write_bytes(b"RRF2" + os.urandom(4096))
@@ -62,6 +65,22 @@ def test_replay_web_serves_the_run_idles_and_ends_with_its_viewer_on_sigterm(tmp
     proc = tied_popen([str(PIEZOCTL), "replay", run_id, "--runs-dir", str(tmp_path / "runs"), "--web",
                        "--web-port", str(web), "--data-port", str(data)],
                       own_group=True, stdout=open(os.devnull, "w"), stderr=log.open("w"))
+    return proc, rrd, web, data, log
+
+
+def wait_page(proc, web: int, log: Path) -> None:
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=5).read()
+            return
+        except OSError:
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(0.05)
+
+
+def test_replay_web_serves_the_run_idles_and_ends_with_its_viewer_on_sigterm(tmp_path):
+    proc, rrd, web, data, log = start_replay(tmp_path, "x-20261224T090000-0001")
     try:
         deadline = time.monotonic() + 60
         while not re.search(r"on (http://\S+) \(Ctrl-C ends it\)", log.read_text()):
@@ -114,3 +133,32 @@ def test_a_data_port_already_taken_is_said_with_the_port_and_exit_1(tmp_path):
         assert proc.wait(timeout=60) == 1
     err = (tmp_path / "err").read_text()
     assert "cannot serve the web viewer" in err and f"--data-port {port}" in err and "Traceback" not in err
+
+
+def running(pid: int) -> bool:
+    """The process exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def test_a_replay_killed_with_sigkill_takes_its_viewer_with_it(tmp_path):
+    """kill -9 of piezoctl (no handler runs): the viewer's page server gets its death signal."""
+    proc, _, web, _, log = start_replay(tmp_path, "x-20261224T090000-0003")
+    try:
+        wait_page(proc, web, log)
+        kids = tree(proc.pid)[1:]
+        assert kids, "no viewer child"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while any(running(k) for k in kids):
+            assert time.monotonic() < deadline, f"the viewer {kids} outlived piezoctl"
+            time.sleep(0.05)
+        with pytest.raises(OSError):
+            urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
