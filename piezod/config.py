@@ -66,6 +66,7 @@ class RealtimeConfig(_Strict):
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
     spin_us: float = Field(default=60.0, ge=0, le=10_000)  # sleep until deadline − spin_us, then spin
     stepped_speed: float | None = Field(default=None, gt=0)  # stepped clock: ticks per wall second cap
+    compiled_tick: bool = True  # every axis's tick in one compiled call where the controllers allow it
 
 
 class SupervisionConfig(_Strict):

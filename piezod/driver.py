@@ -35,7 +35,7 @@ from __future__ import annotations
 import abc
 import enum
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, ClassVar
@@ -106,6 +106,21 @@ def error(reason: Reason) -> TickResult:
 
 def fault(reason: Reason) -> TickResult:
     return _RESULTS[(Status.FAULT, reason)]
+
+
+@dataclass(frozen=True)
+class TwinArrays:
+    """A simulated driver's per-tick state as ``piezod.model.twin``'s kernels take it (the layout is
+    that module's): ps the scalars, C the envelope rows (complex, (5, poles)), ring the sensor's
+    samples, noise a block of normals, nstate its generator's state (uint64), p the twin's Bouc–Wen
+    parameters. ``Driver.twin_arrays`` offers them to the loop's compiled tick."""
+
+    ps: np.ndarray
+    C: np.ndarray
+    ring: np.ndarray
+    noise: np.ndarray
+    nstate: np.ndarray
+    p: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -231,6 +246,23 @@ class Driver(abc.ABC):
         once, so that a tick does no look-up, and raises ``DriverConfigError`` when its config
         names a peer that is not in ``peers`` (the message names it and lists the stage's axes).
         """
+
+    # -- the compiled tick (optional) ---------------------------------------------------------
+    def twin_arrays(self) -> TwinArrays | None:
+        """A driver whose plant is piezod.model's compiled twin (the sim) returns its arrays: the
+        loop's compiled tick then reads and writes it inside one compiled call for every axis
+        (``piezod.runtime.compiled``, whenever ``ps[SIMPLE]`` and ``ps[STARTED]`` say the twin is on
+        its plain path). None (the default): the tick calls ``read`` and ``write``."""
+        return None
+
+    def adopt_twin_arrays(self, arrays: TwinArrays) -> None:
+        """Use ``arrays`` (same shapes as ``twin_arrays``'s; their contents copied in) from now on."""
+        raise UnsupportedError(f"{self.name}: not a compiled twin")
+
+    def twin_mirror(self) -> Callable[[], None] | None:
+        """What the compiled tick calls after a tick it wrote inside (a twin's output register
+        outside the process, kept in step with the drive), or None."""
+        return None
 
     @classmethod
     def safe_output(cls, config: Mapping[str, Any] | None = None) -> float:

@@ -14,7 +14,7 @@ docs/sim.md#cross-coupling-between-axes). See plate.py for the physics and confi
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -32,11 +32,12 @@ from piezod.driver import (
     State,
     SweepResult,
     TickResult,
+    TwinArrays,
     UnsupportedError,
     error,
 )
 from piezod.errors import ParameterError, ProfileError
-from piezod.model import kernels
+from piezod.model import kernels, twin
 from piezod.model.params import NormalizedParams
 from piezod.model.profile import Profile, load_profile, parse_mapping
 from piezod_sim import noise, plate
@@ -54,9 +55,22 @@ from piezod_sim.plate import (
 )
 
 REG_VOLTAGE_V, REG_TIME_S, REG_POSITION_NM, REG_SIZE = 0, 1, 2, 4
+_SATURATED = error(Reason.SENSOR_SATURATED)
 NOISE_BLOCK = 1 << 11  # refilled in ~20 µs: small enough not to stall a tick
 SWEEP_SETTLE_TAU = 10.0
 SWEEP_AVERAGE_SAMPLES = 32
+
+
+def _ps_field(index: int, doc: str) -> property:
+    """A float attribute stored in the driver's ps[index] (read as a Python float)."""
+
+    def get(self: SimDriver) -> float:
+        return self._psv[index]
+
+    def put(self: SimDriver, value: float) -> None:
+        self._psv[index] = value
+
+    return property(get, put, doc=doc)
 
 
 class SimDriver(Driver):
@@ -70,12 +84,16 @@ class SimDriver(Driver):
     name = "sim"
 
     def __init__(self) -> None:
+        self._new_store()  # before the base's attributes: they live in it (the properties below)
         super().__init__()
         self.config: SimConfig | None = None
         self.profile: Profile | None = None
         self.voltage_v = 0.0
         self.true_position_nm = math.nan
         self.own_position_nm = math.nan
+        self._faults: list[FaultConfig] = []
+        self._steps: list[FaultConfig] = []
+        self._carrier = False
         self._coupling: tuple[tuple[SimDriver, float], ...] = ()  # (peer, fraction), resolved by bind_stage
         self._excitation_hz = math.nan
         self._register: np.ndarray | None = None
@@ -86,6 +104,67 @@ class SimDriver(Driver):
         if self.config is None:
             raise LifecycleError(f"{self.name}: the driver was never opened")
         return self.config
+
+    # -- the scalar state, in ps (piezod_sim.plate: Z .. STARTED) ------------------------------
+    def _new_store(self) -> None:
+        old = getattr(self, "_psv", None)
+        if old is not None:
+            old[plate.SIMPLE] = 0.0  # a compiled tick that adopted the old store (fastio) leaves it alone
+        self._ps = np.zeros(plate.N_PS)
+        # the tick reads the plate's scalars through this view: Python floats, where indexing the
+        # array makes a numpy scalar object each time (the loop allocates nothing per tick)
+        self._psv = self._ps.data.cast("B").cast("d")
+        self._psv[plate.POS_NM] = self._psv[plate.READ_T] = math.nan
+
+    position_nm = _ps_field(plate.POS_NM, "the last reading [nm] (NaN when there is none)")
+    measured_at_s = _ps_field(plate.READ_T, "when the last reading was taken [s]")
+    voltage_v = _ps_field(plate.X_V, "the drive amplitude being applied [V]")
+    true_position_nm = _ps_field(plate.READ_TRUE, "the noise-free measurement of the last read [nm]")
+    own_position_nm = _ps_field(plate.READ_OWN, "this axis's own displacement as of the last read [nm]")
+    _x_v = _ps_field(plate.X_V, "the drive [V]")
+    _z = _ps_field(plate.Z, "the twin's Bouc–Wen state")
+    _ky = _ps_field(plate.KY, "αk [nm/V]")
+    _kz = _ps_field(plate.KZ, "(1−α)Dk [nm]")
+    _range_nm = _ps_field(plate.RANGE_NM, "the sensor's range [nm]")
+
+    def _refresh_simple(self) -> None:
+        """ps[SIMPLE]: 1 when the read and write are fastio's (no fault, parameter step, coupling
+        or carrier); called wherever one of those changes."""
+        self._psv[plate.SIMPLE] = 0.0 if (self._faults or self._steps or self._coupling or self._carrier) else 1.0
+
+    def twin_arrays(self) -> TwinArrays | None:
+        """The tick's arrays (piezod.model.twin's layout): the loop's compiled tick runs this driver's
+        read and write itself while ps[SIMPLE] (docs/sim.md). None before open, and for a subclass
+        that overrides the per-tick hooks (a test's logging rig): the compiled tick would skip them."""
+        cls = type(self)
+        if self.config is None or cls._read is not SimDriver._read or cls._write is not SimDriver._write:
+            return None
+        return TwinArrays(self._ps, self._C, self._ring, self._noise, self._noise_state, self._p)
+
+    def adopt_twin_arrays(self, arrays: TwinArrays) -> None:
+        """Move the tick's arrays into the given ones (rows of a stage's stacked arrays, which the
+        compiled tick passes in one call): their contents copied, every method of this driver uses
+        them from now on."""
+        own = self.twin_arrays()
+        if own is None:
+            raise LifecycleError(f"{self.name}: adopt_twin_arrays() needs an open driver")
+        for name in ("ps", "C", "ring", "noise", "nstate", "p"):
+            new, old = getattr(arrays, name), getattr(own, name)
+            if new.shape != old.shape or new.dtype != old.dtype:
+                raise ValueError(f"adopt_twin_arrays: {name} {new.dtype}{new.shape} for {old.dtype}{old.shape}")
+            new[...] = old
+        self._ps, self._C, self._ring, self._noise = arrays.ps, arrays.C, arrays.ring, arrays.noise
+        self._noise_state, self._p = arrays.nstate, arrays.p
+        self._psv = arrays.ps.data.cast("B").cast("d")
+
+    def twin_mirror(self) -> Callable[[], None] | None:
+        """The output register (``state_file``) follows the drive: called after a compiled tick."""
+        return self._mirror if self._register is not None else None
+
+    def _mirror(self) -> None:
+        reg = self._register
+        if reg is not None:
+            reg[REG_VOLTAGE_V] = self._psv[plate.X_V]
 
     @property
     def excitation_hz(self) -> float | None:
@@ -109,6 +188,7 @@ class SimDriver(Driver):
             raise DriverConfigError(f"sim driver config: safe_voltage_v = {cfg.safe_voltage_v} outside the "
                                     f"profile's voltage range [{lo}, {hi}]")
         self.config, self.profile = cfg, prof
+        self._new_store()
         self._coupling = ()  # a fresh open is not bound to a stage (ps[COUPLED_NM] starts at 0)
         self._p = prof.params.as_array()  # the twin's true parameters now: rewritten in place by parameter_step
         self._p_profile = self._p.copy()
@@ -116,7 +196,7 @@ class SimDriver(Driver):
         self._kz = (1.0 - prof.params.alpha) * prof.params.D * prof.params.k
         self._z0_profile = self._z0 = prof.params.z0 or 1.0  # z0 of the parameters now (w = z / z0)
         self._factors = (1.0, 1.0, 1.0, 1.0)  # (rho, sigma, kappa_x, kappa_w) factors applied now
-        self._steps: list[FaultConfig] = []  # the parameter_step faults
+        self._steps = []  # the parameter_step faults
         self._change_s = math.inf  # the next instant a parameter_step changes the parameters [s]
         self._ramping = False  # a parameter_step ramp in progress: the parameters change on every call
         self._q_profile: NormalizedParams | None = None
@@ -124,10 +204,6 @@ class SimDriver(Driver):
         self._noise = np.empty(NOISE_BLOCK)
         noise.fill_normal(self._noise_state, self._noise)
         self._ring = np.zeros((4, RING_SAMPLES))
-        self._ps = np.zeros(plate.N_PS)
-        # the tick reads the plate's scalars through this view: Python floats, where indexing the
-        # array makes a numpy scalar object each time (the loop allocates nothing per tick)
-        self._psv = self._ps.data.cast("B").cast("d")
         self._ps[plate.FS] = cfg.sensor.rate_hz
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
         self._ps[plate.RESOLUTION] = cfg.sensor.resolution_nm
@@ -149,7 +225,7 @@ class SimDriver(Driver):
         self._lock = np.zeros(cfg.carrier_samples_per_cycle + 1, dtype=np.complex128)
         self._x_v = 0.0
         self._z = prof.z_init
-        self._faults: list[FaultConfig] = []
+        self._faults = []
         for i, f in enumerate(cfg.faults):
             self._add_fault(f, f"faults[{i}]")
         self._stuck_value = math.nan
@@ -159,6 +235,7 @@ class SimDriver(Driver):
         self._latency, self._ps[plate.PHASE_S] = cfg.sensor_latency()
         self._ps[plate.LATENCY] = self._latency
         self._range_nm = cfg.sensor.range_nm
+        self._refresh_simple()
         if cfg.state_file:
             self._register = open_register(cfg.state_file)
         if stage:
@@ -182,12 +259,15 @@ class SimDriver(Driver):
         )
 
     def _start(self) -> None:
-        pass
+        self._psv[plate.V_LO], self._psv[plate.V_HI] = self._v_lo, self._v_hi
+        self._psv[plate.STARTED] = 1.0
 
     def _stop(self, safe_voltage_v: float) -> None:
+        self._psv[plate.STARTED] = 0.0
         self._apply_drive(safe_voltage_v, self._ps[plate.T_PLANT])
 
     def _close(self) -> None:
+        self._psv[plate.STARTED] = 0.0
         if self._register is not None:
             self._register[REG_TIME_S] = self.time_s
             self._register[REG_POSITION_NM] = self.true_position_nm
@@ -233,6 +313,7 @@ class SimDriver(Driver):
         self._coupling = tuple(resolved)
         if not resolved:
             self._ps[COUPLED_NM] = 0.0
+        self._refresh_simple()
 
     @property
     def coupled_nm(self) -> float:
@@ -331,6 +412,10 @@ class SimDriver(Driver):
     # -- per tick ------------------------------------------------------------------------------
     def _read(self, t: float, dt: float) -> TickResult:
         ps = self._psv
+        if ps[plate.SIMPLE] == 1.0:
+            if twin.sim_read(self._C, self._ps, self._ring, self._noise, self._noise_state, t) == 0:
+                return OK
+            return _SATURATED
         faults = self._faults
         if faults:
             latency = self._latency
@@ -376,6 +461,11 @@ class SimDriver(Driver):
         return result
 
     def _write(self, t: float, dt: float, voltage_v: float) -> TickResult:
+        if self._psv[plate.SIMPLE] == 1.0:
+            twin.sim_write(self._C, self._ps, self._ring, self._noise, self._noise_state, self._p, t, voltage_v)
+            if self._register is not None:  # the amplifier's input, outside this process (a memory store)
+                self._register[REG_VOLTAGE_V] = voltage_v
+            return OK
         if t > self._psv[T_PLANT]:
             self._advance(t)
         self._apply_drive(voltage_v, t)
@@ -465,6 +555,7 @@ class SimDriver(Driver):
             self._steps.append(fault)
             self._change_s = min(self._change_s, *fault.change_points_s())
         self._faults.append(fault)
+        self._refresh_simple()
 
     def inject(self, fault: FaultConfig | dict) -> None:
         """Add a fault (same fields as ``faults:`` in the config) while running. A parameter_step whose
@@ -483,6 +574,7 @@ class SimDriver(Driver):
         (w continuous)."""
         self._faults.clear()
         self._steps.clear()
+        self._refresh_simple()
         self._stuck_value = math.nan
         self._change_s, self._ramping = math.inf, False
         if self._factors != (1.0, 1.0, 1.0, 1.0):

@@ -59,19 +59,63 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numba as nb
 import numpy as np
 from scipy.linalg import expm
 
 from piezod.model import kernels
 
-# ps: the scalar state shared by both kernels (float64 array)
-T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
-    F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, PHASE_S, N_PS = range(22)
-# ring rows
-R_X, R_Y, R_T, R_TRUE = range(4)
-
-NEED_NOISE = 1
+# the twin's state layout and the kernels a tick runs live in piezod.model.twin (its docstring says why)
+from piezod.model.twin import (  # noqa: F401 - re-exported: the sim's modules and tests use plate.NAME
+    C_A,
+    C_E,
+    C_G,
+    C_RES,
+    C_SLOPE,
+    COUPLED_NM,
+    F_NM,
+    FS,
+    FS_CARRIER,
+    HEAD,
+    INV_GAIN,
+    KY,
+    KZ,
+    LATENCY,
+    N_CARRIER,
+    N_PS,
+    NEED_NOISE,
+    NEXT_K,
+    NOISE_POS,
+    NOISE_RMS,
+    OFFSET_NM,
+    OUT_OWN,
+    OUT_T,
+    OUT_TRUE,
+    OUT_X,
+    PHASE_S,
+    POS_NM,
+    R_T,
+    R_TRUE,
+    R_X,
+    R_Y,
+    RANGE_NM,
+    READ_OWN,
+    READ_T,
+    READ_TRUE,
+    RESOLUTION,
+    SIMPLE,
+    STARTED,
+    T_PLANT,
+    UREF_IM,
+    UREF_RE,
+    V_HI,
+    V_LO,
+    X_V,
+    Z,
+    _env_step,
+    _output,
+    _record,
+    envelope_advance,
+)
 
 
 def response(freq_hz, modes: Sequence) -> np.ndarray:
@@ -143,151 +187,6 @@ def carrier_matrices(modes: Sequence, excitation_hz: float, h_s: float):
         phi[i] = E[:2, :2]
         gam[i] = E[:2, 2:]
     return phi, gam, (math.cos(w * h_s), math.sin(w * h_s))
-
-
-@nb.njit(cache=True, inline="always")
-def _record(ps, ring, noise, t_s, meas_re, meas_im):
-    """Store one MSN-400 sample (noisy, quantized) taken at t_s into the ring."""
-    head = int(ps[HEAD])
-    j = head % ring.shape[1]
-    pos = int(ps[NOISE_POS])
-    x = meas_re + ps[OFFSET_NM]
-    ps[OUT_OWN] = x
-    coupled = ps[COUPLED_NM]
-    if coupled != 0.0:  # skipped, not added as 0.0: without coupling the samples are bit for bit as before
-        x = x + coupled
-    xn = x + ps[NOISE_RMS] * noise[pos]
-    yn = meas_im + ps[NOISE_RMS] * noise[pos + 1]
-    res = ps[RESOLUTION]
-    if res > 0.0:
-        xn = res * math.floor(xn / res + 0.5)
-        yn = res * math.floor(yn / res + 0.5)
-    ring[R_X, j] = xn
-    ring[R_Y, j] = yn
-    ring[R_T, j] = t_s
-    ring[R_TRUE, j] = x
-    ps[NOISE_POS] = pos + 2
-    ps[HEAD] = head + 1
-
-
-# rows of the envelope kernel's complex array C, shape (5, 2M)
-C_A, C_SLOPE, C_RES, C_E, C_G = range(5)
-
-
-@nb.njit(cache=True, inline="always")
-def _output(ps, ring):
-    """Leave the sample ``LATENCY`` samples before the newest arrived one in OUT_X, OUT_TRUE, OUT_T.
-
-    With a sampling phase r = ps[PHASE_S] > 0 (a stage's fractional latency L = m/f_s + r), sample k
-    is taken at k/f_s − r and arrives at (k + m)/f_s, L later: the newest sample taken may not have
-    arrived yet (a read off the sensor grid), and then the reading is one sample older. So a
-    reading is always the newest sample taken at or before t − L (in (t − L − 1/f_s, t − L],
-    exactly t − L on the grid)."""
-    R = ring.shape[1]
-    head = int(ps[HEAD]) - 1
-    lat = int(ps[LATENCY])
-    if ps[PHASE_S] > 0.0 and (ps[NEXT_K] - 1.0) / ps[FS] > ps[T_PLANT] + 1e-6 / ps[FS]:
-        lat += 1
-    j = max(head - lat, head - R + 1, 0) % R
-    ps[OUT_X] = ring[R_X, j]
-    ps[OUT_TRUE] = ring[R_TRUE, j]
-    ps[OUT_T] = ring[R_T, j]
-
-
-@nb.njit(cache=True)
-def _env_step(C, h, h_std, F):
-    if abs(h - h_std) <= 1e-9 * h_std:
-        for i in range(C.shape[1]):
-            C[C_A, i] = C[C_E, i] * C[C_A, i] + C[C_G, i] * F
-    else:
-        for i in range(C.shape[1]):
-            a = C[C_SLOPE, i]
-            e = np.exp(a * h)
-            C[C_A, i] = e * C[C_A, i] + (e - 1.0) / a * C[C_RES, i] * F
-
-
-@kernels.loop_kernel
-def envelope_advance(C, ps, ring, noise, t_to):
-    """Advance the envelope plant to t_to [s], recording every sensor sample due on the way.
-
-    C rows: A the pole envelopes (updated), a = p − jω, r the residues, and the exact
-    one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Sensor sample k is taken at
-    k/f_s − ps[PHASE_S] (0 but for a stage's fractional latency). Returns NEED_NOISE if the noise
-    buffer ran out (refill and call again), else 0. The hot loop keeps the ring head and noise
-    cursor in locals and writes them back once (same samples as ``_record``, fewer stores).
-    """
-    fs = ps[FS]
-    h_std = 1.0 / fs
-    phase = ps[PHASE_S]
-    F = ps[F_NM]
-    t = ps[T_PLANT]
-    npoles = C.shape[1]
-    rot = complex(ps[UREF_RE], -ps[UREF_IM]) * ps[INV_GAIN]
-    slack = 1e-6 * h_std  # a tick time and a sample time that are equal on paper count as equal
-    k = ps[NEXT_K]
-    head = int(ps[HEAD])
-    pos = int(ps[NOISE_POS])
-    R = ring.shape[1]
-    sigma = ps[NOISE_RMS]
-    res = ps[RESOLUTION]
-    offset = ps[OFFSET_NM]
-    coupled = ps[COUPLED_NM]
-    own = ps[OUT_OWN]
-    n_noise = noise.shape[0]
-    status = 0
-    while True:
-        ts = k * h_std - phase
-        if ts > t_to + slack:
-            break
-        if pos + 2 > n_noise:
-            status = NEED_NOISE
-            break
-        acc = 0j
-        if ts > t:
-            if abs(ts - t - h_std) <= 1e-9 * h_std:
-                for i in range(npoles):
-                    v = C[C_E, i] * C[C_A, i] + C[C_G, i] * F
-                    C[C_A, i] = v
-                    acc += v
-            else:
-                _env_step(C, ts - t, h_std, F)
-                for i in range(npoles):
-                    acc += C[C_A, i]
-            t = ts
-        else:
-            if ts >= t - slack:  # due with the plant's time on paper: taken then
-                ts = t
-            # else the rest sample s_0 = −phase < 0 before the first write: its own time
-            for i in range(npoles):
-                acc += C[C_A, i]
-        m = rot * acc
-        x = m.real + offset
-        own = x
-        if coupled != 0.0:
-            x = x + coupled
-        xn = x + sigma * noise[pos]
-        yn = m.imag + sigma * noise[pos + 1]
-        if res > 0.0:
-            xn = res * math.floor(xn / res + 0.5)
-            yn = res * math.floor(yn / res + 0.5)
-        j = head % R
-        ring[R_X, j] = xn
-        ring[R_Y, j] = yn
-        ring[R_T, j] = ts
-        ring[R_TRUE, j] = x
-        pos += 2
-        head += 1
-        k += 1.0
-    ps[NEXT_K] = k
-    ps[HEAD] = head
-    ps[NOISE_POS] = pos
-    ps[OUT_OWN] = own
-    if status == 0 and t_to > t:
-        _env_step(C, t_to - t, h_std, F)
-        t = t_to
-    ps[T_PLANT] = t
-    _output(ps, ring)
-    return status
 
 
 @kernels.loop_kernel

@@ -8,7 +8,27 @@ envelope, writes it, and tells the controller on the next tick what was actually
 from __future__ import annotations
 
 import abc
+from dataclasses import dataclass
 from typing import ClassVar
+
+import numpy as np
+
+# the laws the loop's compiled tick runs itself (piezod.runtime.compiled); LAW_NONE: it calls update()
+LAW_NONE, LAW_FL, LAW_PI, LAW_OPEN = 0, 1, 2, 3
+N_LAW_K = 4  # LawArrays.k columns: PI (kp, ki·dt, e_prev), open loop (v0, y(v0), G)
+
+
+@dataclass(frozen=True)
+class LawArrays:
+    """A stage's controller state stacked by axis (row a = axis a), for the compiled tick: p (n, 7)
+    Bouc–Wen parameters, c and s FL's constants and state, hist (n, 2·R_max) FL's delay line
+    (axis a's first 2·R_a entries, R_a = its ``hist_len``), k (n, N_LAW_K) PI's and open loop's."""
+
+    p: np.ndarray
+    c: np.ndarray
+    s: np.ndarray
+    hist: np.ndarray
+    k: np.ndarray
 
 
 class Controller(abc.ABC):
@@ -35,3 +55,18 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def describe(self) -> dict:
         """Name and gains, for status and the run's recording properties."""
+
+    @property
+    def law_kind(self) -> int:
+        """Which law the compiled tick runs for this controller (LAW_NONE: none, it calls update())."""
+        return LAW_NONE
+
+    @property
+    def hist_len(self) -> int:
+        """FL's delay-line length R (0 for every other law)."""
+        return 0
+
+    def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
+        """Move this controller's state into row ``axis`` of the stacked arrays: copied there, used
+        from there by update() too, so both paths share it. Only for a law_kind other than LAW_NONE."""
+        raise NotImplementedError(f"{type(self).__name__}: no compiled law")

@@ -25,9 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from piezod.control.base import Controller
+from piezod.control.base import LAW_OPEN, LAW_PI, N_LAW_K, Controller, LawArrays
 from piezod.model.loops import major_loop
 from piezod.model.profile import Profile
+
+PI_KP, PI_KI_DT, PI_E_PREV = 0, 1, 2  # LawArrays.k columns of a PI
+OPEN_V0, OPEN_Y0, OPEN_G = 0, 1, 2  # … and of the open loop
 
 
 def linear_gain(profile: Profile) -> tuple[float, float, float]:
@@ -76,20 +79,35 @@ class ZieglerNicholsPI(Controller):
         self.dt_s = dt_s
         self.gain_nm_per_v, _, _ = linear_gain(profile)
         self.tuning = ziegler_nichols(self.gain_nm_per_v, dt_s, profile.dynamics.lag_s, profile.dynamics.delay_s)
-        self._kp = self.tuning.kp_v_per_nm
-        self._ki_dt = self._kp * dt_s / self.tuning.ti_s
-        self._e_prev = math.nan
+        # kp, ki·dt, e_prev in one array: the compiled tick runs the same law on it (PI_* columns)
+        self._k = np.zeros(N_LAW_K)
+        self._kv = self._k.data.cast("B").cast("d")
+        self._kv[PI_KP] = self.tuning.kp_v_per_nm
+        self._kv[PI_KI_DT] = self.tuning.kp_v_per_nm * dt_s / self.tuning.ti_s
+        self._kv[PI_E_PREV] = math.nan
 
     def reset(self, x0_v, y0_nm, dt_s) -> None:
-        self._e_prev = math.nan
+        self._kv[PI_E_PREV] = math.nan
 
     def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v) -> float:
         if y_nm != y_nm:  # no reading: hold
             return 0.0
+        k = self._kv
         e = ym_nm - y_nm
-        prev = e if self._e_prev != self._e_prev else self._e_prev
-        self._e_prev = e
-        return (self._kp * (e - prev) + self._ki_dt * e) / dt_s
+        e_prev = k[PI_E_PREV]
+        prev = e if e_prev != e_prev else e_prev
+        k[PI_E_PREV] = e
+        return (k[PI_KP] * (e - prev) + k[PI_KI_DT] * e) / dt_s
+
+    @property
+    def law_kind(self) -> int:
+        return LAW_PI
+
+    def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
+        row = arrays.k[axis]
+        row[:] = self._k
+        self._k = row
+        self._kv = row.data.cast("B").cast("d")
 
     def describe(self) -> dict:
         t = self.tuning
@@ -111,6 +129,14 @@ class OpenLoop(Controller):
 
     def update(self, t_s, dt_s, y_nm, ym_nm, ym_next_nm, x_applied_v) -> float:
         return (self._v0 + (ym_next_nm - self._y0) / self.gain_nm_per_v - x_applied_v) / dt_s
+
+    @property
+    def law_kind(self) -> int:
+        return LAW_OPEN
+
+    def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
+        arrays.k[axis, OPEN_V0], arrays.k[axis, OPEN_Y0], arrays.k[axis, OPEN_G] = \
+            self._v0, self._y0, self.gain_nm_per_v  # constants: nothing to share
 
     def describe(self) -> dict:
         return {"controller": self.name, "gain_nm_per_v": self.gain_nm_per_v, "profile": self.profile.name}

@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from piezod.control.base import Controller
+from piezod.control.base import LAW_FL, LAW_NONE, Controller, LawArrays
 from piezod.control.fl_mode import (
     DEFAULT_LAMBDA_OVER_OMEGA,
     DEFAULT_MODE_DAMPING_RATIO,
@@ -237,6 +237,25 @@ class FeedbackLinearization(Controller):
         if self._mode is not None:
             return self._mode.s_floats[MS_Z]
         return self._sv[S_Z]
+
+    @property
+    def law_kind(self) -> int:
+        """LAW_FL without modes; with modes (fl_mode_step) the tick calls update()."""
+        return LAW_FL if self._mode is None else LAW_NONE
+
+    @property
+    def hist_len(self) -> int:
+        return int(self._hist.shape[1])
+
+    def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
+        if self._mode is not None:
+            raise NotImplementedError("FL with modes: no compiled law")
+        R = self.hist_len
+        p, c, s = arrays.p[axis], arrays.c[axis], arrays.s[axis]
+        hist = arrays.hist[axis, :2 * R].reshape(2, R)
+        p[:], c[:], s[:], hist[:] = self._p, self._c, self._s, self._hist
+        self._p, self._c, self._s, self._hist = p, c, s, hist
+        self._sv = s.data.cast("B").cast("d")
 
     def describe(self) -> dict:
         d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,

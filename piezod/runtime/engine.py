@@ -36,6 +36,7 @@ from piezod.model.loops import major_loop
 from piezod.model.profile import load_profile
 from piezod.runtime import rt
 from piezod.runtime.clock import DriverClock, RealTimeClock, SteppedClock, wall_minus_perf_s
+from piezod.runtime.compiled import CompiledStage, can_compile
 from piezod.runtime.link import CommandRecord, LinkNames, LoopSide, attach
 from piezod.runtime.loop import SAFE, LoopCore, SafetyLimits
 from piezod.runtime.ring import finish_tick
@@ -115,9 +116,11 @@ class Engine:
     one each for a single axis, or lists in the stage's axis order (drivers opened and started)."""
 
     def __init__(self, cfg: DaemonConfig, link: LoopSide, driver, controller, profile, clock=None,
-                 notes=None) -> None:
+                 notes=None, compiled: bool | None = None) -> None:
         """clock: the loop's clock, or None to give it to ``run`` (a real-time clock is made after
-        the set-up here, so that the set-up's time is not counted as missed ticks)."""
+        the set-up here, so that the set-up's time is not counted as missed ticks). compiled: run
+        the compiled tick (piezod.runtime.compiled) — None: when ``realtime.compiled_tick`` is on
+        and every axis's controller has a compiled law; False: the Python loop cores."""
         self.cfg = cfg
         self.link = link
         self.drivers: list[Driver] = _per_axis(driver)
@@ -138,16 +141,27 @@ class Engine:
                             for (_, acfg), prof, drv in zip(named, profiles, self.drivers, strict=True)]
         self.limits = self.axis_limits[0]
         link.ring.block[:] = 0.0  # touch every page now: no page fault on the loop path later
-        self.cores: list[LoopCore] = []
-        for a, (drv, ctl, lim) in enumerate(zip(self.drivers, self.controllers, self.axis_limits, strict=True)):
+        x0s = []
+        for drv, ctl, lim in zip(self.drivers, self.controllers, self.axis_limits, strict=True):
             x0 = drv.voltage_v if math.isfinite(drv.voltage_v) else lim.safe_voltage_v
             # compile the controller's kernels now, not on the first tick of the first run
             ctl.update(0.0, self.dt, math.nan, 0.0, 0.0, x0)
             ctl.reset(x0, math.nan, self.dt)
-            self.cores.append(LoopCore(drv, ctl, np.zeros(2), self.dt, lim, link.ring, x0_v=x0, axis=a))
+            x0s.append(x0)
         peers = dict(zip(self.axis_names, self.drivers, strict=True))
         for name, drv in peers.items():
             drv.bind_stage(name, peers)  # the sim's cross-coupling; hardware needs nothing
+        if compiled is None:
+            compiled = cfg.realtime.compiled_tick and can_compile(self.controllers)
+        self.stage: CompiledStage | None = None
+        self.cores: list = []  # LoopCore, or CompiledCore: the same methods and properties
+        if compiled:
+            self.stage = CompiledStage(self.drivers, self.controllers, self.axis_limits, link.ring,
+                                       link.reference_arena, self.dt, x0s)
+            self.cores = list(self.stage.cores)
+        else:
+            for a, (drv, ctl, lim) in enumerate(zip(self.drivers, self.controllers, self.axis_limits, strict=True)):
+                self.cores.append(LoopCore(drv, ctl, np.zeros(2), self.dt, lim, link.ring, x0_v=x0s[a], axis=a))
         self.core = self.cores[0]
         self._many = len(self.cores) > 1
         self._n_axes = len(self.cores)
@@ -344,23 +358,27 @@ class Engine:
             self.late_max_us = late_us
         # the per-tick loops over the axes index with small ints: a `for` over a list makes an
         # iterator object, and the tick allocates nothing (piezod.runtime.loop)
-        n = self._n_axes
-        tripped = False
-        a = 0
-        while a < n:
-            core = cores[a]
-            core.sense(k, t)
-            if core.fault:
-                tripped = True
-            a += 1
-        if tripped:  # the stage is one mechanism: every axis to safe in this very tick
-            for core in cores:
-                if core.mode != SAFE:
-                    core.safe()
-        a = 0
-        while a < n:
-            cores[a].act(k, t, late_us)
-            a += 1
+        stage = self.stage
+        if stage is not None:  # every axis in one compiled call (piezod.runtime.compiled)
+            tripped = stage.tick(k, t, late_us)
+        else:
+            n = self._n_axes
+            tripped = False
+            a = 0
+            while a < n:
+                core = cores[a]
+                core.sense(k, t)
+                if core.fault:
+                    tripped = True
+                a += 1
+            if tripped:  # the stage is one mechanism: every axis to safe in this very tick
+                for core in cores:
+                    if core.mode != SAFE:
+                        core.safe()
+            a = 0
+            while a < n:
+                cores[a].act(k, t, late_us)
+                a += 1
         self._after_tick(tripped)
         if link.command_posted():
             rec = link.take_command()

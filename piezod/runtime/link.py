@@ -304,6 +304,11 @@ class LoopSide:
         self.h[INDEX["ack_result"]] = int(result)
         self.h[INDEX["ack_seq"]] = self._cmd_seen
 
+    @property
+    def reference_arena(self) -> np.ndarray:
+        """Every axis's two reference halves, shape (axes, 2, capacity): what ``reference`` views."""
+        return self.b.refs
+
     def reference(self, half: int, n: int, axis: int = 0) -> np.ndarray:
         """An axis's reference of the run: a view of the arena the daemon filled before posting (no mmap)."""
         return self.b.refs[axis, half, :n]

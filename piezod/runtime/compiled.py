@@ -1,0 +1,571 @@
+"""The compiled tick: every axis of a stage sensed, checked, controlled, clamped and recorded in
+one compiled call (numba, without its runtime: a call allocates nothing).
+
+``piezod.runtime.loop.LoopCore`` is the same tick written in Python, one object per axis; it
+stays the reference (tests/unit/runtime/test_compiled_tick.py runs both over the same inputs and
+compares every ring column, fault and event bit for bit) and the path for a controller the
+compiled tick does not know (FL with mechanical modes, a test double): the engine uses this
+module when every axis's controller has a compiled law (``Controller.law_kind``: FL without
+modes, PI, open loop) and ``realtime.compiled_tick`` is on (the default).
+
+Two ways through a tick, the same arithmetic:
+
+* **fused** — every axis's driver is the digital twin (``Driver.twin_arrays``: the sim on its
+  plain path, no fault, parameter step, coupling or carrier) and started: one call reads each
+  axis (``piezod.model.twin.sim_read``), runs the checks, brings every axis to safe if one
+  tripped, runs each law, clamps, writes (``twin.sim_write``) and writes each ring row.
+* **split** — any other driver (a DAQ, a sim with a fault injected): Python reads every axis
+  through the driver contract and leaves the result in the axis's row of S, one call runs the
+  checks, the trip, the laws and the clamp, Python writes every axis, a second call records.
+
+State: one float64 row per axis in ``S`` (the ``S_*`` columns: the loop core's state, its safety
+limits and the tick's scratch), the controllers' state stacked in ``LawArrays`` and the twin's
+in stacked arrays; the controllers and drivers adopt their rows (``adopt_law_arrays``,
+``adopt_store``), so their Python methods — and ``CompiledCore``, the per-axis view the engine
+drives between ticks — see what the compiled tick does. Counters are floats, as in the Python
+core. A stage of up to 4 axes: S's columns per axis keep every index a Python small int.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from piezod.control.base import LAW_FL, LAW_NONE, LAW_PI, N_LAW_K, Controller, LawArrays
+from piezod.control.baselines import OPEN_G, OPEN_V0, OPEN_Y0, PI_E_PREV, PI_KI_DT, PI_KP
+from piezod.control.fl import N_C, N_S, S_Z, fl_step
+from piezod.driver import Driver, Reason, Status, TwinArrays
+from piezod.model import twin
+from piezod.model.kernels import loop_kernel
+from piezod.runtime.loop import HOLD, SAFE, TRACK, SafetyLimits
+from piezod.runtime.ring import SampleRing, write_row
+from piezod.runtime.states import Fault
+
+MAX_AXES = 4
+
+# S columns: the core's state, its limits, the tick's scratch (ints below 64: a*N_COLS + col < 256)
+(S_X_V, S_TICKS, S_K0, S_FAULT, S_STATE, S_RUN, S_BAD, S_STALE, S_ERR_RUN, S_Y_LAST, S_MODE, S_REF_I, S_REF_LAST,
+ S_STEP, S_TRACKED, S_PLAYBACK, S_HOLD, S_REF_SRC, S_REF_HALF, S_MAX_STEP, S_LO, S_HI, S_SAFE_V, S_PMIN, S_PMAX,
+ S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HIST_LEN, S_NPOLES,
+ S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
+ N_COLS) = range(48)
+REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
+
+_ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
+_R_SATURATED = 5.0  # piezod.driver.Reason.SENSOR_SATURATED
+_F_NONFINITE, _F_STALE, _F_RANGE, _F_JUMP, _F_SATURATED, _F_TRACKING, _F_DRIVER = (
+    float(Fault.SENSOR_NONFINITE), float(Fault.SENSOR_STALE), float(Fault.SENSOR_OUT_OF_RANGE),
+    float(Fault.SENSOR_JUMP), float(Fault.SENSOR_SATURATED), float(Fault.TRACKING_ERROR), float(Fault.DRIVER_FAULT))
+_TRACK, _HOLD, _SAFE = float(TRACK), float(HOLD), float(SAFE)
+_BIG = float(1 << 62)  # a count limit that is off
+
+
+# -- the per-axis steps, shared by both paths ----------------------------------------------------
+
+@loop_kernel
+def _set_fault(S, a, reason):
+    if S[a, S_FAULT] == 0.0:
+        S[a, S_FAULT] = reason
+    S[a, S_MODE] = _SAFE
+
+
+@loop_kernel
+def _ref(S, refs, a, i):
+    """The reference [nm] (or a playback's voltage [V]) at float index i."""
+    if S[a, S_REF_SRC] == REF_HOLD:
+        return S[a, S_HOLD]
+    return refs[a, int(S[a, S_REF_HALF]), int(i)]
+
+
+@loop_kernel
+def _sense(S, refs, a, k, status, reason, y):
+    """LoopCore.sense after the read: the sensor checks, the tick's reference, the tracking check."""
+    if status != _ST_OK or y - y != 0.0:  # a failed read, NaN or ±inf
+        if status == _ST_FAULT:
+            _set_fault(S, a, _F_DRIVER)
+        elif reason == _R_SATURATED:
+            _set_fault(S, a, _F_SATURATED)
+        y = math.nan
+        S[a, S_BAD] += 1.0
+        if S[a, S_BAD] > S[a, S_MAX_BAD]:
+            _set_fault(S, a, _F_NONFINITE)
+    else:
+        S[a, S_BAD] = 0.0
+        y_last = S[a, S_Y_LAST]
+        if y == y_last:
+            S[a, S_STALE] += 1.0
+            if S[a, S_STALE] > S[a, S_STALE_MAX]:
+                _set_fault(S, a, _F_STALE)
+        else:
+            S[a, S_STALE] = 0.0
+            if abs(y - y_last) > S[a, S_MAX_JUMP]:
+                _set_fault(S, a, _F_JUMP)
+        if y < S[a, S_PMIN] or y > S[a, S_PMAX]:
+            _set_fault(S, a, _F_RANGE)
+        S[a, S_Y_LAST] = y
+    mode = S[a, S_MODE]
+    if mode == _TRACK:
+        if S[a, S_K0] != S[a, S_K0]:
+            S[a, S_K0] = k
+        i = k - S[a, S_K0]
+        if i > S[a, S_REF_LAST]:
+            i = S[a, S_REF_LAST]
+    else:
+        i = S[a, S_REF_I]
+    ym = _ref(S, refs, a, i)
+    if mode != _SAFE and not (mode == _TRACK and S[a, S_PLAYBACK] != 0.0):
+        if S[a, S_TRACKED] <= S[a, S_GRACE]:  # counts to the end of the grace, no further
+            S[a, S_TRACKED] += 1.0
+        if y == y and abs(y - ym) > S[a, S_MAX_ERR] and S[a, S_TRACKED] > S[a, S_GRACE]:
+            S[a, S_ERR_RUN] += 1.0
+            if S[a, S_ERR_RUN] > S[a, S_MAX_ERR_TICKS]:
+                _set_fault(S, a, _F_TRACKING)
+        else:
+            S[a, S_ERR_RUN] = 0.0
+    S[a, S_Y] = y
+    S[a, S_YM] = ym
+    S[a, S_I_TICK] = i
+    S[a, S_IN_STATUS] = status
+
+
+@loop_kernel
+def _trip_all(S, n):
+    """A fault on any axis brings every axis to safe in this tick (the stage is one mechanism).
+    Returns 1.0 when some axis has a fault."""
+    tripped = 0.0
+    for a in range(n):
+        if S[a, S_FAULT] != 0.0:
+            tripped = 1.0
+    if tripped != 0.0:
+        for a in range(n):
+            S[a, S_MODE] = _SAFE
+    return tripped
+
+
+@loop_kernel
+def _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, ym_next, x):
+    """controller.update(t, dt, y, ym, ym_next, x) of the axis's law [V/s]."""
+    kind = S[a, S_LAW]
+    if kind == LAW_FL:
+        R = int(S[a, S_HIST_LEN])
+        hist = LH[a, :2 * R].reshape((2, R))
+        return fl_step(LP[a], LC[a], LS[a], hist, y, ym, ym_next, x, t) / dt
+    if kind == LAW_PI:
+        if y != y:  # no reading: hold
+            return 0.0
+        e = ym - y
+        e_prev = LK[a, PI_E_PREV]
+        prev = e if e_prev != e_prev else e_prev
+        LK[a, PI_E_PREV] = e
+        return (LK[a, PI_KP] * (e - prev) + LK[a, PI_KI_DT] * e) / dt
+    return (LK[a, OPEN_V0] + (ym_next - LK[a, OPEN_Y0]) / LK[a, OPEN_G] - x) / dt
+
+
+@loop_kernel
+def _control(S, refs, LP, LC, LS, LH, LK, a, t):
+    """LoopCore.act up to the write: the law, the safety clamp and slew; the command in S_CMD."""
+    dt = S[a, S_DT]
+    y = S[a, S_Y]
+    i = S[a, S_I_TICK]
+    x = S[a, S_X_V]
+    mode = S[a, S_MODE]
+    last = S[a, S_REF_LAST]
+    ym = S[a, S_YM]
+    safe = S[a, S_SAFE_V]
+    if mode == _TRACK and S[a, S_PLAYBACK] != 0.0:
+        _law(S, LP, LC, LS, LH, LK, a, t, dt, y, y, y, x)  # its observer follows the applied voltage
+        u = ((_ref(S, refs, a, i + 1.0) if i < last else ym) - x) / dt
+        S[a, S_REF_I] = i + 1.0 if i < last else last
+        ym = math.nan  # a voltage path has no position reference
+    elif mode != _SAFE:
+        u = _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, _ref(S, refs, a, i + 1.0) if i < last else ym, x)
+        step = S[a, S_STEP]
+        S[a, S_REF_I] = i + step if i + step <= last else last
+    else:
+        _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, ym, x)
+        u = (safe - x) / dt
+    clamped = 0.0
+    if u - u == 0.0:  # finite
+        max_step = S[a, S_MAX_STEP]
+        step = u * dt
+        if step > max_step:
+            step, clamped = max_step, 2.0
+        elif step < -max_step:
+            step, clamped = -max_step, 2.0
+        cmd = x + step
+        if mode == _SAFE and abs(safe - x) <= max_step:
+            cmd = safe  # the last step lands exactly
+        if cmd > S[a, S_HI]:
+            cmd, clamped = S[a, S_HI], 3.0 if clamped == 2.0 else 1.0
+        elif cmd < S[a, S_LO]:
+            cmd, clamped = S[a, S_LO], 3.0 if clamped == 2.0 else 1.0
+    else:
+        cmd = x
+    S[a, S_CMD] = cmd
+    S[a, S_U] = u
+    S[a, S_CLAMPED] = clamped
+    S[a, S_YM_ROW] = ym
+
+
+@loop_kernel
+def _record(S, LS, ticks, seq, a, k, t, late_us, measured_at_s, write_ok):
+    """After the write: the applied voltage, the ring row, the tick count."""
+    if write_ok:
+        S[a, S_X_V] = S[a, S_CMD]
+    z = LS[a, S_Z] if S[a, S_LAW] == LAW_FL else math.nan
+    write_row(ticks, seq, a, k, t, measured_at_s, S[a, S_YM_ROW], S[a, S_Y], S[a, S_X_V], S[a, S_U], z,
+              S[a, S_IN_STATUS], S[a, S_CLAMPED], late_us, S[a, S_STATE], S[a, S_RUN])
+    S[a, S_TICKS] += 1.0
+
+
+@loop_kernel
+def setpoint_of(S, refs, a):
+    """LoopCore.setpoint_nm: the reference at the current index (NaN during a voltage playback)."""
+    if S[a, S_MODE] == _TRACK and S[a, S_PLAYBACK] != 0.0:
+        return math.nan
+    i = S[a, S_REF_I]
+    last = S[a, S_REF_LAST]
+    return _ref(S, refs, a, i if i < last else last)
+
+
+# -- the two paths ---------------------------------------------------------------------------------
+
+@loop_kernel
+def tick_split_sense(S, refs, LP, LC, LS, LH, LK, n, k, t):
+    """The split path's first call, after Python read every axis into S_IN_*: every axis sensed,
+    the trip, every law and clamp (commands in S_CMD). Returns 1.0 when some axis has a fault."""
+    for a in range(n):
+        _sense(S, refs, a, k, S[a, S_IN_STATUS], S[a, S_IN_REASON], S[a, S_IN_Y])
+    tripped = _trip_all(S, n)
+    for a in range(n):
+        _control(S, refs, LP, LC, LS, LH, LK, a, t)
+    return tripped
+
+
+@loop_kernel
+def tick_split_record(S, LS, ticks, seq, n, k, t, late_us):
+    """The split path's second call, after Python wrote every axis (S_W_OK, S_MEAS_T)."""
+    for a in range(n):
+        _record(S, LS, ticks, seq, a, k, t, late_us, S[a, S_MEAS_T], S[a, S_W_OK] != 0.0)
+
+
+@loop_kernel
+def tick_twin(S, refs, LP, LC, LS, LH, LK, TPS, TC, TRING, TNOISE, TNST, TP, ticks, seq, n, k, t, late_us):
+    """The fused path: the whole tick of every axis on the twin. Returns −1.0 (nothing done) when
+    some axis's twin is not on its plain path or not started — the split path runs instead —
+    else 1.0 when some axis has a fault, 0.0 when none."""
+    for a in range(n):
+        if TPS[a, twin.SIMPLE] != 1.0 or TPS[a, twin.STARTED] != 1.0:
+            return -1.0
+    for a in range(n):
+        C = TC[a, :, :int(S[a, S_NPOLES])]
+        code = twin.sim_read(C, TPS[a], TRING[a], TNOISE[a], TNST[a], t)
+        _sense(S, refs, a, k, _ST_OK if code == 0 else _ST_ERROR, 0.0 if code == 0 else _R_SATURATED,
+               TPS[a, twin.POS_NM])
+    tripped = _trip_all(S, n)
+    for a in range(n):
+        _control(S, refs, LP, LC, LS, LH, LK, a, t)
+        v = S[a, S_CMD]
+        ok = v - v == 0.0 and TPS[a, twin.V_LO] <= v <= TPS[a, twin.V_HI]  # Driver.write's checks
+        if ok:
+            twin.sim_write(TC[a, :, :int(S[a, S_NPOLES])], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
+        _record(S, LS, ticks, seq, a, k, t, late_us, TPS[a, twin.READ_T], ok)
+    return tripped
+
+
+# -- the Python side ---------------------------------------------------------------------------------
+
+_OK = Status.OK
+_STATUS_CODE = tuple(float(s) for s in Status)
+_REASON_CODE = tuple(float(r) for r in Reason)
+_FAULTS = tuple(Fault)
+
+
+def can_compile(controllers: list[Controller]) -> bool:
+    """Whether every axis's controller has a compiled law (and the stage is small enough)."""
+    return 0 < len(controllers) <= MAX_AXES and all(getattr(c, "law_kind", LAW_NONE) != LAW_NONE for c in controllers)
+
+
+class CompiledCore:
+    """Axis ``axis`` of a compiled stage, as the engine drives it between ticks: the same methods and
+    properties as ``LoopCore`` (track, hold, set_hold, safe, trip, clear_fault; x_v, mode, fault,
+    setpoint_nm, at_safe, track_done, …), on the axis's row of S."""
+
+    def __init__(self, stage: CompiledStage, axis: int, driver: Driver, controller: Controller,
+                 limits: SafetyLimits) -> None:
+        self.stage = stage
+        self.axis = axis
+        self.driver = driver
+        self.controller = controller
+        self.limits = limits
+        self.ring = stage.ring
+        self.dt_s = stage.dt_s
+        self._b = axis * N_COLS  # this axis's first column in the flat view (a small int)
+        self._v = stage.Sv
+        self._refs = stage.refs
+
+    def _get(self, col: int) -> float:
+        return self._v[self._b + col]
+
+    def _put(self, col: int, value: float) -> None:
+        self._v[self._b + col] = value
+
+    # the fields the engine reads and sets
+    @property
+    def x_v(self) -> float:
+        return self._v[self._b + S_X_V]
+
+    @x_v.setter
+    def x_v(self, value: float) -> None:
+        self._v[self._b + S_X_V] = value
+
+    @property
+    def mode(self) -> float:
+        return self._v[self._b + S_MODE]
+
+    @property
+    def fault(self) -> Fault:
+        return _FAULTS[int(self._v[self._b + S_FAULT])]
+
+    @property
+    def state_code(self) -> float:
+        return self._v[self._b + S_STATE]
+
+    @state_code.setter
+    def state_code(self, value: float) -> None:
+        self._v[self._b + S_STATE] = value
+
+    @property
+    def run_code(self) -> float:
+        return self._v[self._b + S_RUN]
+
+    @run_code.setter
+    def run_code(self, value: float) -> None:
+        self._v[self._b + S_RUN] = value
+
+    @property
+    def ref_i(self) -> float:
+        return self._v[self._b + S_REF_I]
+
+    @property
+    def ref_last(self) -> float:
+        return self._v[self._b + S_REF_LAST]
+
+    @property
+    def ticks(self) -> float:
+        return self._v[self._b + S_TICKS]
+
+    # -- modes, set between ticks (LoopCore's) ---------------------------------------------------
+    def track(self, setpoints_nm: np.ndarray, k0: int | None = None, playback: bool = False) -> None:
+        """Follow setpoints_nm — a reference in the link's arena (``LoopSide.reference``: this axis's
+        row of one half, from its start) — from clock tick k0 (default: the next tick)."""
+        half = self.stage.half_of(setpoints_nm, self.axis)
+        self._put(S_PLAYBACK, 1.0 if playback else 0.0)
+        self._put(S_REF_SRC, REF_RUN)
+        self._put(S_REF_HALF, float(half))
+        self._put(S_REF_LAST, float(setpoints_nm.size - 1))
+        self._put(S_REF_I, 0.0)
+        self._put(S_K0, math.nan if k0 is None else float(k0))
+        self._put(S_STEP, 1.0)
+        self._put(S_TRACKED, 0.0)
+        self._put(S_MODE, _TRACK)
+
+    def hold(self, setpoint_nm: float, restart_grace: bool = True) -> None:
+        self._put(S_HOLD, setpoint_nm)
+        self._put(S_REF_SRC, REF_HOLD)
+        self._put(S_REF_LAST, 1.0)
+        self._put(S_REF_I, 0.0)
+        self._put(S_STEP, 0.0)
+        if restart_grace:
+            self._put(S_TRACKED, 0.0)
+        self._put(S_MODE, _HOLD)
+
+    def set_hold(self, setpoint_nm: float) -> None:
+        self._v[self._b + S_HOLD] = setpoint_nm
+
+    def safe(self, immediate: bool = False) -> None:
+        self._put(S_MODE, _SAFE)
+        if immediate:
+            safe_v = self._get(S_SAFE_V)
+            if self.driver.write(self._get(S_TICKS) * self.dt_s, self.dt_s, safe_v).status is Status.OK:
+                self._put(S_X_V, safe_v)
+
+    @property
+    def at_safe(self) -> bool:
+        return self._v[self._b + S_X_V] == self._v[self._b + S_SAFE_V]
+
+    @property
+    def track_done(self) -> bool:
+        return self._v[self._b + S_MODE] == _TRACK and self._v[self._b + S_REF_I] >= self._v[self._b + S_REF_LAST]
+
+    @property
+    def setpoint_nm(self) -> float:
+        return setpoint_of(self.stage.S, self._refs, self.axis)
+
+    @property
+    def last_reading_nm(self) -> float:
+        return self._v[self._b + S_Y_LAST]
+
+    def trip(self, reason: Fault) -> None:
+        if self._get(S_FAULT) == 0.0:
+            self._put(S_FAULT, float(reason))
+        self._put(S_MODE, _SAFE)
+
+    def clear_fault(self) -> None:
+        for col in (S_FAULT, S_BAD, S_STALE, S_ERR_RUN):
+            self._put(col, 0.0)
+        self._put(S_Y_LAST, math.nan)
+
+
+class CompiledStage:
+    """The compiled tick of a stage: S, the stacked controller and twin arrays, one ``CompiledCore``
+    per axis (``cores``), and ``tick``. Built by the engine from the started drivers, the controllers
+    (each ``law_kind`` not LAW_NONE: ``can_compile``), the safety limits and the link's ring and
+    reference arena (refs: shape (axes, 2, capacity))."""
+
+    def __init__(self, drivers: list[Driver], controllers: list[Controller], limits: list[SafetyLimits],
+                 ring: SampleRing, refs: np.ndarray, dt_s: float, x0_v: list[float]) -> None:
+        n = len(drivers)
+        if not can_compile(controllers) or not len(limits) == len(x0_v) == n == ring.n_axes:
+            raise ValueError("a compiled stage needs 1 to 4 axes, each with a compiled law")
+        self.n = n
+        self.dt_s = float(dt_s)
+        self.ring = ring
+        self.refs = refs
+        self.S = np.zeros((n, N_COLS))
+        self.Sv = self.S.data.cast("B").cast("d")
+        r_max = max([c.hist_len for c in controllers] + [1])
+        self.laws = LawArrays(p=np.zeros((n, 7)), c=np.zeros((n, N_C)), s=np.zeros((n, N_S)),
+                              hist=np.zeros((n, 2 * r_max)), k=np.zeros((n, N_LAW_K)))
+        for a, (ctl, lim, x0) in enumerate(zip(controllers, limits, x0_v, strict=True)):
+            self._init_row(a, ctl, lim, x0)
+            ctl.adopt_law_arrays(self.laws, a)
+        self.drivers = drivers
+        self._twin = self._adopt_twins(drivers)
+        self._mirrors = tuple(m for m in (d.twin_mirror() for d in drivers) if m is not None) if self._twin else ()
+        self._n_mirrors = len(self._mirrors)
+        self.cores = [CompiledCore(self, a, drv, ctl, lim)
+                      for a, (drv, ctl, lim) in enumerate(zip(drivers, controllers, limits, strict=True))]
+        self._warm_up()
+
+    def _init_row(self, a: int, ctl: Controller, lim: SafetyLimits, x0_v: float) -> None:
+        row = self.S[a]
+        pl = lim.position_limits_nm
+        row[S_X_V] = x0_v
+        row[S_K0] = math.nan
+        row[S_Y_LAST] = math.nan
+        row[S_MODE] = _TRACK  # as LoopCore: tracking [0, 0] until the engine sends it to safe
+        row[S_REF_SRC] = REF_HOLD
+        row[S_REF_LAST] = 1.0
+        row[S_STEP] = 1.0
+        row[S_MAX_STEP] = lim.slew_v_per_s * self.dt_s
+        row[S_LO], row[S_HI], row[S_SAFE_V] = lim.voltage_min_v, lim.voltage_max_v, lim.safe_voltage_v
+        row[S_PMIN], row[S_PMAX] = (-math.inf, math.inf) if pl is None else pl
+        row[S_MAX_ERR] = math.inf if lim.max_error_nm is None else lim.max_error_nm
+        row[S_GRACE] = lim.grace_ticks
+        row[S_MAX_BAD] = _BIG if lim.max_bad_readings is None else lim.max_bad_readings
+        row[S_STALE_MAX] = _BIG if not lim.stale_ticks else lim.stale_ticks
+        row[S_MAX_JUMP] = math.inf if lim.max_jump_nm is None else lim.max_jump_nm
+        row[S_MAX_ERR_TICKS] = lim.max_error_ticks
+        row[S_DT] = self.dt_s
+        row[S_LAW] = ctl.law_kind
+        row[S_HIST_LEN] = ctl.hist_len
+
+    def _adopt_twins(self, drivers: list[Driver]) -> bool:
+        """Stack the twins' arrays when every driver is one (the fused path); else leave them."""
+        arrays: list[TwinArrays] = []
+        for d in drivers:
+            ta = d.twin_arrays()
+            if ta is None:
+                self._twin_arrays_dummy()
+                return False
+            arrays.append(ta)
+        n = self.n
+        first = arrays[0]
+        p_max = max(ta.C.shape[1] for ta in arrays)
+        if any(ta.ps.shape != first.ps.shape or ta.ring.shape != first.ring.shape
+               or ta.noise.shape != first.noise.shape for ta in arrays):
+            self._twin_arrays_dummy()
+            return False
+        self.TPS = np.zeros((n, *first.ps.shape))
+        self.TC = np.zeros((n, first.C.shape[0], p_max), dtype=np.complex128)
+        self.TRING = np.zeros((n, *first.ring.shape))
+        self.TNOISE = np.zeros((n, *first.noise.shape))
+        self.TNST = np.zeros((n, *first.nstate.shape), dtype=first.nstate.dtype)
+        self.TP = np.zeros((n, *first.p.shape))
+        for a, (d, ta) in enumerate(zip(drivers, arrays, strict=True)):
+            npoles = ta.C.shape[1]
+            self.S[a, S_NPOLES] = npoles
+            d.adopt_twin_arrays(TwinArrays(self.TPS[a], self.TC[a, :, :npoles], self.TRING[a], self.TNOISE[a],
+                                           self.TNST[a], self.TP[a]))
+        return True
+
+    def _twin_arrays_dummy(self) -> None:
+        n = self.n
+        self.TPS = np.zeros((n, twin.N_PS))
+        self.TC = np.zeros((n, 5, 1), dtype=np.complex128)
+        self.TRING = np.zeros((n, 4, 2))
+        self.TNOISE = np.zeros((n, 2))
+        self.TNST = np.zeros((n, 4), dtype=np.uint64)
+        self.TP = np.zeros((n, 7))
+
+    def _warm_up(self) -> None:
+        """Compile (or load from numba's cache) every kernel of the tick now, on copies: not on the
+        first tick of the first run."""
+        S, L = self.S.copy(), self.laws
+        laws = (L.p.copy(), L.c.copy(), L.s.copy(), L.hist.copy(), L.k.copy())
+        ticks = np.zeros_like(self.ring.ticks)
+        refs = np.zeros_like(self.refs)
+        S[:, S_MODE] = _SAFE
+        tick_split_sense(S, refs, *laws, self.n, 0.0, 0.0)
+        tick_split_record(S, laws[2], ticks, 0.0, self.n, 0.0, 0.0, 0.0)
+        if self._twin:
+            tps = self.TPS.copy()
+            tps[:, twin.SIMPLE] = 0.0  # compiled, returns at once: the twins' state is not touched
+            tick_twin(S, refs, *laws, tps, self.TC.copy(), self.TRING.copy(), self.TNOISE.copy(), self.TNST.copy(),
+                      self.TP.copy(), ticks, 0.0, self.n, 0.0, 0.0, 0.0)
+
+    def half_of(self, ref: np.ndarray, axis: int) -> int:
+        """Which half of the arena ``ref`` is (axis ``axis``'s row, from its start)."""
+        addr = ref.__array_interface__["data"][0]
+        for half in (0, 1):
+            if addr == self.refs[axis, half].__array_interface__["data"][0] and ref.strides == self.refs.strides[2:]:
+                return half
+        raise ValueError("a compiled core follows references in the link's arena (LoopSide.reference) only")
+
+    def tick(self, k: float, t: float, late_us: float) -> bool:
+        """One tick of every axis; True when some axis has a fault (every axis then at safe)."""
+        L = self.laws
+        n = self.n
+        if self._twin:
+            r = tick_twin(self.S, self.refs, L.p, L.c, L.s, L.hist, L.k, self.TPS, self.TC, self.TRING, self.TNOISE,
+                          self.TNST, self.TP, self.ring.ticks, self.ring.seq, n, k, t, late_us)
+            if r >= 0.0:
+                j = 0
+                while j < self._n_mirrors:  # small ints, no iterator object
+                    self._mirrors[j]()
+                    j += 1
+                return r != 0.0
+        v = self.Sv
+        dt = self.dt_s
+        drivers = self.drivers
+        a = 0
+        while a < n:
+            drv = drivers[a]
+            res = drv.read(t, dt)
+            b = a * N_COLS
+            v[b + S_IN_STATUS] = _STATUS_CODE[res.status]
+            v[b + S_IN_REASON] = _REASON_CODE[res.reason]
+            v[b + S_IN_Y] = drv.position_nm
+            a += 1
+        tripped = tick_split_sense(self.S, self.refs, L.p, L.c, L.s, L.hist, L.k, n, k, t)
+        a = 0
+        while a < n:
+            drv = drivers[a]
+            b = a * N_COLS
+            v[b + S_W_OK] = 1.0 if drv.write(t, dt, v[b + S_CMD]).status is _OK else 0.0
+            v[b + S_MEAS_T] = drv.measured_at_s
+            a += 1
+        tick_split_record(self.S, L.s, self.ring.ticks, self.ring.seq, n, k, t, late_us)
+        return tripped != 0.0
