@@ -49,7 +49,7 @@ MAX_AXES = 4
  S_STEP, S_TRACKED, S_PLAYBACK, S_HOLD, S_REF_SRC, S_REF_HALF, S_MAX_STEP, S_LO, S_HI, S_SAFE_V, S_PMIN, S_PMAX,
  S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HIST_LEN, S_NPOLES,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- N_COLS) = range(48)
+ S_OUT_SP, N_COLS) = range(49)
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
 
 _ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
@@ -229,6 +229,26 @@ def setpoint_of(S, refs, a):
     return _ref(S, refs, a, i if i < last else last)
 
 
+@loop_kernel
+def status_axes(S, refs, n, header, j0, stride, many):
+    """The status's per-axis fields: each axis's setpoint in S_OUT_SP and, on a stage of several
+    (``many``), (voltage_v, position_nm, setpoint_nm) at header[j0 + a·stride …] — the link's
+    per-axis status fields, written inside its seqlock (``LoopSide.publish``). Returns the stage's
+    fault: the first axis's with one (0.0: none)."""
+    first = 0.0
+    for a in range(n):
+        sp = setpoint_of(S, refs, a)
+        S[a, S_OUT_SP] = sp
+        if many:
+            j = j0 + a * stride
+            header[j] = S[a, S_X_V]
+            header[j + 1] = S[a, S_IN_Y]
+            header[j + 2] = sp
+        if first == 0.0 and S[a, S_FAULT] != 0.0:
+            first = S[a, S_FAULT]
+    return first
+
+
 # -- the two paths ---------------------------------------------------------------------------------
 
 @loop_kernel
@@ -261,8 +281,9 @@ def tick_twin(S, refs, LP, LC, LS, LH, LK, TPS, TC, TRING, TNOISE, TNST, TP, tic
     for a in range(n):
         C = TC[a, :, :int(S[a, S_NPOLES])]
         code = twin.sim_read(C, TPS[a], TRING[a], TNOISE[a], TNST[a], t)
+        S[a, S_IN_Y] = TPS[a, twin.POS_NM]  # the driver's position_nm, for the status
         _sense(S, refs, a, k, _ST_OK if code == 0 else _ST_ERROR, 0.0 if code == 0 else _R_SATURATED,
-               TPS[a, twin.POS_NM])
+               S[a, S_IN_Y])
     tripped = _trip_all(S, n)
     for a in range(n):
         _control(S, refs, LP, LC, LS, LH, LK, a, t)
@@ -440,6 +461,7 @@ class CompiledStage:
                               hist=np.zeros((n, 2 * r_max)), k=np.zeros((n, N_LAW_K)))
         for a, (ctl, lim, x0) in enumerate(zip(controllers, limits, x0_v, strict=True)):
             self._init_row(a, ctl, lim, x0)
+            self.S[a, S_IN_Y] = drivers[a].position_nm
             ctl.adopt_law_arrays(self.laws, a)
         self.drivers = drivers
         self._twin = self._adopt_twins(drivers)
@@ -520,6 +542,7 @@ class CompiledStage:
         S[:, S_MODE] = _SAFE
         tick_split_sense(S, refs, *laws, self.n, 0.0, 0.0)
         tick_split_record(S, laws[2], ticks, 0.0, self.n, 0.0, 0.0, 0.0)
+        status_axes(S, refs, self.n, np.zeros(64), 0, 4, True)
         if self._twin:
             tps = self.TPS.copy()
             tps[:, twin.SIMPLE] = 0.0  # compiled, returns at once: the twins' state is not touched
@@ -533,6 +556,18 @@ class CompiledStage:
             if addr == self.refs[axis, half].__array_interface__["data"][0] and ref.strides == self.refs.strides[2:]:
                 return half
         raise ValueError("a compiled core follows references in the link's arena (LoopSide.reference) only")
+
+    def status(self, header: np.ndarray, j0: int, stride: int, many: bool) -> float:
+        """``status_axes`` (above) on this stage: the stage's fault; axis 0's setpoint in ``setpoint0``."""
+        return status_axes(self.S, self.refs, self.n, header, j0, stride, many)
+
+    @property
+    def setpoint0(self) -> float:
+        return self.Sv[S_OUT_SP]
+
+    @property
+    def position0(self) -> float:
+        return self.Sv[S_IN_Y]
 
     def tick(self, k: float, t: float, late_us: float) -> bool:
         """One tick of every axis; True when some axis has a fault (every axis then at safe)."""

@@ -331,9 +331,10 @@ class LoopSide:
         self._sp_seen = self.h[self._i_sp]
 
     def publish(self, state, fault, run, run_i, run_n, armed, voltage_v, position_nm, setpoint_nm, t_s, missed,
-                late_max_us, heartbeat, sample_seq, fault_axis=0, cores=()) -> None:
+                late_max_us, heartbeat, sample_seq, fault_axis=0, cores=(), stage=None) -> None:
         """One tick's status under the seqlock, then the sample count and the heartbeat. cores: the
-        stage's loop cores in axis order (each axis's x_v, driver.position_nm, setpoint_nm)."""
+        stage's loop cores in axis order (each axis's x_v, driver.position_nm, setpoint_nm); stage:
+        a compiled stage (piezod.runtime.compiled), which writes the per-axis fields itself."""
         h = self.h
         ss = self._i_ss
         h[ss] = h[ss] + 1.0  # odd: writing
@@ -351,7 +352,10 @@ class LoopSide:
         h[i[10]] = missed
         h[i[11]] = late_max_us
         h[i[12]] = fault_axis
-        if self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
+        if stage is not None:
+            if self._many:
+                stage.status(self.b.header, self._axis0, N_AXIS_FIELDS, True)
+        elif self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
             j = self._axis0
             a, n = 0, self.n_axes
             while a < n:  # small ints, no iterator object: nothing allocated per tick

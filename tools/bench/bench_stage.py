@@ -39,10 +39,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
+import json
 import math
 import os
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -70,7 +73,8 @@ SINE_HZ = {"x": 50.0, "y": 40.0, "z": 30.0}
 C = {name: COLUMNS.index(name) for name in ("tick", "t_s", "setpoint_nm", "position_nm", "lateness_us", "compute_us",
                                             "run")}
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-VARIANTS = {"sim": "sim + FL (lab-plate)", "sim-null": "sim + null controller", "null": "null + null"}
+VARIANTS = {"sim": "sim + FL (lab-plate)", "sim-py": "sim + FL, Python cores", "sim-null": "sim + null controller",
+            "null": "null + null"}
 
 
 # -- configurations ------------------------------------------------------------------------------
@@ -105,8 +109,10 @@ class Lockstep:
     null controllers; ticked by the caller; runs posted through the link's daemon side."""
 
     def __init__(self, cfg: DaemonConfig, variant: str = "sim", ref_samples: int = 200_000) -> None:
-        """variant: "sim" (the sim driver and the configured controller, as the daemon), "null"
-        (null drivers, null controllers) or "sim-null" (the sim driver, null controllers)."""
+        """variant: "sim" (the sim driver and the configured controller, as the daemon: the compiled
+        tick), "sim-py" (the same on the Python loop cores, ``Engine(compiled=False)``: the baseline of
+        piezod/runtime/compiled.py), "null" (null drivers, null controllers) or "sim-null" (the sim
+        driver, null controllers; both on the Python cores, the null controller having no compiled law)."""
         self.cfg = cfg
         drivers, controllers, profiles = [], [], []
         for _, acfg in axis_configs(cfg):
@@ -118,11 +124,13 @@ class Lockstep:
                 drv.open(acfg.driver_config)
                 drv.start()
                 drivers.append(drv)
-            controllers.append(build_controller(acfg, profile, DT) if variant == "sim" else NullController())
+            law = variant in ("sim", "sim-py")
+            controllers.append(build_controller(acfg, profile, DT) if law else NullController())
             profiles.append(profile)
         self.n = len(drivers)
         self.link = Link(1 << 15, in_process=True, n_axes=self.n, ref_samples=ref_samples)
-        self.engine = Engine(cfg, self.link.loop_side(), drivers, controllers, profiles, SteppedClock(DT))
+        self.engine = Engine(cfg, self.link.loop_side(), drivers, controllers, profiles, SteppedClock(DT),
+                             compiled=False if variant == "sim-py" else None)
         self.runs = 0
 
     @property
@@ -310,13 +318,41 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=5, help="lockstep rounds")
     ap.add_argument("--rt-seconds", type=float, default=5.0, help="real-time window per daemon")
     ap.add_argument("--rt-rounds", type=int, default=3, help="real-time windows per configuration")
+    ap.add_argument("--parts", default="1,2,3", help="which parts to run (1 lockstep, 2 real time, 3 raster)")
+    ap.add_argument("--json", action="store_true", help="the tables on stderr, one JSON object on stdout")
     args = ap.parse_args()
+    if args.json:
+        out: dict = {}
+        with contextlib.redirect_stdout(sys.stderr):
+            run(args, out)
+        print(json.dumps(out, indent=1))
+    else:
+        run(args, {})
+
+
+def run(args: argparse.Namespace, out: dict) -> None:
+    """The bench; its figures also go into ``out`` (``--json``)."""
+    parts = {int(p) for p in args.parts.split(",") if p.strip()}
     if args.quick:
         args.ticks, args.rounds, args.rt_seconds, args.rt_rounds = 3_000, 3, 1.0, 1
     t_start = time.monotonic()
-    summary = []
+    summary: list[str] = []
 
     # 1. lockstep cost
+    if 1 in parts:
+        lockstep_part(args, summary, out)
+    if 2 in parts:
+        rt_part(args, summary, out)
+    if 3 in parts:
+        raster_part(summary, out)
+    print()
+    print("summary:")
+    for line in summary:
+        print(f"  {line}")
+    print(f"  (bench time {time.monotonic() - t_start:.0f} s)")
+
+
+def lockstep_part(args: argparse.Namespace, summary: list[str], out: dict) -> None:
     print(f"bench_stage: 1. lockstep cost per tick, in-process Engine at {RATE:g} Hz, a sine per axis; "
           f"{args.ticks} ticks x {args.rounds} rounds interleaved, median")
     cost = lockstep_cost(args.ticks, args.rounds, warm=min(5_000, args.ticks))
@@ -329,19 +365,32 @@ def main() -> None:
             print(f"{n:>5} {label:<24}{1e6 / us:>10,.0f}{us:>9.2f}{f'{lo:.1f}..{hi:.1f}':>14}"
                   f"{us / med[1, variant]:>10.2f}x")
     fits = {v: fit({n: med[n, v] for n in (1, 2, 3)}) for v in VARIANTS}
-    (fs, ps), pd, pn = fits["sim"], fits["sim-null"][1], fits["null"][1]
+    (fs, ps), (fpy, ppy) = fits["sim"], fits["sim-py"]
+    pd, pn = fits["sim-null"][1], fits["null"][1]
     print("split, fit us/tick = fixed + per_axis * N: " + "; ".join(f"{VARIANTS[v]} {f:.2f} + {p:.2f} N"
                                                                     for v, (f, p) in fits.items()))
-    print(f"  per axis {ps:.2f} us = loop core {pn:.2f} (read/check/clamp/write/ring row, null driver and law) + sim "
-          f"driver {pd - pn:.2f} + FL law {ps - pd:.2f}; per tick fixed {fs:.2f} us (clock, supervisor, commands, "
-          f"publish); 3 axes <= 2x one axis needs fixed >= per_axis")
+    print(f"  compiled tick: per axis {ps:.2f} us (sim, FL, checks, clamp, ring row: one call), fixed {fs:.2f} us "
+          f"(the call, clock, supervisor, commands, status); Python cores: per axis {ppy:.2f} us = loop core {pn:.2f} "
+          f"+ "
+          f"sim driver {pd - pn:.2f} + FL law {ppy - pd:.2f}, fixed {fpy:.2f} us")
     ratio3 = med[3, "sim"] / med[1, "sim"]
-    print(f"goal: 3 axes cost <= 2x one axis per tick: {'met' if ratio3 <= 2.0 else 'NOT met'} "
-          f"(ratio {ratio3:.2f})")
-    summary.append("lockstep us/tick (sim + FL): " + ", ".join(f"{n} axis {med[n, 'sim']:.1f}" for n in (1, 2, 3))
-                   + f"; 3/1 = {ratio3:.2f}x (goal <= 2x: {'met' if ratio3 <= 2.0 else 'NOT met'})")
+    ratio3_py = med[3, "sim-py"] / med[1, "sim-py"]
+    one = med[1, "sim"]
+    print(f"goal: one axis <= 4 us a tick all in: {'met' if one <= 4.0 else 'NOT met'} ({one:.2f} us; the Python "
+          f"cores {med[1, 'sim-py']:.2f} us, {med[1, 'sim-py'] / one:.2f}x); 3 axes <= 1.5x one axis: "
+          f"{'met' if ratio3 <= 1.5 else 'NOT met'} (ratio {ratio3:.2f}; the Python cores {ratio3_py:.2f})")
+    summary.append("lockstep us/tick (sim + FL, compiled tick): " + ", ".join(f"{n} axis {med[n, 'sim']:.2f}"
+                                                                              for n in (1, 2, 3))
+                   + f"; 3/1 = {ratio3:.2f}x; Python cores " + ", ".join(f"{med[n, 'sim-py']:.2f}" for n in (1, 2, 3))
+                   + f", 3/1 = {ratio3_py:.2f}x")
+    out["lockstep_us"] = {v: {str(n): med[n, v] for n in (1, 2, 3)} for v in VARIANTS}
+    out["ratio_3_to_1"] = ratio3
+    out["ratio_3_to_1_python_cores"] = ratio3_py
+    out["one_axis_us"] = one
     print(flush=True)
 
+
+def rt_part(args: argparse.Namespace, summary: list[str], out: dict) -> None:
     # 2. the real-time loop
     configs = {"normal priority, CPU 1, mlock": {"cpu": 1, "lock_memory": True}}
     fifo = fifo_permitted()
@@ -386,8 +435,11 @@ def main() -> None:
         summary.append(f"RT {cname}: 1 vs 3 axes, median per window: missed {a['missed']:g} ({a['missed_pct']:.2f} %) "
                        f"vs {b['missed']:g} ({b['missed_pct']:.2f} %), p99 {a['p99']:.1f} vs {b['p99']:.1f} us "
                        f"({b['p99'] / max(a['p99'], 1e-9):.2f}x), tick {a['compute']:.1f} vs {b['compute']:.1f} us")
+    out["rt"] = {f"{cname}, {n} axes": m for (cname, n), m in rtmed.items()}
     print(flush=True)
 
+
+def raster_part(summary: list[str], out: dict) -> None:
     # 3. raster tracking
     print(f"bench_stage: 3. raster tracking, lockstep, 2 axes: {RASTER['lines']} lines at "
           f"{RASTER['line_rate_hz']:g} Hz over 200 x 200 nm (fast x, slow y), with the daemon's approach; "
@@ -408,11 +460,7 @@ def main() -> None:
         print(f"  {label}: PI / FL rms: x {pi['x'][0] / fl['x'][0]:.1f}x, y {pi['y'][0] / fl['y'][0]:.1f}x")
         summary.append(f"raster rms nm ({label}): FL x {fl['x'][0]:.3f} y {fl['y'][0]:.3f}; "
                        f"PI x {pi['x'][0]:.3f} y {pi['y'][0]:.3f}")
-    print()
-    print("summary:")
-    for line in summary:
-        print(f"  {line}")
-    print(f"  (bench time {time.monotonic() - t_start:.0f} s)")
+        out[f"raster_rms_nm_{'coupled' if coupled else 'uncoupled'}"] = {c: rr[c, coupled] for c in ("fl", "pi")}
 
 
 if __name__ == "__main__":

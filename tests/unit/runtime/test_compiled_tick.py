@@ -135,7 +135,8 @@ def assert_same(py: Rig, cc: Rig) -> None:
 def first_difference(a: np.ndarray, b: np.ndarray) -> str:
     bad = np.argwhere(~((a == b) | (np.isnan(a) & np.isnan(b))))
     r, ax, col = bad[0]
-    return f"{len(bad)} values differ; first: ring row {r}, axis {ax}, {COLUMNS[col]}: {a[r, ax, col]!r} vs {b[r, ax, col]!r}"
+    return (f"{len(bad)} values differ; first: ring row {r}, axis {ax}, {COLUMNS[col]}: {a[r, ax, col]!r} "
+            f"vs {b[r, ax, col]!r}")
 
 
 def inject(kind: str, axis: int = 0, duration_s: float = 0.01, **fields):
