@@ -14,21 +14,36 @@ from typing import ClassVar
 import numpy as np
 
 # the laws the loop's compiled tick runs itself (piezod.runtime.compiled); LAW_NONE: it calls update()
-LAW_NONE, LAW_FL, LAW_PI, LAW_OPEN = 0, 1, 2, 3
+LAW_NONE, LAW_FL, LAW_PI, LAW_OPEN, LAW_FL_MODE = 0, 1, 2, 3, 4
 N_LAW_K = 4  # LawArrays.k columns: PI (kp, ki·dt, e_prev), open loop (v0, y(v0), G)
 
 
 @dataclass(frozen=True)
 class LawArrays:
     """A stage's controller state stacked by axis (row a = axis a), for the compiled tick: p (n, 7)
-    Bouc–Wen parameters, c and s FL's constants and state, hist (n, 2·R_max) FL's delay line
-    (axis a's first 2·R_a entries, R_a = its ``hist_len``), k (n, N_LAW_K) PI's and open loop's."""
+    Bouc–Wen parameters; c and s FL's constants and state (a row's first entries); hist FL's delay
+    line, flat (axis a's first rows·cols entries, ``law_shape``); mats and vecs FL-with-modes'
+    matrices and vectors, flat (3·N² and 8·N entries); k (n, N_LAW_K) PI's and open loop's."""
 
     p: np.ndarray
     c: np.ndarray
     s: np.ndarray
     hist: np.ndarray
+    mats: np.ndarray
+    vecs: np.ndarray
     k: np.ndarray
+
+
+@dataclass(frozen=True)
+class LawShape:
+    """The sizes of a compiled law's state (LawArrays): c and s lengths, hist rows × cols, the
+    mode model's N (mats 3·N·N, vecs 8·N; 0 without)."""
+
+    c_len: int = 0
+    s_len: int = 0
+    hist_rows: int = 0
+    hist_cols: int = 0
+    n_model: int = 0
 
 
 class Controller(abc.ABC):
@@ -62,9 +77,9 @@ class Controller(abc.ABC):
         return LAW_NONE
 
     @property
-    def hist_len(self) -> int:
-        """FL's delay-line length R (0 for every other law)."""
-        return 0
+    def law_shape(self) -> LawShape:
+        """The sizes of this law's state in LawArrays (all 0 but for FL's)."""
+        return LawShape()
 
     def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
         """Move this controller's state into row ``axis`` of the stacked arrays: copied there, used

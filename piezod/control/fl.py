@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from piezod.control.base import LAW_FL, LAW_NONE, Controller, LawArrays
+from piezod.control.base import LAW_FL, LAW_FL_MODE, Controller, LawArrays, LawShape
 from piezod.control.fl_mode import (
     DEFAULT_LAMBDA_OVER_OMEGA,
     DEFAULT_MODE_DAMPING_RATIO,
@@ -240,22 +240,35 @@ class FeedbackLinearization(Controller):
 
     @property
     def law_kind(self) -> int:
-        """LAW_FL without modes; with modes (fl_mode_step) the tick calls update()."""
-        return LAW_FL if self._mode is None else LAW_NONE
+        """LAW_FL, or LAW_FL_MODE with modes (fl_mode_step)."""
+        return LAW_FL if self._mode is None else LAW_FL_MODE
 
     @property
-    def hist_len(self) -> int:
-        return int(self._hist.shape[1])
+    def law_shape(self) -> LawShape:
+        m = self._mode
+        if m is None:
+            return LawShape(N_C, N_S, 2, int(self._hist.shape[1]))
+        return LawShape(m.c.size, m.s.size, m.hist.shape[0], m.hist.shape[1], m.mats.shape[1])
 
     def adopt_law_arrays(self, arrays: LawArrays, axis: int) -> None:
-        if self._mode is not None:
-            raise NotImplementedError("FL with modes: no compiled law")
-        R = self.hist_len
-        p, c, s = arrays.p[axis], arrays.c[axis], arrays.s[axis]
-        hist = arrays.hist[axis, :2 * R].reshape(2, R)
-        p[:], c[:], s[:], hist[:] = self._p, self._c, self._s, self._hist
-        self._p, self._c, self._s, self._hist = p, c, s, hist
-        self._sv = s.data.cast("B").cast("d")
+        sh = self.law_shape
+        p = arrays.p[axis]
+        p[:] = self._p
+        c, s = arrays.c[axis, :sh.c_len], arrays.s[axis, :sh.s_len]
+        hist = arrays.hist[axis, :sh.hist_rows * sh.hist_cols].reshape(sh.hist_rows, sh.hist_cols)
+        m = self._mode
+        if m is None:
+            c[:], s[:], hist[:] = self._c, self._s, self._hist
+            self._p, self._c, self._s, self._hist = p, c, s, hist
+            self._sv = s.data.cast("B").cast("d")
+            return
+        N = sh.n_model
+        mats = arrays.mats[axis, :3 * N * N].reshape(3, N, N)
+        vecs = arrays.vecs[axis, :8 * N].reshape(8, N)
+        c[:], s[:], hist[:], mats[:], vecs[:] = m.c, m.s, m.hist, m.mats, m.vecs
+        self._p = m.p = p
+        m.c, m.s, m.hist, m.mats, m.vecs = c, s, hist, mats, vecs
+        m.s_floats = s.data.cast("B").cast("d")
 
     def describe(self) -> dict:
         d = {"controller": self.name, "lambda_per_s": self.lambda_per_s, "lambda_dt": self.lambda_dt,

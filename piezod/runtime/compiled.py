@@ -4,9 +4,9 @@ one compiled call (numba, without its runtime: a call allocates nothing).
 ``piezod.runtime.loop.LoopCore`` is the same tick written in Python, one object per axis; it
 stays the reference (tests/unit/runtime/test_compiled_tick.py runs both over the same inputs and
 compares every ring column, fault and event bit for bit) and the path for a controller the
-compiled tick does not know (FL with mechanical modes, a test double): the engine uses this
-module when every axis's controller has a compiled law (``Controller.law_kind``: FL without
-modes, PI, open loop) and ``realtime.compiled_tick`` is on (the default).
+compiled tick does not know (a test double, a controller of a lab's own): the engine uses this
+module when every axis's controller has a compiled law (``Controller.law_kind``: FL, FL with
+mechanical modes, PI, open loop) and ``realtime.compiled_tick`` is on (the default).
 
 Two ways through a tick, the same arithmetic:
 
@@ -32,9 +32,10 @@ import math
 
 import numpy as np
 
-from piezod.control.base import LAW_FL, LAW_NONE, LAW_PI, N_LAW_K, Controller, LawArrays
+from piezod.control.base import LAW_FL, LAW_FL_MODE, LAW_NONE, LAW_PI, N_LAW_K, Controller, LawArrays
 from piezod.control.baselines import OPEN_G, OPEN_V0, OPEN_Y0, PI_E_PREV, PI_KI_DT, PI_KP
-from piezod.control.fl import N_C, N_S, S_Z, fl_step
+from piezod.control.fl import S_Z, fl_step
+from piezod.control.fl_mode import MS_Z, fl_mode_step
 from piezod.driver import Driver, Reason, Status, TwinArrays
 from piezod.model import twin
 from piezod.model.kernels import loop_kernel
@@ -47,9 +48,10 @@ MAX_AXES = 4
 # S columns: the core's state, its limits, the tick's scratch (ints below 64: a*N_COLS + col < 256)
 (S_X_V, S_TICKS, S_K0, S_FAULT, S_STATE, S_RUN, S_BAD, S_STALE, S_ERR_RUN, S_Y_LAST, S_MODE, S_REF_I, S_REF_LAST,
  S_STEP, S_TRACKED, S_PLAYBACK, S_HOLD, S_REF_SRC, S_REF_HALF, S_MAX_STEP, S_LO, S_HI, S_SAFE_V, S_PMIN, S_PMAX,
- S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HIST_LEN, S_NPOLES,
+ S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HROWS, S_HCOLS,
+ S_NMODEL, S_NPOLES,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- S_OUT_SP, N_COLS) = range(49)
+ S_OUT_SP, N_COLS) = range(51)
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
 
 _ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
@@ -144,13 +146,18 @@ def _trip_all(S, n):
 
 
 @loop_kernel
-def _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, ym_next, x):
+def _law(S, LP, LC, LS, LH, LM, LV, LK, a, t, dt, y, ym, ym_next, x):
     """controller.update(t, dt, y, ym, ym_next, x) of the axis's law [V/s]."""
     kind = S[a, S_LAW]
-    if kind == LAW_FL:
-        R = int(S[a, S_HIST_LEN])
-        hist = LH[a, :2 * R].reshape((2, R))
-        return fl_step(LP[a], LC[a], LS[a], hist, y, ym, ym_next, x, t) / dt
+    if kind == LAW_FL or kind == LAW_FL_MODE:
+        rows, cols = int(S[a, S_HROWS]), int(S[a, S_HCOLS])
+        hist = LH[a, :rows * cols].reshape((rows, cols))
+        if kind == LAW_FL:
+            return fl_step(LP[a], LC[a], LS[a], hist, y, ym, ym_next, x, t) / dt
+        N = int(S[a, S_NMODEL])
+        mats = LM[a, :3 * N * N].reshape((3, N, N))
+        vecs = LV[a, :8 * N].reshape((8, N))
+        return fl_mode_step(LP[a], LC[a], LS[a], mats, vecs, hist, y, ym, ym_next, x, t) / dt
     if kind == LAW_PI:
         if y != y:  # no reading: hold
             return 0.0
@@ -163,7 +170,7 @@ def _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, ym_next, x):
 
 
 @loop_kernel
-def _control(S, refs, LP, LC, LS, LH, LK, a, t):
+def _control(S, refs, LP, LC, LS, LH, LM, LV, LK, a, t):
     """LoopCore.act up to the write: the law, the safety clamp and slew; the command in S_CMD."""
     dt = S[a, S_DT]
     y = S[a, S_Y]
@@ -174,16 +181,16 @@ def _control(S, refs, LP, LC, LS, LH, LK, a, t):
     ym = S[a, S_YM]
     safe = S[a, S_SAFE_V]
     if mode == _TRACK and S[a, S_PLAYBACK] != 0.0:
-        _law(S, LP, LC, LS, LH, LK, a, t, dt, y, y, y, x)  # its observer follows the applied voltage
+        _law(S, LP, LC, LS, LH, LM, LV, LK, a, t, dt, y, y, y, x)  # its observer follows the applied voltage
         u = ((_ref(S, refs, a, i + 1.0) if i < last else ym) - x) / dt
         S[a, S_REF_I] = i + 1.0 if i < last else last
         ym = math.nan  # a voltage path has no position reference
     elif mode != _SAFE:
-        u = _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, _ref(S, refs, a, i + 1.0) if i < last else ym, x)
+        u = _law(S, LP, LC, LS, LH, LM, LV, LK, a, t, dt, y, ym, _ref(S, refs, a, i + 1.0) if i < last else ym, x)
         step = S[a, S_STEP]
         S[a, S_REF_I] = i + step if i + step <= last else last
     else:
-        _law(S, LP, LC, LS, LH, LK, a, t, dt, y, ym, ym, x)
+        _law(S, LP, LC, LS, LH, LM, LV, LK, a, t, dt, y, ym, ym, x)
         u = (safe - x) / dt
     clamped = 0.0
     if u - u == 0.0:  # finite
@@ -213,7 +220,8 @@ def _record(S, LS, ticks, seq, a, k, t, late_us, measured_at_s, write_ok):
     """After the write: the applied voltage, the ring row, the tick count."""
     if write_ok:
         S[a, S_X_V] = S[a, S_CMD]
-    z = LS[a, S_Z] if S[a, S_LAW] == LAW_FL else math.nan
+    kind = S[a, S_LAW]
+    z = LS[a, S_Z] if kind == LAW_FL else (LS[a, MS_Z] if kind == LAW_FL_MODE else math.nan)
     write_row(ticks, seq, a, k, t, measured_at_s, S[a, S_YM_ROW], S[a, S_Y], S[a, S_X_V], S[a, S_U], z,
               S[a, S_IN_STATUS], S[a, S_CLAMPED], late_us, S[a, S_STATE], S[a, S_RUN])
     S[a, S_TICKS] += 1.0
@@ -230,36 +238,51 @@ def setpoint_of(S, refs, a):
 
 
 @loop_kernel
-def status_axes(S, refs, n, header, j0, stride, many):
-    """The status's per-axis fields: each axis's setpoint in S_OUT_SP and, on a stage of several
-    (``many``), (voltage_v, position_nm, setpoint_nm) at header[j0 + a·stride …] — the link's
-    per-axis status fields, written inside its seqlock (``LoopSide.publish``). Returns the stage's
-    fault: the first axis's with one (0.0: none)."""
-    first = 0.0
-    for a in range(n):
-        sp = setpoint_of(S, refs, a)
-        S[a, S_OUT_SP] = sp
-        if many:
+def publish_status(header, i0, i_fault_axis, j0, stride, many, S, refs, n, state, run, armed, t_s, missed,
+                   late_max_us, fault_axis):
+    """The status fields of ``LoopSide.publish`` (state … late_max_us from header[i0] on, in the
+    link's FIELDS order; fault_axis; on a stage of several, each axis's voltage_v, position_nm,
+    setpoint_nm from header[j0 + a·stride]) — what ``Engine._publish`` gives the Python cores'
+    publish, from S. Called by ``LoopSide.publish_stage`` inside its seqlock."""
+    if fault_axis != 0.0:
+        fault = S[int(fault_axis) - 1, S_FAULT]
+    else:
+        fault = 0.0
+        for a in range(n):
+            if fault == 0.0 and S[a, S_FAULT] != 0.0:
+                fault = S[a, S_FAULT]
+    header[i0] = state
+    header[i0 + 1] = fault
+    header[i0 + 2] = run
+    header[i0 + 3] = S[0, S_REF_I] if run != 0.0 else 0.0
+    header[i0 + 4] = S[0, S_REF_LAST] if run != 0.0 else 0.0
+    header[i0 + 5] = armed
+    header[i0 + 6] = S[0, S_X_V]
+    header[i0 + 7] = S[0, S_IN_Y]
+    header[i0 + 8] = setpoint_of(S, refs, 0)
+    header[i0 + 9] = t_s
+    header[i0 + 10] = missed
+    header[i0 + 11] = late_max_us
+    header[i_fault_axis] = fault_axis
+    if many:
+        for a in range(n):
             j = j0 + a * stride
             header[j] = S[a, S_X_V]
             header[j + 1] = S[a, S_IN_Y]
-            header[j + 2] = sp
-        if first == 0.0 and S[a, S_FAULT] != 0.0:
-            first = S[a, S_FAULT]
-    return first
+            header[j + 2] = setpoint_of(S, refs, a)
 
 
 # -- the two paths ---------------------------------------------------------------------------------
 
 @loop_kernel
-def tick_split_sense(S, refs, LP, LC, LS, LH, LK, n, k, t):
+def tick_split_sense(S, refs, LP, LC, LS, LH, LM, LV, LK, n, k, t):
     """The split path's first call, after Python read every axis into S_IN_*: every axis sensed,
     the trip, every law and clamp (commands in S_CMD). Returns 1.0 when some axis has a fault."""
     for a in range(n):
         _sense(S, refs, a, k, S[a, S_IN_STATUS], S[a, S_IN_REASON], S[a, S_IN_Y])
     tripped = _trip_all(S, n)
     for a in range(n):
-        _control(S, refs, LP, LC, LS, LH, LK, a, t)
+        _control(S, refs, LP, LC, LS, LH, LM, LV, LK, a, t)
     return tripped
 
 
@@ -271,7 +294,7 @@ def tick_split_record(S, LS, ticks, seq, n, k, t, late_us):
 
 
 @loop_kernel
-def tick_twin(S, refs, LP, LC, LS, LH, LK, TPS, TC, TRING, TNOISE, TNST, TP, ticks, seq, n, k, t, late_us):
+def tick_twin(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST, TP, ticks, seq, n, k, t, late_us):
     """The fused path: the whole tick of every axis on the twin. Returns −1.0 (nothing done) when
     some axis's twin is not on its plain path or not started — the split path runs instead —
     else 1.0 when some axis has a fault, 0.0 when none."""
@@ -286,7 +309,7 @@ def tick_twin(S, refs, LP, LC, LS, LH, LK, TPS, TC, TRING, TNOISE, TNST, TP, tic
                S[a, S_IN_Y])
     tripped = _trip_all(S, n)
     for a in range(n):
-        _control(S, refs, LP, LC, LS, LH, LK, a, t)
+        _control(S, refs, LP, LC, LS, LH, LM, LV, LK, a, t)
         v = S[a, S_CMD]
         ok = v - v == 0.0 and TPS[a, twin.V_LO] <= v <= TPS[a, twin.V_HI]  # Driver.write's checks
         if ok:
@@ -456,9 +479,13 @@ class CompiledStage:
         self.refs = refs
         self.S = np.zeros((n, N_COLS))
         self.Sv = self.S.data.cast("B").cast("d")
-        r_max = max([c.hist_len for c in controllers] + [1])
-        self.laws = LawArrays(p=np.zeros((n, 7)), c=np.zeros((n, N_C)), s=np.zeros((n, N_S)),
-                              hist=np.zeros((n, 2 * r_max)), k=np.zeros((n, N_LAW_K)))
+        shapes = [c.law_shape for c in controllers]
+        n_model = max([sh.n_model for sh in shapes] + [1])
+        self.laws = LawArrays(p=np.zeros((n, 7)), c=np.zeros((n, max(sh.c_len for sh in shapes) + 1)),
+                              s=np.zeros((n, max(sh.s_len for sh in shapes) + 1)),
+                              hist=np.zeros((n, max(sh.hist_rows * sh.hist_cols for sh in shapes) + 1)),
+                              mats=np.zeros((n, 3 * n_model * n_model)), vecs=np.zeros((n, 8 * n_model)),
+                              k=np.zeros((n, N_LAW_K)))
         for a, (ctl, lim, x0) in enumerate(zip(controllers, limits, x0_v, strict=True)):
             self._init_row(a, ctl, lim, x0)
             self.S[a, S_IN_Y] = drivers[a].position_nm
@@ -467,6 +494,9 @@ class CompiledStage:
         self._twin = self._adopt_twins(drivers)
         self._mirrors = tuple(m for m in (d.twin_mirror() for d in drivers) if m is not None) if self._twin else ()
         self._n_mirrors = len(self._mirrors)
+        L = self.laws
+        self._twin_args = (self.S, self.refs, L.p, L.c, L.s, L.hist, L.mats, L.vecs, L.k, self.TPS, self.TC,
+                           self.TRING, self.TNOISE, self.TNST, self.TP, self.ring.ticks)
         self.cores = [CompiledCore(self, a, drv, ctl, lim)
                       for a, (drv, ctl, lim) in enumerate(zip(drivers, controllers, limits, strict=True))]
         self._warm_up()
@@ -492,7 +522,8 @@ class CompiledStage:
         row[S_MAX_ERR_TICKS] = lim.max_error_ticks
         row[S_DT] = self.dt_s
         row[S_LAW] = ctl.law_kind
-        row[S_HIST_LEN] = ctl.hist_len
+        sh = ctl.law_shape
+        row[S_HROWS], row[S_HCOLS], row[S_NMODEL] = sh.hist_rows, sh.hist_cols, sh.n_model
 
     def _adopt_twins(self, drivers: list[Driver]) -> bool:
         """Stack the twins' arrays when every driver is one (the fused path); else leave them."""
@@ -536,13 +567,13 @@ class CompiledStage:
         """Compile (or load from numba's cache) every kernel of the tick now, on copies: not on the
         first tick of the first run."""
         S, L = self.S.copy(), self.laws
-        laws = (L.p.copy(), L.c.copy(), L.s.copy(), L.hist.copy(), L.k.copy())
+        laws = (L.p.copy(), L.c.copy(), L.s.copy(), L.hist.copy(), L.mats.copy(), L.vecs.copy(), L.k.copy())
         ticks = np.zeros_like(self.ring.ticks)
         refs = np.zeros_like(self.refs)
         S[:, S_MODE] = _SAFE
         tick_split_sense(S, refs, *laws, self.n, 0.0, 0.0)
-        tick_split_record(S, laws[2], ticks, 0.0, self.n, 0.0, 0.0, 0.0)
-        status_axes(S, refs, self.n, np.zeros(64), 0, 4, True)
+        tick_split_record(S, L.s.copy(), ticks, 0.0, self.n, 0.0, 0.0, 0.0)
+        publish_status(np.zeros(64), 7, 30, 40, 4, True, S, refs, self.n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         if self._twin:
             tps = self.TPS.copy()
             tps[:, twin.SIMPLE] = 0.0  # compiled, returns at once: the twins' state is not touched
@@ -557,25 +588,19 @@ class CompiledStage:
                 return half
         raise ValueError("a compiled core follows references in the link's arena (LoopSide.reference) only")
 
-    def status(self, header: np.ndarray, j0: int, stride: int, many: bool) -> float:
-        """``status_axes`` (above) on this stage: the stage's fault; axis 0's setpoint in ``setpoint0``."""
-        return status_axes(self.S, self.refs, self.n, header, j0, stride, many)
-
-    @property
-    def setpoint0(self) -> float:
-        return self.Sv[S_OUT_SP]
-
-    @property
-    def position0(self) -> float:
-        return self.Sv[S_IN_Y]
+    def publish(self, header: np.ndarray, i0: int, i_fault_axis: int, j0: int, stride: int, many: bool,
+                state: float, run: float, armed: float, t_s: float, missed: float, late_max_us: float,
+                fault_axis: float) -> None:
+        """``publish_status`` (above) on this stage."""
+        publish_status(header, i0, i_fault_axis, j0, stride, many, self.S, self.refs, self.n, state, run, armed, t_s,
+                       missed, late_max_us, fault_axis)
 
     def tick(self, k: float, t: float, late_us: float) -> bool:
         """One tick of every axis; True when some axis has a fault (every axis then at safe)."""
         L = self.laws
         n = self.n
         if self._twin:
-            r = tick_twin(self.S, self.refs, L.p, L.c, L.s, L.hist, L.k, self.TPS, self.TC, self.TRING, self.TNOISE,
-                          self.TNST, self.TP, self.ring.ticks, self.ring.seq, n, k, t, late_us)
+            r = tick_twin(*self._twin_args, self.ring.seq, n, k, t, late_us)
             if r >= 0.0:
                 j = 0
                 while j < self._n_mirrors:  # small ints, no iterator object
@@ -594,7 +619,7 @@ class CompiledStage:
             v[b + S_IN_REASON] = _REASON_CODE[res.reason]
             v[b + S_IN_Y] = drv.position_nm
             a += 1
-        tripped = tick_split_sense(self.S, self.refs, L.p, L.c, L.s, L.hist, L.k, n, k, t)
+        tripped = tick_split_sense(self.S, self.refs, L.p, L.c, L.s, L.hist, L.mats, L.vecs, L.k, n, k, t)
         a = 0
         while a < n:
             drv = drivers[a]

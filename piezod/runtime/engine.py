@@ -450,17 +450,11 @@ class Engine:
     def _publish(self) -> None:
         core = self.core
         stage = self.stage
-        if stage is not None:  # the per-axis fields from one compiled call (piezod.runtime.compiled)
-            first = stage.status(self.link.b.header, 0, 0, False)
-            if self.fault_axis:
-                fault = int(self.cores[self.fault_axis - 1].fault)
-            else:
-                fault = int(first)
-            self.link.publish(int(self.sit.state), fault, self.run_num, core.ref_i if self.run_num else 0,
-                              core.ref_last if self.run_num else 0, self.armed.run if self.armed is not None else 0,
-                              core.x_v, stage.position0, stage.setpoint0, self.t,
-                              self.clock.missed if self.clock is not None else 0,
-                              self.late_max_us, self.executed, core.ring.seq, self.fault_axis, self.cores, stage)
+        if stage is not None:  # every status field from one compiled call (piezod.runtime.compiled)
+            self.link.publish_stage(stage, self.sit.state.value, self.run_num,
+                                    self.armed.run if self.armed is not None else 0, self.t,
+                                    self.clock.missed if self.clock is not None else 0, self.late_max_us,
+                                    self.executed, core.ring.seq, self.fault_axis)
             return
         self.link.publish(int(self.sit.state), self._fault() if self.fault_axis or self._many else int(core.fault),
                           self.run_num, core.ref_i if self.run_num else 0,

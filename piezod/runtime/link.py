@@ -262,6 +262,8 @@ class LoopSide:
         self._i_hb, self._i_ss, self._i_sample = i["heartbeat"], i["status_seq"], i["sample_seq"]
         self._i = tuple(i[n] for n in ("state", "fault", "run", "run_i", "run_n", "armed", "voltage_v",
                                        "position_nm", "setpoint_nm", "t_s", "missed", "late_max_us", "fault_axis"))
+        # publish_stage's compiled call writes state … late_max_us as one run of fields
+        assert self._i[:12] == tuple(range(self._i[0], self._i[0] + 12)), "FIELDS: state … late_max_us in order"
         self.n_axes = blocks.n_axes
         self._many = self.n_axes > 1
         self._axis0 = N_FIELDS
@@ -331,10 +333,9 @@ class LoopSide:
         self._sp_seen = self.h[self._i_sp]
 
     def publish(self, state, fault, run, run_i, run_n, armed, voltage_v, position_nm, setpoint_nm, t_s, missed,
-                late_max_us, heartbeat, sample_seq, fault_axis=0, cores=(), stage=None) -> None:
+                late_max_us, heartbeat, sample_seq, fault_axis=0, cores=()) -> None:
         """One tick's status under the seqlock, then the sample count and the heartbeat. cores: the
-        stage's loop cores in axis order (each axis's x_v, driver.position_nm, setpoint_nm); stage:
-        a compiled stage (piezod.runtime.compiled), which writes the per-axis fields itself."""
+        stage's loop cores in axis order (each axis's x_v, driver.position_nm, setpoint_nm)."""
         h = self.h
         ss = self._i_ss
         h[ss] = h[ss] + 1.0  # odd: writing
@@ -352,10 +353,7 @@ class LoopSide:
         h[i[10]] = missed
         h[i[11]] = late_max_us
         h[i[12]] = fault_axis
-        if stage is not None:
-            if self._many:
-                stage.status(self.b.header, self._axis0, N_AXIS_FIELDS, True)
-        elif self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
+        if self._many:  # a single axis's are the scalar fields above (the reader takes them from there)
             j = self._axis0
             a, n = 0, self.n_axes
             while a < n:  # small ints, no iterator object: nothing allocated per tick
@@ -365,6 +363,20 @@ class LoopSide:
                 h[j + 2] = c.setpoint_nm
                 j += N_AXIS_FIELDS
                 a += 1
+        h[self._i_hb] = heartbeat
+        h[ss] = h[ss] + 1.0  # even: done
+        h[self._i_sample] = sample_seq
+
+    def publish_stage(self, stage, state, run, armed, t_s, missed, late_max_us, heartbeat, sample_seq,
+                      fault_axis) -> None:
+        """``publish`` for a compiled stage (piezod.runtime.compiled): its status fields — the fault,
+        the run's index, each axis's voltage, position and setpoint — written by one compiled call
+        from the stage's state, inside the same seqlock."""
+        h = self.h
+        ss = self._i_ss
+        h[ss] = h[ss] + 1.0  # odd: writing
+        stage.publish(self.b.header, self._i[0], self._i[12], self._axis0, N_AXIS_FIELDS, self._many, state, run,
+                      armed, t_s, missed, late_max_us, fault_axis)
         h[self._i_hb] = heartbeat
         h[ss] = h[ss] + 1.0  # even: done
         h[self._i_sample] = sample_seq

@@ -14,14 +14,18 @@ compute time, every event, every status field, and every driver's output must ag
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
+import yaml
 
 from piezod.config import DaemonConfig, axis_configs
+from piezod.control.base import LAW_FL_MODE
 from piezod.driver import OK, Reason, create_driver, error, fault
-from piezod.model.profile import load_profile
+from piezod.model.dynamic import StageMode
+from piezod.model.profile import Dynamics, load_profile, profile_mapping
 from piezod.runtime.clock import SteppedClock
 from piezod.runtime.compiled import CompiledCore
 from piezod.runtime.engine import Engine, build_controller
@@ -192,6 +196,35 @@ def test_one_axis_through_runs_holds_streams_faults_and_an_estop(controller):
         kinds = {e[2] for e in py.events}
         assert len(py.events) > 20 and len(kinds) >= 4  # the script went through runs, faults and resets
         assert any(s[1] != 0 for s in py.status)  # some tick was in fault
+    finally:
+        py.close()
+        cc.close()
+
+
+def test_fl_with_a_mechanical_mode(tmp_path):
+    """FL's mode kernel (fl_mode_step) on a sim stage with a 2.5 kHz mode and the profile that knows it."""
+    prof = dataclasses.replace(load_profile("lab-plate"), dynamics=Dynamics(0.0, 2e-5, StageMode(2500.0, 0.03)))
+    path = tmp_path / "mode.yaml"
+    path.write_text(yaml.safe_dump(profile_mapping(prof)))
+    data = {"profile": str(path), "safety": {"max_error_nm": 400.0},
+            "driver_config": {"profile": profile_mapping(prof), "stage": {"frequency_hz": 2500.0, "damping_ratio": 0.03},
+                              "sensor": {"latency_samples": 2}}}
+    py, cc = both(data)
+    assert cc.engine.controllers[0].law_kind == LAW_FL_MODE
+    script = {
+        5: lambda r: r.run([sine(1500, 40.0, 0.0, 200.0)]),
+        700: inject("dropout", duration_s=0.001),
+        1600: lambda r: r.command(Command.HOLD),
+        1700: lambda r: r.command(Command.STOP),
+        1900: lambda r: r.run([sine(800, 20.0, 0.0, 400.0)]),
+        2300: lambda r: r.command(Command.ESTOP),
+        2400: lambda r: r.command(Command.RESET),
+        2500: lambda r: r.drivers[0].clear_faults(),
+        2600: lambda r: r.run([sine(1500, 40.0, 0.0, 200.0)]),
+    }
+    try:
+        drive([py, cc], script)
+        assert_same(py, cc)
     finally:
         py.close()
         cc.close()
