@@ -207,8 +207,8 @@ def test_fl_with_a_mechanical_mode(tmp_path):
     path = tmp_path / "mode.yaml"
     path.write_text(yaml.safe_dump(profile_mapping(prof)))
     data = {"profile": str(path), "safety": {"max_error_nm": 400.0},
-            "driver_config": {"profile": profile_mapping(prof), "stage": {"frequency_hz": 2500.0, "damping_ratio": 0.03},
-                              "sensor": {"latency_samples": 2}}}
+            "driver_config": {"profile": profile_mapping(prof), "sensor": {"latency_samples": 2},
+                              "stage": {"frequency_hz": 2500.0, "damping_ratio": 0.03}}}
     py, cc = both(data)
     assert cc.engine.controllers[0].law_kind == LAW_FL_MODE
     script = {
