@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 
 from piezod.control.base import LAW_FL, LAW_FL_MODE, LAW_NONE, LAW_PI, N_LAW_K, Controller, LawArrays
@@ -238,12 +239,12 @@ def setpoint_of(S, refs, a):
 
 
 @loop_kernel
-def publish_status(header, i0, i_fault_axis, j0, stride, many, S, refs, n, state, run, armed, t_s, missed,
-                   late_max_us, fault_axis):
+def _publish_status(header, i0, i_fault_axis, j0, stride, many, S, refs, n, state, run, armed, t_s, missed,
+                    late_max_us, fault_axis):
     """The status fields of ``LoopSide.publish`` (state … late_max_us from header[i0] on, in the
     link's FIELDS order; fault_axis; on a stage of several, each axis's voltage_v, position_nm,
     setpoint_nm from header[j0 + a·stride]) — what ``Engine._publish`` gives the Python cores'
-    publish, from S. Called by ``LoopSide.publish_stage`` inside its seqlock."""
+    publish, from S. Called through ``publish_status`` by ``LoopSide.publish_stage``, inside its seqlock."""
     if fault_axis != 0.0:
         fault = S[int(fault_axis) - 1, S_FAULT]
     else:
@@ -275,7 +276,7 @@ def publish_status(header, i0, i_fault_axis, j0, stride, many, S, refs, n, state
 # -- the two paths ---------------------------------------------------------------------------------
 
 @loop_kernel
-def tick_split_sense(S, refs, LP, LC, LS, LH, LM, LV, LK, n, k, t):
+def _split_sense(S, refs, LP, LC, LS, LH, LM, LV, LK, n, k, t):
     """The split path's first call, after Python read every axis into S_IN_*: every axis sensed,
     the trip, every law and clamp (commands in S_CMD). Returns 1.0 when some axis has a fault."""
     for a in range(n):
@@ -287,14 +288,14 @@ def tick_split_sense(S, refs, LP, LC, LS, LH, LM, LV, LK, n, k, t):
 
 
 @loop_kernel
-def tick_split_record(S, LS, ticks, seq, n, k, t, late_us):
+def _split_record(S, LS, ticks, seq, n, k, t, late_us):
     """The split path's second call, after Python wrote every axis (S_W_OK, S_MEAS_T)."""
     for a in range(n):
         _record(S, LS, ticks, seq, a, k, t, late_us, S[a, S_MEAS_T], S[a, S_W_OK] != 0.0)
 
 
 @loop_kernel
-def tick_twin(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST, TP, ticks, seq, n, k, t, late_us):
+def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST, TP, ticks, seq, n, k, t, late_us):
     """The fused path: the whole tick of every axis on the twin. Returns −1.0 (nothing done) when
     some axis's twin is not on its plain path or not started — the split path runs instead —
     else 1.0 when some axis has a fault, 0.0 when none."""
@@ -316,6 +317,73 @@ def tick_twin(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST,
             twin.sim_write(TC[a, :, :int(S[a, S_NPOLES])], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
         _record(S, LS, ticks, seq, a, k, t, late_us, TPS[a, twin.READ_T], ok)
     return tripped
+
+
+# -- the entry points: the stage's float64 arrays are views of one block ---------------------------
+# (one array argument for twelve: numba's dispatch costs ~20 ns an argument, and a tick is a few µs)
+B_S, B_LP, B_LC, B_LS, B_LH, B_LM, B_LV, B_LK, B_TPS, B_TRING, B_TNOISE, B_TP, N_BLOCKS = range(13)
+
+
+# views built inside the kernel that uses them (inlined: without numba's runtime a function may
+# return no array it did not take)
+_view_kernel = nb.njit(cache=True, _nrt=False, inline="always")  # type: ignore[call-overload]
+
+
+@_view_kernel
+def _v2(block, offs, i):
+    o = offs[i]
+    return block[o[0]:o[0] + o[1] * o[2]].reshape((o[1], o[2]))
+
+
+@_view_kernel
+def _v3(block, offs, i):
+    o = offs[i]
+    return block[o[0]:o[0] + o[1] * o[2] * o[3]].reshape((o[1], o[2], o[3]))
+
+
+@loop_kernel
+def tick_split_sense(block, offs, refs, n, k, t):
+    """The split path's first call (``_split_sense``) on the stage's block."""
+    return _split_sense(_v2(block, offs, B_S), refs, _v2(block, offs, B_LP), _v2(block, offs, B_LC),
+                        _v2(block, offs, B_LS), _v2(block, offs, B_LH), _v2(block, offs, B_LM),
+                        _v2(block, offs, B_LV), _v2(block, offs, B_LK), n, k, t)
+
+
+@loop_kernel
+def tick_split_record(block, offs, ticks, seq, n, k, t, late_us):
+    """The split path's second call (``_split_record``) on the stage's block."""
+    _split_record(_v2(block, offs, B_S), _v2(block, offs, B_LS), ticks, seq, n, k, t, late_us)
+
+
+@loop_kernel
+def tick_twin(block, offs, refs, TC, TNST, ticks, seq, n, k, t, late_us):
+    """The fused path (``_twin_tick``) on the stage's block."""
+    return _twin_tick(_v2(block, offs, B_S), refs, _v2(block, offs, B_LP), _v2(block, offs, B_LC),
+                      _v2(block, offs, B_LS), _v2(block, offs, B_LH), _v2(block, offs, B_LM), _v2(block, offs, B_LV),
+                      _v2(block, offs, B_LK), _v2(block, offs, B_TPS), TC, _v3(block, offs, B_TRING),
+                      _v2(block, offs, B_TNOISE), TNST, _v2(block, offs, B_TP), ticks, seq, n, k, t, late_us)
+
+
+@loop_kernel
+def publish_status(block, offs, header, i0, i_fault_axis, j0, stride, many, refs, n, state, run, armed, t_s, missed,
+                   late_max_us, fault_axis):
+    """``_publish_status`` on the stage's block."""
+    _publish_status(header, i0, i_fault_axis, j0, stride, many, _v2(block, offs, B_S), refs, n, state, run, armed,
+                    t_s, missed, late_max_us, fault_axis)
+
+
+def carve(shapes: list[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """One zeroed float64 block holding arrays of ``shapes`` (2-D or 3-D) one after another; the
+    offsets table (offset, dims…) the entry kernels rebuild them from; the arrays (views)."""
+    offs = np.zeros((len(shapes), 4), dtype=np.int64)
+    total = 0
+    for i, shape in enumerate(shapes):
+        offs[i, 0] = total
+        offs[i, 1:1 + len(shape)] = shape
+        total += int(np.prod(shape))
+    block = np.zeros(max(total, 1))
+    views = [block[o[0]:o[0] + int(np.prod(shape))].reshape(shape) for o, shape in zip(offs, shapes, strict=True)]
+    return block, offs, views
 
 
 # -- the Python side ---------------------------------------------------------------------------------
@@ -477,26 +545,39 @@ class CompiledStage:
         self.dt_s = float(dt_s)
         self.ring = ring
         self.refs = refs
-        self.S = np.zeros((n, N_COLS))
-        self.Sv = self.S.data.cast("B").cast("d")
+        self.drivers = drivers
+        twins = self._twins(drivers)
+        self._twin = twins is not None
         shapes = [c.law_shape for c in controllers]
         n_model = max([sh.n_model for sh in shapes] + [1])
-        self.laws = LawArrays(p=np.zeros((n, 7)), c=np.zeros((n, max(sh.c_len for sh in shapes) + 1)),
-                              s=np.zeros((n, max(sh.s_len for sh in shapes) + 1)),
-                              hist=np.zeros((n, max(sh.hist_rows * sh.hist_cols for sh in shapes) + 1)),
-                              mats=np.zeros((n, 3 * n_model * n_model)), vecs=np.zeros((n, 8 * n_model)),
-                              k=np.zeros((n, N_LAW_K)))
+        t0 = twins[0] if twins is not None else None
+        p_max = max(ta.C.shape[1] for ta in twins) if twins is not None else 1
+        self.block, self.offs, views = carve([
+            (n, N_COLS), (n, 7), (n, max(sh.c_len for sh in shapes) + 1), (n, max(sh.s_len for sh in shapes) + 1),
+            (n, max(sh.hist_rows * sh.hist_cols for sh in shapes) + 1), (n, 3 * n_model * n_model), (n, 8 * n_model),
+            (n, N_LAW_K),
+            (n, *t0.ps.shape) if t0 is not None else (n, twin.N_PS),
+            (n, *t0.ring.shape) if t0 is not None else (n, 4, 2),
+            (n, *t0.noise.shape) if t0 is not None else (n, 2),
+            (n, *t0.p.shape) if t0 is not None else (n, 7)])
+        self.S, lp, lc, ls, lh, lm, lv, lk, self.TPS, self.TRING, self.TNOISE, self.TP = views
+        self.Sv = self.S.data.cast("B").cast("d")
+        self.laws = LawArrays(p=lp, c=lc, s=ls, hist=lh, mats=lm, vecs=lv, k=lk)
+        self.TC = np.zeros((n, t0.C.shape[0] if t0 is not None else 5, p_max), dtype=np.complex128)
+        self.TNST = np.zeros((n, *t0.nstate.shape) if t0 is not None else (n, 4), dtype=np.uint64)
         for a, (ctl, lim, x0) in enumerate(zip(controllers, limits, x0_v, strict=True)):
             self._init_row(a, ctl, lim, x0)
             self.S[a, S_IN_Y] = drivers[a].position_nm
             ctl.adopt_law_arrays(self.laws, a)
-        self.drivers = drivers
-        self._twin = self._adopt_twins(drivers)
+        if twins is not None:
+            for a, (d, ta) in enumerate(zip(drivers, twins, strict=True)):
+                npoles = ta.C.shape[1]
+                self.S[a, S_NPOLES] = npoles
+                d.adopt_twin_arrays(TwinArrays(self.TPS[a], self.TC[a, :, :npoles], self.TRING[a], self.TNOISE[a],
+                                               self.TNST[a], self.TP[a]))
         self._mirrors = tuple(m for m in (d.twin_mirror() for d in drivers) if m is not None) if self._twin else ()
         self._n_mirrors = len(self._mirrors)
-        L = self.laws
-        self._twin_args = (self.S, self.refs, L.p, L.c, L.s, L.hist, L.mats, L.vecs, L.k, self.TPS, self.TC,
-                           self.TRING, self.TNOISE, self.TNST, self.TP, self.ring.ticks)
+        self._ticks = self.ring.ticks
         self.cores = [CompiledCore(self, a, drv, ctl, lim)
                       for a, (drv, ctl, lim) in enumerate(zip(drivers, controllers, limits, strict=True))]
         self._warm_up()
@@ -525,60 +606,33 @@ class CompiledStage:
         sh = ctl.law_shape
         row[S_HROWS], row[S_HCOLS], row[S_NMODEL] = sh.hist_rows, sh.hist_cols, sh.n_model
 
-    def _adopt_twins(self, drivers: list[Driver]) -> bool:
-        """Stack the twins' arrays when every driver is one (the fused path); else leave them."""
-        arrays: list[TwinArrays] = []
-        for d in drivers:
-            ta = d.twin_arrays()
-            if ta is None:
-                self._twin_arrays_dummy()
-                return False
-            arrays.append(ta)
-        n = self.n
+    @staticmethod
+    def _twins(drivers: list[Driver]) -> list[TwinArrays] | None:
+        """Every driver's twin arrays when every driver is a twin of one layout (the fused path), else None."""
+        arrays = [d.twin_arrays() for d in drivers]
         first = arrays[0]
-        p_max = max(ta.C.shape[1] for ta in arrays)
-        if any(ta.ps.shape != first.ps.shape or ta.ring.shape != first.ring.shape
-               or ta.noise.shape != first.noise.shape for ta in arrays):
-            self._twin_arrays_dummy()
-            return False
-        self.TPS = np.zeros((n, *first.ps.shape))
-        self.TC = np.zeros((n, first.C.shape[0], p_max), dtype=np.complex128)
-        self.TRING = np.zeros((n, *first.ring.shape))
-        self.TNOISE = np.zeros((n, *first.noise.shape))
-        self.TNST = np.zeros((n, *first.nstate.shape), dtype=first.nstate.dtype)
-        self.TP = np.zeros((n, *first.p.shape))
-        for a, (d, ta) in enumerate(zip(drivers, arrays, strict=True)):
-            npoles = ta.C.shape[1]
-            self.S[a, S_NPOLES] = npoles
-            d.adopt_twin_arrays(TwinArrays(self.TPS[a], self.TC[a, :, :npoles], self.TRING[a], self.TNOISE[a],
-                                           self.TNST[a], self.TP[a]))
-        return True
-
-    def _twin_arrays_dummy(self) -> None:
-        n = self.n
-        self.TPS = np.zeros((n, twin.N_PS))
-        self.TC = np.zeros((n, 5, 1), dtype=np.complex128)
-        self.TRING = np.zeros((n, 4, 2))
-        self.TNOISE = np.zeros((n, 2))
-        self.TNST = np.zeros((n, 4), dtype=np.uint64)
-        self.TP = np.zeros((n, 7))
+        if first is None or any(ta is None or ta.ps.shape != first.ps.shape or ta.ring.shape != first.ring.shape
+                                or ta.noise.shape != first.noise.shape or ta.C.shape[0] != first.C.shape[0]
+                                for ta in arrays):
+            return None
+        return [ta for ta in arrays if ta is not None]
 
     def _warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel of the tick now, on copies: not on the
         first tick of the first run."""
-        S, L = self.S.copy(), self.laws
-        laws = (L.p.copy(), L.c.copy(), L.s.copy(), L.hist.copy(), L.mats.copy(), L.vecs.copy(), L.k.copy())
+        block, n = self.block.copy(), self.n
+        S = block[self.offs[B_S, 0]:self.offs[B_S, 0] + n * N_COLS].reshape(n, N_COLS)
+        S[:, S_MODE] = _SAFE
         ticks = np.zeros_like(self.ring.ticks)
         refs = np.zeros_like(self.refs)
-        S[:, S_MODE] = _SAFE
-        tick_split_sense(S, refs, *laws, self.n, 0.0, 0.0)
-        tick_split_record(S, L.s.copy(), ticks, 0.0, self.n, 0.0, 0.0, 0.0)
-        publish_status(np.zeros(64), 7, 30, 40, 4, True, S, refs, self.n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        tick_split_sense(block, self.offs, refs, n, 0.0, 0.0)
+        tick_split_record(block, self.offs, ticks, 0.0, n, 0.0, 0.0, 0.0)
+        publish_status(block, self.offs, np.zeros(64), 7, 30, 40, 4, True, refs, n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                       0.0)
         if self._twin:
-            tps = self.TPS.copy()
-            tps[:, twin.SIMPLE] = 0.0  # compiled, returns at once: the twins' state is not touched
-            tick_twin(S, refs, *laws, tps, self.TC.copy(), self.TRING.copy(), self.TNOISE.copy(), self.TNST.copy(),
-                      self.TP.copy(), ticks, 0.0, self.n, 0.0, 0.0, 0.0)
+            o = self.offs[B_TPS]
+            block[o[0]:o[0] + o[1] * o[2]].reshape(o[1], o[2])[:, twin.SIMPLE] = 0.0  # returns at once
+            tick_twin(block, self.offs, refs, self.TC.copy(), self.TNST.copy(), ticks, 0.0, n, 0.0, 0.0, 0.0)
 
     def half_of(self, ref: np.ndarray, axis: int) -> int:
         """Which half of the arena ``ref`` is (axis ``axis``'s row, from its start)."""
@@ -591,16 +645,17 @@ class CompiledStage:
     def publish(self, header: np.ndarray, i0: int, i_fault_axis: int, j0: int, stride: int, many: bool,
                 state: float, run: float, armed: float, t_s: float, missed: float, late_max_us: float,
                 fault_axis: float) -> None:
-        """``publish_status`` (above) on this stage."""
-        publish_status(header, i0, i_fault_axis, j0, stride, many, self.S, self.refs, self.n, state, run, armed, t_s,
-                       missed, late_max_us, fault_axis)
+        """``_publish_status`` (above) on this stage."""
+        publish_status(self.block, self.offs, header, i0, i_fault_axis, j0, stride, many, self.refs, self.n, state,
+                       run, armed, t_s, missed, late_max_us, fault_axis)
 
     def tick(self, k: float, t: float, late_us: float) -> bool:
         """One tick of every axis; True when some axis has a fault (every axis then at safe)."""
-        L = self.laws
         n = self.n
         if self._twin:
-            r = tick_twin(*self._twin_args, self.ring.seq, n, k, t, late_us)
+            # explicit arguments: a call with *args builds a list whose buffer is an allocation
+            r = tick_twin(self.block, self.offs, self.refs, self.TC, self.TNST, self._ticks, self.ring.seq, n, k, t,
+                          late_us)
             if r >= 0.0:
                 j = 0
                 while j < self._n_mirrors:  # small ints, no iterator object
@@ -619,7 +674,7 @@ class CompiledStage:
             v[b + S_IN_REASON] = _REASON_CODE[res.reason]
             v[b + S_IN_Y] = drv.position_nm
             a += 1
-        tripped = tick_split_sense(self.S, self.refs, L.p, L.c, L.s, L.hist, L.mats, L.vecs, L.k, n, k, t)
+        tripped = tick_split_sense(self.block, self.offs, self.refs, n, k, t)
         a = 0
         while a < n:
             drv = drivers[a]
@@ -627,5 +682,5 @@ class CompiledStage:
             v[b + S_W_OK] = 1.0 if drv.write(t, dt, v[b + S_CMD]).status is _OK else 0.0
             v[b + S_MEAS_T] = drv.measured_at_s
             a += 1
-        tick_split_record(self.S, L.s, self.ring.ticks, self.ring.seq, n, k, t, late_us)
+        tick_split_record(self.block, self.offs, self.ring.ticks, self.ring.seq, n, k, t, late_us)
         return tripped != 0.0
