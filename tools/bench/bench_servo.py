@@ -22,7 +22,8 @@ the worst after any gap, with the gap — next to the worst peak of any other sa
 Figures: missed deadlines per window and by class (overrun / late wake / host stall, docs/daemon.md
 #missed-deadlines), p50/p99/max lateness of the ticks that ran; medians over the rounds, and the
 ratio of each case's missed-deadline rate to the clock alone's in the same round (median of the
-per-round ratios). ``--json``: one object keyed by rate ("10000", "20000"), each with
+per-round ratios). ``--axes 3``: the daemon a stage of three sim axes (x, y, z), the trapezoid on
+each. ``--json``: one object keyed by rate ("10000", "20000", "50000"), each with
 ``ratio_to_floor`` and ``p99_us`` of ``loop, all on`` and the rest of the figures.
 2 noisy cores: medians, nothing asserted.
 """
@@ -59,6 +60,13 @@ ISOLATED_TICKS = 20
 POS, SP, TICK = COLUMNS.index("position_nm"), COLUMNS.index("setpoint_nm"), COLUMNS.index("tick")
 RUN_COL = COLUMNS.index("run")
 TRAPEZOID = {"kind": "trapezoid"}
+AXIS_NAMES = ("x", "y", "z")
+AXES = 1  # --axes: a stage of this many sim axes (x, y, z), the same trapezoid on each
+
+
+def spec(one: dict) -> dict:
+    """A run's spec: ``one`` for a single axis, or the same on every axis of the stage."""
+    return one if AXES == 1 else {"axes": {a: dict(one) for a in AXIS_NAMES[:AXES]}}
 
 
 def clock_alone(rate_hz: float, seconds: float) -> dict:
@@ -82,8 +90,11 @@ def figures(late: np.ndarray, ticks: int, missed: int, classes: list[int], secon
 def serving(name: str, rate_hz: float, seconds: float, port: int, runs_dir: str, logging: bool = True,
             subscriber: bool = True):
     """A daemon on the dedicated core serving in this process (and a telemetry subscriber): the daemon."""
+    who = {"axis": f"{name}{port}"} if AXES == 1 else {
+        "stage": f"{name}{port}", "driver": "sim", "axes": {a: {"driver_config": {"sensor": {"seed": i + 1}}}
+                                                         for i, a in enumerate(AXIS_NAMES[:AXES])}}
     cfg = DaemonConfig.model_validate({
-        "axis": f"{name}{port}", "rate_hz": rate_hz, "ring_seconds": seconds + 10,
+        **who, "rate_hz": rate_hz, "ring_seconds": seconds + 10,
         "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"]}, "runs_dir": runs_dir,
         "realtime": REALTIME, "rerun": {"enabled": logging},
         "safety": {"max_error_nm": None, "max_gap_s": 5.0}, "supervision": {"loop_dead_s": 10.0},
@@ -107,7 +118,7 @@ def serving(name: str, rate_hz: float, seconds: float, port: int, runs_dir: str,
 
 def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool, port: int, runs_dir: str) -> dict:
     with serving("servo", rate_hz, seconds, port, runs_dir, logging, subscriber) as d:
-        d.submit_run({"kind": "trapezoid", "duration_s": seconds + SETTLE_S + 5})
+        d.submit_run(spec({"kind": "trapezoid", "duration_s": seconds + SETTLE_S + 5}))
         time.sleep(SETTLE_S)
         link = d.link.daemon
         seq0, missed0 = link.sample_seq(), link.get("missed")
@@ -232,9 +243,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", action="store_true", help="one JSON object keyed by rate")
     ap.add_argument("--track-rounds", type=int, default=TRACK_ROUNDS, help="trapezoid runs per rate (0: none)")
     ap.add_argument("--track-s", type=float, default=TRACK_S, help="seconds per trapezoid run")
+    ap.add_argument("--axes", type=int, default=1, choices=(1, 2, 3),
+                    help="a stage of this many sim axes, the same trapezoid on each (tracking: one axis only)")
     ap.add_argument("--irqs-off", action=argparse.BooleanOptionalAction, default=True,
                     help="steer interrupts off the dedicated core for the measurement (restored after)")
     args = ap.parse_args(argv)
+    global AXES
+    AXES = args.axes
+    if AXES > 1:
+        args.track_rounds = 0  # the tracking comparison is of one axis against its lockstep run
     # a dedicated core has nothing else on it: this process (the daemon's threads, the subscriber, the
     # bench itself) and everything it starts stays off it; the loop and the clock alone pin themselves there
     others = set(os.sched_getaffinity(0)) - {CPU}
@@ -308,10 +325,11 @@ def _run(args, out: dict) -> None:
         out[str(int(rate))] = {"ratio_to_floor": on["ratio_to_floor"], "p99_us": on["p99_us"],
                                "logging_on_vs_off": med(logging_ratio) if logging_ratio else None,
                                "logging_on_vs_off_of_medians": on["missed_pct"] / off if off > 0 else None,
-                               "cpu": CPU, "rounds": args.rounds, "window_s": args.window, "cases": summary,
+                               "cpu": CPU, "axes": AXES, "rounds": args.rounds, "window_s": args.window,
+                               "cases": summary,
                                "tracking": tracking}
         if not args.json:
-            print(f"bench_servo: {rate:g} Hz, dedicated CPU {CPU} (spinning), {args.rounds} rounds x "
+            print(f"bench_servo: {rate:g} Hz, {AXES} axis(es), dedicated CPU {CPU} (spinning), {args.rounds} rounds x "
                   f"{args.window:g} s windows per case, interleaved; medians over rounds")
             print(f"  {'case':<15}{'missed %':>10}{'vs floor':>10}{'p50 us':>8}{'p99 us':>8}{'max us':>8}"
                   "  missed by class (overrun / late wake / host stall), missed per round")
