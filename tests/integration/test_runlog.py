@@ -156,13 +156,16 @@ def _no_rerun_analytics(monkeypatch):
 
 
 @pytest.mark.serial  # counts the ticks a run gets: a busy machine's missed deadlines take some
-def test_a_20_khz_run_keeps_every_tick_in_telemetry_and_recording(daemon_factory):
-    """Twice the default rate (issue 19): the telemetry the client gets (run_and_wait raises on a
-    sequence gap) and the .rrd hold the same ticks, each once, 50 µs apart (or a multiple of it:
-    a busy machine may skip a deadline, and a skipped deadline is no tick)."""
+@pytest.mark.parametrize(("rate_hz", "least"), [(20_000.0, 0.5), (50_000.0, 0.25)], ids=["20kHz", "50kHz"])
+def test_a_20_and_a_50_khz_run_keep_every_tick_in_telemetry_and_recording(daemon_factory, rate_hz, least):
+    """Twice the default rate (issue 19), and 50 kHz (issue 32: the compiled tick): the telemetry the
+    client gets (run_and_wait raises on a sequence gap) and the .rrd hold the same ticks, each once,
+    one period apart (or a multiple of it: a busy machine may skip a deadline, and a skipped
+    deadline is no tick). least: the share of the run's deadlines that must have ticked — a 20 µs
+    period on a machine beside a CPU hog misses more."""
     from piezod import runs
 
-    d = daemon_factory({"rate_hz": 20_000.0, "safety": {"max_gap_s": 2.0, "max_error_nm": None},
+    d = daemon_factory({"rate_hz": rate_hz, "safety": {"max_gap_s": 2.0, "max_error_nm": None},
                         "supervision": {"loop_dead_s": 10.0}})
     with Client(d.axis, connect=[d.endpoint]) as c:
         res = c.run_and_wait({"kind": "trapezoid", "duration_s": 0.2})
@@ -172,6 +175,6 @@ def test_a_20_khz_run_keeps_every_tick_in_telemetry_and_recording(daemon_factory
     n = res.seq.size
     np.testing.assert_array_equal(tab.column("tick").to_numpy(), np.arange(n))
     np.testing.assert_array_equal(tab.column("setpoint_nm").to_numpy(), res.telemetry["setpoint_nm"])
-    steps = np.diff(res.telemetry["t_s"]) / 5e-5
+    steps = np.diff(res.telemetry["t_s"]) * rate_hz
     np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
-    assert round(float(np.median(steps))) == 1 and n > 0.5 * 0.2 * 20_000
+    assert round(float(np.median(steps))) == 1 and n > least * 0.2 * rate_hz
