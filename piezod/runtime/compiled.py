@@ -19,11 +19,13 @@ Two ways through a tick, the same arithmetic:
   checks, the trip, the laws and the clamp, Python writes every axis, a second call records.
 
 State: one float64 row per axis in ``S`` (the ``S_*`` columns: the loop core's state, its safety
-limits and the tick's scratch), the controllers' state stacked in ``LawArrays`` and the twin's
-in stacked arrays; the controllers and drivers adopt their rows (``adopt_law_arrays``,
-``adopt_store``), so their Python methods — and ``CompiledCore``, the per-axis view the engine
-drives between ticks — see what the compiled tick does. Counters are floats, as in the Python
-core. A stage of up to 4 axes: S's columns per axis keep every index a Python small int.
+limits and the tick's scratch), the controllers' state stacked in ``LawArrays`` and the twins'
+in stacked arrays — every float64 one a view of one block (``carve``), so that a call passes one
+array for twelve; the controllers and drivers adopt their rows (``adopt_law_arrays``,
+``adopt_twin_arrays``), so their Python methods — and ``CompiledCore``, the per-axis view the
+engine drives between ticks — see what the compiled tick does. The status the tick publishes
+comes from one call too (``publish_status``). Counters are floats, as in the Python core. A
+stage of up to 4 axes: S's columns per axis keep every index a Python small int.
 """
 
 from __future__ import annotations
@@ -52,11 +54,11 @@ MAX_AXES = 4
  S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HROWS, S_HCOLS,
  S_NMODEL, S_NPOLES,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- S_OUT_SP, N_COLS) = range(51)
+ N_COLS) = range(50)
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
 
 _ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
-_R_SATURATED = 5.0  # piezod.driver.Reason.SENSOR_SATURATED
+_R_SATURATED = float(Reason.SENSOR_SATURATED)
 _F_NONFINITE, _F_STALE, _F_RANGE, _F_JUMP, _F_SATURATED, _F_TRACKING, _F_DRIVER = (
     float(Fault.SENSOR_NONFINITE), float(Fault.SENSOR_STALE), float(Fault.SENSOR_OUT_OF_RANGE),
     float(Fault.SENSOR_JUMP), float(Fault.SENSOR_SATURATED), float(Fault.TRACKING_ERROR), float(Fault.DRIVER_FAULT))

@@ -318,3 +318,27 @@ def test_the_compiled_tick_is_the_default_where_every_law_is_compiled():
         assert off.engine.stage is None
     finally:
         off.close()
+
+
+def test_a_sim_subclass_with_its_own_read_is_not_fused_and_a_foreign_reference_is_refused():
+    """The fused path would skip an overridden read or write (a test's logging rig): such a driver
+    offers no twin arrays, and the stage runs the split path, calling its read. A compiled core
+    follows references in the link's arena only: any other array is refused, not copied."""
+    from piezod_sim import SimDriver
+
+    class Logging(SimDriver):
+        def _read(self, t, dt):
+            self.reads = getattr(self, "reads", 0) + 1
+            return super()._read(t, dt)
+
+    d = Logging()
+    d.open({})
+    assert d.twin_arrays() is None
+    rig = Rig({}, compiled=True)
+    try:
+        assert rig.engine.stage is not None and rig.engine.stage._twin
+        with pytest.raises(ValueError, match="arena"):
+            rig.engine.cores[0].track(np.zeros(10))
+    finally:
+        rig.close()
+        d.close()
