@@ -43,10 +43,11 @@ from piezod.driver import Driver, Reason, Status, TwinArrays
 from piezod.model import twin
 from piezod.model.kernels import loop_kernel
 from piezod.runtime.loop import HOLD, SAFE, TRACK, SafetyLimits
-from piezod.runtime.ring import SampleRing, write_row
+from piezod.runtime.ring import COLUMNS, SampleRing, write_row
 from piezod.runtime.states import Fault
 
 MAX_AXES = 4
+COMPUTE_COL = COLUMNS.index("compute_us")
 
 # S columns: the core's state, its limits, the tick's scratch (ints below 64: a*N_COLS + col < 256)
 (S_X_V, S_TICKS, S_K0, S_FAULT, S_STATE, S_RUN, S_BAD, S_STALE, S_ERR_RUN, S_Y_LAST, S_MODE, S_REF_I, S_REF_LAST,
@@ -54,7 +55,9 @@ MAX_AXES = 4
  S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HROWS, S_HCOLS,
  S_NMODEL, S_NPOLES,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- N_COLS) = range(50)
+ S_DONE, S_ALL_SAFE, N_COLS) = range(52)
+# S_DONE, S_ALL_SAFE (row 0 only): after a tick, axis 0's track_done and whether every axis is at its
+# safe output — what the engine asks right after the tick (Engine._after_tick), from the call itself
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
 
 _ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
@@ -241,12 +244,20 @@ def setpoint_of(S, refs, a):
 
 
 @loop_kernel
-def _publish_status(header, i0, i_fault_axis, j0, stride, many, S, refs, n, state, run, armed, t_s, missed,
-                    late_max_us, fault_axis):
-    """The status fields of ``LoopSide.publish`` (state … late_max_us from header[i0] on, in the
-    link's FIELDS order; fault_axis; on a stage of several, each axis's voltage_v, position_nm,
-    setpoint_nm from header[j0 + a·stride]) — what ``Engine._publish`` gives the Python cores'
-    publish, from S. Called through ``publish_status`` by ``LoopSide.publish_stage``, inside its seqlock."""
+def _publish_status(header, layout, S, refs, n, state, run, armed, t_s, missed, late_max_us, fault_axis, ticks,
+                    finish_seq, compute_us):
+    """The status fields of ``LoopSide.publish`` (layout: i0, i_fault_axis, j0, stride, many —
+    state … late_max_us from header[i0] on, in the link's FIELDS order; fault_axis; on a stage of
+    several (many), each axis's voltage_v, position_nm, setpoint_nm from header[j0 + a·stride]) —
+    what ``Engine._publish`` gives the Python cores' publish, from S. finish_seq ≥ 0: first the
+    tick's compute time [µs] in every axis's row of tick finish_seq (``ring.finish_tick``; the
+    caller publishes the tick after).
+    Called through ``publish_status`` by ``LoopSide.publish_stage``, inside its seqlock."""
+    i0, i_fault_axis, j0, stride, many = layout[0], layout[1], layout[2], layout[3], layout[4] != 0
+    if finish_seq >= 0.0:
+        row = ticks[int(finish_seq) % ticks.shape[0]]
+        for a in range(row.shape[0]):
+            row[a, COMPUTE_COL] = compute_us
     if fault_axis != 0.0:
         fault = S[int(fault_axis) - 1, S_FAULT]
     else:
@@ -294,6 +305,18 @@ def _split_record(S, LS, ticks, seq, n, k, t, late_us):
     """The split path's second call, after Python wrote every axis (S_W_OK, S_MEAS_T)."""
     for a in range(n):
         _record(S, LS, ticks, seq, a, k, t, late_us, S[a, S_MEAS_T], S[a, S_W_OK] != 0.0)
+    _flags(S, n)
+
+
+@loop_kernel
+def _flags(S, n):
+    """S_DONE and S_ALL_SAFE of row 0 (LoopCore.track_done of axis 0; every axis's at_safe)."""
+    S[0, S_DONE] = 1.0 if S[0, S_MODE] == _TRACK and S[0, S_REF_I] >= S[0, S_REF_LAST] else 0.0
+    safe = 1.0
+    for a in range(n):
+        if S[a, S_X_V] != S[a, S_SAFE_V]:
+            safe = 0.0
+    S[0, S_ALL_SAFE] = safe
 
 
 @loop_kernel
@@ -318,6 +341,7 @@ def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST
         if ok:
             twin.sim_write(TC[a, :, :int(S[a, S_NPOLES])], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
         _record(S, LS, ticks, seq, a, k, t, late_us, TPS[a, twin.READ_T], ok)
+    _flags(S, n)
     return tripped
 
 
@@ -367,11 +391,12 @@ def tick_twin(block, offs, refs, TC, TNST, ticks, seq, n, k, t, late_us):
 
 
 @loop_kernel
-def publish_status(block, offs, header, i0, i_fault_axis, j0, stride, many, refs, n, state, run, armed, t_s, missed,
-                   late_max_us, fault_axis):
-    """``_publish_status`` on the stage's block."""
-    _publish_status(header, i0, i_fault_axis, j0, stride, many, _v2(block, offs, B_S), refs, n, state, run, armed,
-                    t_s, missed, late_max_us, fault_axis)
+def publish_status(block, offs, header, layout, refs, n, state, run, armed, t_s, missed, late_max_us, fault_axis, ticks,
+                   finish_seq, compute_us):
+    """``_publish_status`` on the stage's block (16 arguments: a call of 20 or more makes a tuple
+    that Python's free lists do not keep, an allocation a tick)."""
+    _publish_status(header, layout, _v2(block, offs, B_S), refs, n, state, run, armed, t_s, missed, late_max_us,
+                    fault_axis, ticks, finish_seq, compute_us)
 
 
 def carve(shapes: list[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
@@ -629,8 +654,8 @@ class CompiledStage:
         refs = np.zeros_like(self.refs)
         tick_split_sense(block, self.offs, refs, n, 0.0, 0.0)
         tick_split_record(block, self.offs, ticks, 0.0, n, 0.0, 0.0, 0.0)
-        publish_status(block, self.offs, np.zeros(64), 7, 30, 40, 4, True, refs, n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                       0.0)
+        publish_status(block, self.offs, np.zeros(64), np.array([7, 30, 40, 4, 1]), refs, n, 0.0, 0.0, 0.0, 0.0,
+                       0.0, 0.0, 0.0, ticks, 0.0, 0.0)
         if self._twin:
             o = self.offs[B_TPS]
             block[o[0]:o[0] + o[1] * o[2]].reshape(o[1], o[2])[:, twin.SIMPLE] = 0.0  # returns at once
@@ -644,12 +669,22 @@ class CompiledStage:
                 return half
         raise ValueError("a compiled core follows references in the link's arena (LoopSide.reference) only")
 
-    def publish(self, header: np.ndarray, i0: int, i_fault_axis: int, j0: int, stride: int, many: bool,
-                state: float, run: float, armed: float, t_s: float, missed: float, late_max_us: float,
-                fault_axis: float) -> None:
-        """``_publish_status`` (above) on this stage."""
-        publish_status(self.block, self.offs, header, i0, i_fault_axis, j0, stride, many, self.refs, self.n, state,
-                       run, armed, t_s, missed, late_max_us, fault_axis)
+    def publish(self, header: np.ndarray, layout: np.ndarray, state: float, run: float, armed: float, t_s: float,
+                missed: float, late_max_us: float, fault_axis: float, finish_seq: float = -1.0,
+                compute_us: float = 0.0) -> None:
+        """``_publish_status`` (above) on this stage; layout: the link's (i0, i_fault_axis, j0, stride, many)."""
+        publish_status(self.block, self.offs, header, layout, self.refs, self.n, state, run, armed, t_s, missed,
+                       late_max_us, fault_axis, self._ticks, finish_seq, compute_us)
+
+    @property
+    def track_done(self) -> bool:
+        """Axis 0's track_done after the last tick (``_flags``)."""
+        return self.Sv[S_DONE] != 0.0
+
+    @property
+    def all_at_safe(self) -> bool:
+        """Every axis at its safe output after the last tick (``_flags``)."""
+        return self.Sv[S_ALL_SAFE] != 0.0
 
     def tick(self, k: float, t: float, late_us: float) -> bool:
         """One tick of every axis; True when some axis has a fault (every axis then at safe)."""

@@ -170,6 +170,7 @@ class Engine:
             c.safe()
         self.fault_axis = 0  # the faulted axis's index + 1 (0: the stage as a whole, or none)
         self.sit = Situation()
+        self._state_code = float(self.sit.state)  # the status's state field, kept with sit
         self.run_num = 0  # the run in progress (0: none)
         self.armed: _Armed | None = None
         self.sp_tick = 0
@@ -284,6 +285,7 @@ class Engine:
                     core.trip(fault)
             self.fault_axis = axis
         self.sit = d.situation
+        self._state_code = float(self.sit.state)
         for core in cores:
             core.state_code = int(to)
         if to is not frm or (to is State.FAULT and fault is not Fault.NONE and ev is not Ev.TRIP):
@@ -389,9 +391,14 @@ class Engine:
         self.executed += 1.0
         compute_us = (time.perf_counter() - start) * 1e6
         ring = link.ring
-        finish_tick(self._ring_ticks, ring.seq, compute_us)  # each axis's row of this tick: the tick's compute time
-        ring.seq += 1.0  # the tick, every axis of it, published at once
-        self._publish()
+        if stage is not None:  # the rows' compute time and the status in one compiled call
+            seq = ring.seq
+            ring.seq = seq + 1.0  # the tick, every axis of it, published at once
+            self._publish(seq, compute_us)
+        else:
+            finish_tick(self._ring_ticks, ring.seq, compute_us)  # each axis's row of this tick: its compute time
+            ring.seq += 1.0  # the tick, every axis of it, published at once
+            self._publish()
         if self.executed >= self._parent_check_at:
             self._parent_check_at += PARENT_CHECK_TICKS
             if os.getppid() != self._parent and not self.sit.exiting:
@@ -412,7 +419,9 @@ class Engine:
         if self.sit.state is _FAULT:
             pass
         elif st is _RUNNING:
-            if cores[0].track_done:  # every axis's reference has the same length
+            stage = self.stage
+            # every axis's reference has the same length: axis 0's end is the run's
+            if stage.track_done if stage is not None else cores[0].track_done:
                 self.decide(Ev.RUN_DONE, CAUSE_RUN_DONE)
         elif st is _STREAMING:
             sp = self.link.new_setpoint()
@@ -423,10 +432,14 @@ class Engine:
                     cores[a].set_hold(self.link.setpoint(a))
             elif self.k - self.sp_tick > self.stream_timeout_ticks:
                 self.decide(Ev.TRIP, CAUSE_FAULT, Fault.STREAM_WATCHDOG)
-        a, n = 0, self._n_axes
-        while a < n and cores[a].at_safe:
-            a += 1
-        if a == n:  # every axis at its safe output
+        if self.stage is not None:  # the tick's own answer (nothing since has moved an output)
+            all_safe = self.stage.all_at_safe
+        else:
+            a, n = 0, self._n_axes
+            while a < n and cores[a].at_safe:
+                a += 1
+            all_safe = a == n
+        if all_safe:  # every axis at its safe output
             if self.sit.state is _STOPPING or self.sit.exiting:
                 self.decide(Ev.AT_SAFE, CAUSE_AT_SAFE)
             if self.await_safe:
@@ -447,14 +460,16 @@ class Engine:
             a += 1
         return 0
 
-    def _publish(self) -> None:
+    def _publish(self, finish_seq: float = -1.0, compute_us: float = 0.0) -> None:
+        """The status; finish_seq ≥ 0 (a compiled stage, at a tick's end): first that tick's rows'
+        compute time (``ring.finish_tick``), in the same compiled call."""
         core = self.core
         stage = self.stage
         if stage is not None:  # every status field from one compiled call (piezod.runtime.compiled)
-            self.link.publish_stage(stage, self.sit.state.value, self.run_num,
+            self.link.publish_stage(stage, self._state_code, self.run_num,
                                     self.armed.run if self.armed is not None else 0, self.t,
                                     self.clock.missed if self.clock is not None else 0, self.late_max_us,
-                                    self.executed, core.ring.seq, self.fault_axis)
+                                    self.executed, core.ring.seq, self.fault_axis, finish_seq, compute_us)
             return
         self.link.publish(int(self.sit.state), self._fault() if self.fault_axis or self._many else int(core.fault),
                           self.run_num, core.ref_i if self.run_num else 0,

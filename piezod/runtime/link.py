@@ -264,6 +264,8 @@ class LoopSide:
                                        "position_nm", "setpoint_nm", "t_s", "missed", "late_max_us", "fault_axis"))
         # publish_stage's compiled call writes state … late_max_us as one run of fields
         assert self._i[:12] == tuple(range(self._i[0], self._i[0] + 12)), "FIELDS: state … late_max_us in order"
+        self._layout = np.array([self._i[0], self._i[12], N_FIELDS, N_AXIS_FIELDS, int(blocks.n_axes > 1)],
+                                dtype=np.int64)
         self.n_axes = blocks.n_axes
         self._many = self.n_axes > 1
         self._axis0 = N_FIELDS
@@ -368,15 +370,16 @@ class LoopSide:
         h[self._i_sample] = sample_seq
 
     def publish_stage(self, stage, state, run, armed, t_s, missed, late_max_us, heartbeat, sample_seq,
-                      fault_axis) -> None:
+                      fault_axis, finish_seq=-1.0, compute_us=0.0) -> None:
         """``publish`` for a compiled stage (piezod.runtime.compiled): its status fields — the fault,
         the run's index, each axis's voltage, position and setpoint — written by one compiled call
-        from the stage's state, inside the same seqlock."""
+        from the stage's state, inside the same seqlock. finish_seq ≥ 0: the same call first writes
+        compute_us into that tick's rows (``ring.finish_tick``), which sample_seq then publishes."""
         h = self.h
         ss = self._i_ss
         h[ss] = h[ss] + 1.0  # odd: writing
-        stage.publish(self.b.header, self._i[0], self._i[12], self._axis0, N_AXIS_FIELDS, self._many, state, run,
-                      armed, t_s, missed, late_max_us, fault_axis)
+        stage.publish(self.b.header, self._layout, state, run, armed, t_s, missed, late_max_us, fault_axis, finish_seq,
+                      compute_us)
         h[self._i_hb] = heartbeat
         h[ss] = h[ss] + 1.0  # even: done
         h[self._i_sample] = sample_seq
