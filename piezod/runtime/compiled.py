@@ -20,8 +20,8 @@ Two ways through a tick, the same arithmetic:
 
 State: one float64 row per axis in ``S`` (the ``S_*`` columns: the loop core's state, its safety
 limits and the tick's scratch), the controllers' state stacked in ``LawArrays`` and the twins'
-in stacked arrays — every float64 one a view of one block (``carve``), so that a call passes one
-array for twelve; the controllers and drivers adopt their rows (``adopt_law_arrays``,
+in stacked arrays — most of them planes of one 3-D block (``planes``), so that a call passes one
+array for ten; the controllers and drivers adopt their rows (``adopt_law_arrays``,
 ``adopt_twin_arrays``), so their Python methods — and ``CompiledCore``, the per-axis view the
 engine drives between ticks — see what the compiled tick does. The status the tick publishes
 comes from one call too (``publish_status``). Counters are floats, as in the Python core. A
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 
-import numba as nb
 import numpy as np
 
 from piezod.control.base import LAW_FL, LAW_FL_MODE, LAW_NONE, LAW_PI, N_LAW_K, Controller, LawArrays
@@ -345,72 +344,46 @@ def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST
     return tripped
 
 
-# -- the entry points: the stage's float64 arrays are views of one block ---------------------------
-# (one array argument for twelve: numba's dispatch costs ~20 ns an argument, and a tick is a few µs)
-B_S, B_LP, B_LC, B_LS, B_LH, B_LM, B_LV, B_LK, B_TPS, B_TRING, B_TNOISE, B_TP, N_BLOCKS = range(13)
-
-
-# views built inside the kernel that uses them (inlined: without numba's runtime a function may
-# return no array it did not take)
-_view_kernel = nb.njit(cache=True, _nrt=False, inline="always")  # type: ignore[call-overload]
-
-
-@_view_kernel
-def _v2(block, offs, i):
-    o = offs[i]
-    return block[o[0]:o[0] + o[1] * o[2]].reshape((o[1], o[2]))
-
-
-@_view_kernel
-def _v3(block, offs, i):
-    o = offs[i]
-    return block[o[0]:o[0] + o[1] * o[2] * o[3]].reshape((o[1], o[2], o[3]))
+# -- the entry points: the stage's stacked float64 arrays are planes of one 3-D block -----------
+# B[i] is stacked array i, shape (axes, width): one argument for eight (numba's dispatch costs ~25 ns
+# an argument) and each a view by one index (a reshape inside a kernel costs as much again). Every
+# plane is as wide as the widest (the noise block's): the rest of a row is unused.
+B_LP, B_LC, B_LS, B_LH, B_LM, B_LV, B_LK, B_TPS, B_TNOISE, B_TP, N_PLANES = range(11)
 
 
 @loop_kernel
-def tick_split_sense(block, offs, refs, n, k, t):
-    """The split path's first call (``_split_sense``) on the stage's block."""
-    return _split_sense(_v2(block, offs, B_S), refs, _v2(block, offs, B_LP), _v2(block, offs, B_LC),
-                        _v2(block, offs, B_LS), _v2(block, offs, B_LH), _v2(block, offs, B_LM),
-                        _v2(block, offs, B_LV), _v2(block, offs, B_LK), n, k, t)
+def tick_split_sense(S, B, refs, n, k, t):
+    """The split path's first call (``_split_sense``)."""
+    return _split_sense(S, refs, B[B_LP], B[B_LC], B[B_LS], B[B_LH], B[B_LM], B[B_LV], B[B_LK], n, k, t)
 
 
 @loop_kernel
-def tick_split_record(block, offs, ticks, seq, n, k, t, late_us):
-    """The split path's second call (``_split_record``) on the stage's block."""
-    _split_record(_v2(block, offs, B_S), _v2(block, offs, B_LS), ticks, seq, n, k, t, late_us)
+def tick_split_record(S, B, ticks, seq, n, k, t, late_us):
+    """The split path's second call (``_split_record``)."""
+    _split_record(S, B[B_LS], ticks, seq, n, k, t, late_us)
 
 
 @loop_kernel
-def tick_twin(block, offs, refs, TC, TNST, ticks, seq, n, k, t, late_us):
-    """The fused path (``_twin_tick``) on the stage's block."""
-    return _twin_tick(_v2(block, offs, B_S), refs, _v2(block, offs, B_LP), _v2(block, offs, B_LC),
-                      _v2(block, offs, B_LS), _v2(block, offs, B_LH), _v2(block, offs, B_LM), _v2(block, offs, B_LV),
-                      _v2(block, offs, B_LK), _v2(block, offs, B_TPS), TC, _v3(block, offs, B_TRING),
-                      _v2(block, offs, B_TNOISE), TNST, _v2(block, offs, B_TP), ticks, seq, n, k, t, late_us)
+def tick_twin(S, B, refs, TC, TRING, TNST, ticks, seq, n, k, t, late_us):
+    """The fused path (``_twin_tick``)."""
+    return _twin_tick(S, refs, B[B_LP], B[B_LC], B[B_LS], B[B_LH], B[B_LM], B[B_LV], B[B_LK], B[B_TPS], TC, TRING,
+                      B[B_TNOISE], TNST, B[B_TP], ticks, seq, n, k, t, late_us)
 
 
 @loop_kernel
-def publish_status(block, offs, header, layout, refs, n, state, run, armed, t_s, missed, late_max_us, fault_axis, ticks,
+def publish_status(S, header, layout, refs, n, state, run, armed, t_s, missed, late_max_us, fault_axis, ticks,
                    finish_seq, compute_us):
-    """``_publish_status`` on the stage's block (16 arguments: a call of 20 or more makes a tuple
-    that Python's free lists do not keep, an allocation a tick)."""
-    _publish_status(header, layout, _v2(block, offs, B_S), refs, n, state, run, armed, t_s, missed, late_max_us,
-                    fault_axis, ticks, finish_seq, compute_us)
+    """``_publish_status`` (15 arguments: a call of 20 or more makes a tuple that Python's free
+    lists do not keep, an allocation a tick)."""
+    _publish_status(header, layout, S, refs, n, state, run, armed, t_s, missed, late_max_us, fault_axis, ticks,
+                    finish_seq, compute_us)
 
 
-def carve(shapes: list[tuple[int, ...]]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """One zeroed float64 block holding arrays of ``shapes`` (2-D or 3-D) one after another; the
-    offsets table (offset, dims…) the entry kernels rebuild them from; the arrays (views)."""
-    offs = np.zeros((len(shapes), 4), dtype=np.int64)
-    total = 0
-    for i, shape in enumerate(shapes):
-        offs[i, 0] = total
-        offs[i, 1:1 + len(shape)] = shape
-        total += int(np.prod(shape))
-    block = np.zeros(max(total, 1))
-    views = [block[o[0]:o[0] + int(np.prod(shape))].reshape(shape) for o, shape in zip(offs, shapes, strict=True)]
-    return block, offs, views
+def planes(n: int, widths: list[int]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """One zeroed float64 block (len(widths), n, max width) and each plane's first ``width``
+    columns (views: each row contiguous)."""
+    B = np.zeros((len(widths), n, max(widths)))
+    return B, [B[i, :, :w] for i, w in enumerate(widths)]
 
 
 # -- the Python side ---------------------------------------------------------------------------------
@@ -579,18 +552,17 @@ class CompiledStage:
         n_model = max([sh.n_model for sh in shapes] + [1])
         t0 = twins[0] if twins is not None else None
         p_max = max(ta.C.shape[1] for ta in twins) if twins is not None else 1
-        self.block, self.offs, views = carve([
-            (n, N_COLS), (n, 7), (n, max(sh.c_len for sh in shapes) + 1), (n, max(sh.s_len for sh in shapes) + 1),
-            (n, max(sh.hist_rows * sh.hist_cols for sh in shapes) + 1), (n, 3 * n_model * n_model), (n, 8 * n_model),
-            (n, N_LAW_K),
-            (n, *t0.ps.shape) if t0 is not None else (n, twin.N_PS),
-            (n, *t0.ring.shape) if t0 is not None else (n, 4, 2),
-            (n, *t0.noise.shape) if t0 is not None else (n, 2),
-            (n, *t0.p.shape) if t0 is not None else (n, 7)])
-        self.S, lp, lc, ls, lh, lm, lv, lk, self.TPS, self.TRING, self.TNOISE, self.TP = views
+        self.S = np.zeros((n, N_COLS))
         self.Sv = self.S.data.cast("B").cast("d")
+        self.B, views = planes(n, [
+            7, max(sh.c_len for sh in shapes) + 1, max(sh.s_len for sh in shapes) + 1,
+            max(sh.hist_rows * sh.hist_cols for sh in shapes) + 1, 3 * n_model * n_model, 8 * n_model, N_LAW_K,
+            t0.ps.size if t0 is not None else twin.N_PS, t0.noise.size if t0 is not None else 2,
+            t0.p.size if t0 is not None else 7])
+        lp, lc, ls, lh, lm, lv, lk, self.TPS, self.TNOISE, self.TP = views
         self.laws = LawArrays(p=lp, c=lc, s=ls, hist=lh, mats=lm, vecs=lv, k=lk)
         self.TC = np.zeros((n, t0.C.shape[0] if t0 is not None else 5, p_max), dtype=np.complex128)
+        self.TRING = np.zeros((n, *t0.ring.shape) if t0 is not None else (n, 4, 2))
         self.TNST = np.zeros((n, *t0.nstate.shape) if t0 is not None else (n, 4), dtype=np.uint64)
         for a, (ctl, lim, x0) in enumerate(zip(controllers, limits, x0_v, strict=True)):
             self._init_row(a, ctl, lim, x0)
@@ -647,19 +619,17 @@ class CompiledStage:
     def _warm_up(self) -> None:
         """Compile (or load from numba's cache) every kernel of the tick now, on copies: not on the
         first tick of the first run."""
-        block, n = self.block.copy(), self.n
-        S = block[self.offs[B_S, 0]:self.offs[B_S, 0] + n * N_COLS].reshape(n, N_COLS)
+        S, B, n = self.S.copy(), self.B.copy(), self.n
         S[:, S_MODE] = _SAFE
         ticks = np.zeros_like(self.ring.ticks)
         refs = np.zeros_like(self.refs)
-        tick_split_sense(block, self.offs, refs, n, 0.0, 0.0)
-        tick_split_record(block, self.offs, ticks, 0.0, n, 0.0, 0.0, 0.0)
-        publish_status(block, self.offs, np.zeros(64), np.array([7, 30, 40, 4, 1]), refs, n, 0.0, 0.0, 0.0, 0.0,
-                       0.0, 0.0, 0.0, ticks, 0.0, 0.0)
+        tick_split_sense(S, B, refs, n, 0.0, 0.0)
+        tick_split_record(S, B, ticks, 0.0, n, 0.0, 0.0, 0.0)
+        publish_status(S, np.zeros(64), np.array([7, 30, 40, 4, 1]), refs, n, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                       ticks, 0.0, 0.0)
         if self._twin:
-            o = self.offs[B_TPS]
-            block[o[0]:o[0] + o[1] * o[2]].reshape(o[1], o[2])[:, twin.SIMPLE] = 0.0  # returns at once
-            tick_twin(block, self.offs, refs, self.TC.copy(), self.TNST.copy(), ticks, 0.0, n, 0.0, 0.0, 0.0)
+            B[B_TPS, :, twin.SIMPLE] = 0.0  # returns at once: nothing of the copies is touched
+            tick_twin(S, B, refs, self.TC.copy(), self.TRING.copy(), self.TNST.copy(), ticks, 0.0, n, 0.0, 0.0, 0.0)
 
     def half_of(self, ref: np.ndarray, axis: int) -> int:
         """Which half of the arena ``ref`` is (axis ``axis``'s row, from its start)."""
@@ -673,8 +643,8 @@ class CompiledStage:
                 missed: float, late_max_us: float, fault_axis: float, finish_seq: float = -1.0,
                 compute_us: float = 0.0) -> None:
         """``_publish_status`` (above) on this stage; layout: the link's (i0, i_fault_axis, j0, stride, many)."""
-        publish_status(self.block, self.offs, header, layout, self.refs, self.n, state, run, armed, t_s, missed,
-                       late_max_us, fault_axis, self._ticks, finish_seq, compute_us)
+        publish_status(self.S, header, layout, self.refs, self.n, state, run, armed, t_s, missed, late_max_us,
+                       fault_axis, self._ticks, finish_seq, compute_us)
 
     @property
     def track_done(self) -> bool:
@@ -691,8 +661,8 @@ class CompiledStage:
         n = self.n
         if self._twin:
             # explicit arguments: a call with *args builds a list whose buffer is an allocation
-            r = tick_twin(self.block, self.offs, self.refs, self.TC, self.TNST, self._ticks, self.ring.seq, n, k, t,
-                          late_us)
+            r = tick_twin(self.S, self.B, self.refs, self.TC, self.TRING, self.TNST, self._ticks, self.ring.seq, n, k,
+                          t, late_us)
             if r >= 0.0:
                 j = 0
                 while j < self._n_mirrors:  # small ints, no iterator object
@@ -711,7 +681,7 @@ class CompiledStage:
             v[b + S_IN_REASON] = _REASON_CODE[res.reason]
             v[b + S_IN_Y] = drv.position_nm
             a += 1
-        tripped = tick_split_sense(self.block, self.offs, self.refs, n, k, t)
+        tripped = tick_split_sense(self.S, self.B, self.refs, n, k, t)
         a = 0
         while a < n:
             drv = drivers[a]
@@ -719,5 +689,5 @@ class CompiledStage:
             v[b + S_W_OK] = 1.0 if drv.write(t, dt, v[b + S_CMD]).status is _OK else 0.0
             v[b + S_MEAS_T] = drv.measured_at_s
             a += 1
-        tick_split_record(self.block, self.offs, self.ring.ticks, self.ring.seq, n, k, t, late_us)
+        tick_split_record(self.S, self.B, self.ring.ticks, self.ring.seq, n, k, t, late_us)
         return tripped != 0.0
