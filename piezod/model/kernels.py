@@ -58,11 +58,11 @@ def z_scale(p, z_init):
     zc = max(1.0, abs(z_init))
     r0 = A / (beta + gamma)
     if r0 > 0.0:
-        zc = max(zc, r0 ** (1.0 / n))
+        zc = max(zc, r0 if n == 1.0 else r0 ** (1.0 / n))  # x**1 is x, exactly: no pow on the loop's path
     if gamma != beta:
         r1 = A / (gamma - beta)
         if r1 > 0.0:
-            zc = max(zc, r1 ** (1.0 / n))
+            zc = max(zc, r1 if n == 1.0 else r1 ** (1.0 / n))
     return zc
 
 
