@@ -28,6 +28,7 @@ realtime:
   cpu: 1                         # not the default (null): keep the loop off the daemon's core
   lock_memory: true              # not the default (false)
   spin_us: 60
+  compiled_tick: true            # every axis's tick in one compiled call (false: the Python loop cores)
 zenoh:
   listen: ["tcp/127.0.0.1:7447"] # one port per axis on one host: give the next axis 7448, …
   config_file: null              # see tools/zenoh/ for routers, TLS, ACL
