@@ -52,9 +52,9 @@ COMPUTE_COL = COLUMNS.index("compute_us")
 (S_X_V, S_TICKS, S_K0, S_FAULT, S_STATE, S_RUN, S_BAD, S_STALE, S_ERR_RUN, S_Y_LAST, S_MODE, S_REF_I, S_REF_LAST,
  S_STEP, S_TRACKED, S_PLAYBACK, S_HOLD, S_REF_SRC, S_REF_HALF, S_MAX_STEP, S_LO, S_HI, S_SAFE_V, S_PMIN, S_PMAX,
  S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HROWS, S_HCOLS,
- S_NMODEL, S_NPOLES,
+ S_NMODEL,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- S_DONE, S_ALL_SAFE, N_COLS) = range(52)
+ S_DONE, S_ALL_SAFE, N_COLS) = range(51)
 # S_DONE, S_ALL_SAFE (row 0 only): after a tick, axis 0's track_done and whether every axis is at its
 # safe output — what the engine asks right after the tick (Engine._after_tick), from the call itself
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
@@ -327,7 +327,7 @@ def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST
         if TPS[a, twin.SIMPLE] != 1.0 or TPS[a, twin.STARTED] != 1.0:
             return -1.0
     for a in range(n):
-        C = TC[a, :, :int(S[a, S_NPOLES])]
+        C = TC[a]
         code = twin.sim_read(C, TPS[a], TRING[a], TNOISE[a], TNST[a], t)
         S[a, S_IN_Y] = TPS[a, twin.POS_NM]  # the driver's position_nm, for the status
         _sense(S, refs, a, k, _ST_OK if code == 0 else _ST_ERROR, 0.0 if code == 0 else _R_SATURATED,
@@ -338,7 +338,7 @@ def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST
         v = S[a, S_CMD]
         ok = v - v == 0.0 and TPS[a, twin.V_LO] <= v <= TPS[a, twin.V_HI]  # Driver.write's checks
         if ok:
-            twin.sim_write(TC[a, :, :int(S[a, S_NPOLES])], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
+            twin.sim_write(TC[a], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
         _record(S, LS, ticks, seq, a, k, t, late_us, TPS[a, twin.READ_T], ok)
     _flags(S, n)
     return tripped
@@ -551,7 +551,7 @@ class CompiledStage:
         shapes = [c.law_shape for c in controllers]
         n_model = max([sh.n_model for sh in shapes] + [1])
         t0 = twins[0] if twins is not None else None
-        p_max = max(ta.C.shape[1] for ta in twins) if twins is not None else 1
+        p_max = twins[0].C.shape[1] if twins is not None else 1  # every twin's (_twins)
         self.S = np.zeros((n, N_COLS))
         self.Sv = self.S.data.cast("B").cast("d")
         self.B, views = planes(n, [
@@ -569,10 +569,8 @@ class CompiledStage:
             self.S[a, S_IN_Y] = drivers[a].position_nm
             ctl.adopt_law_arrays(self.laws, a)
         if twins is not None:
-            for a, (d, ta) in enumerate(zip(drivers, twins, strict=True)):
-                npoles = ta.C.shape[1]
-                self.S[a, S_NPOLES] = npoles
-                d.adopt_twin_arrays(TwinArrays(self.TPS[a], self.TC[a, :, :npoles], self.TRING[a], self.TNOISE[a],
+            for a, d in enumerate(drivers):
+                d.adopt_twin_arrays(TwinArrays(self.TPS[a], self.TC[a], self.TRING[a], self.TNOISE[a],
                                                self.TNST[a], self.TP[a]))
         self._mirrors = tuple(m for m in (d.twin_mirror() for d in drivers) if m is not None) if self._twin else ()
         self._n_mirrors = len(self._mirrors)
@@ -607,11 +605,12 @@ class CompiledStage:
 
     @staticmethod
     def _twins(drivers: list[Driver]) -> list[TwinArrays] | None:
-        """Every driver's twin arrays when every driver is a twin of one layout (the fused path), else None."""
+        """Every driver's twin arrays when every driver is a twin of one layout — the same arrays'
+        shapes, so the same number of poles (modes) on every axis — else None (the split path)."""
         arrays = [d.twin_arrays() for d in drivers]
         first = arrays[0]
         if first is None or any(ta is None or ta.ps.shape != first.ps.shape or ta.ring.shape != first.ring.shape
-                                or ta.noise.shape != first.noise.shape or ta.C.shape[0] != first.C.shape[0]
+                                or ta.noise.shape != first.noise.shape or ta.C.shape != first.C.shape
                                 for ta in arrays):
             return None
         return [ta for ta in arrays if ta is not None]
