@@ -79,6 +79,8 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_repair.py
 	$(BIN)/python tools/bench/bench_rt.py
 	$(BIN)/python tools/bench/bench_servo.py
+	$(BIN)/python tools/bench/bench_servo.py --rates 50000
+	$(BIN)/python tools/bench/bench_servo.py --axes 3 --rates 20000
 	$(BIN)/python tools/bench/bench_stage.py
 	$(BIN)/python tools/bench/bench_multihost.py
 	$(BIN)/python tools/bench/bench_faults.py
