@@ -263,8 +263,11 @@ class SimDriver(Driver):
         self._psv[plate.STARTED] = 1.0
 
     def _stop(self, safe_voltage_v: float) -> None:
-        self._psv[plate.STARTED] = 0.0
         self._apply_drive(safe_voltage_v, self._ps[plate.T_PLANT])
+
+    def stop(self) -> None:
+        super().stop()
+        self._psv[plate.STARTED] = 0.0  # here, not in _stop: recover() drives the safe output through it too
 
     def _close(self) -> None:
         self._psv[plate.STARTED] = 0.0

@@ -54,9 +54,10 @@ COMPUTE_COL = COLUMNS.index("compute_us")
  S_MAX_ERR, S_GRACE, S_MAX_BAD, S_STALE_MAX, S_MAX_JUMP, S_MAX_ERR_TICKS, S_DT, S_LAW, S_HROWS, S_HCOLS,
  S_NMODEL,
  S_IN_STATUS, S_IN_REASON, S_IN_Y, S_MEAS_T, S_W_OK, S_Y, S_YM, S_YM_ROW, S_I_TICK, S_CMD, S_U, S_CLAMPED,
- S_DONE, S_ALL_SAFE, N_COLS) = range(51)
+ S_DONE, S_ALL_SAFE, S_N_FUSED, S_N_SPLIT, N_COLS) = range(53)
 # S_DONE, S_ALL_SAFE (row 0 only): after a tick, axis 0's track_done and whether every axis is at its
-# safe output — what the engine asks right after the tick (Engine._after_tick), from the call itself
+# safe output — what the engine asks right after the tick (Engine._after_tick), from the call itself;
+# S_N_FUSED, S_N_SPLIT (row 0): the ticks run each way
 REF_RUN, REF_HOLD = 0.0, 1.0  # S_REF_SRC: the run's reference in the link's arena, or the held setpoint
 
 _ST_OK, _ST_ERROR, _ST_FAULT = float(Status.OK), float(Status.ERROR), float(Status.FAULT)
@@ -305,6 +306,7 @@ def _split_record(S, LS, ticks, seq, n, k, t, late_us):
     for a in range(n):
         _record(S, LS, ticks, seq, a, k, t, late_us, S[a, S_MEAS_T], S[a, S_W_OK] != 0.0)
     _flags(S, n)
+    S[0, S_N_SPLIT] += 1.0
 
 
 @loop_kernel
@@ -341,6 +343,7 @@ def _twin_tick(S, refs, LP, LC, LS, LH, LM, LV, LK, TPS, TC, TRING, TNOISE, TNST
             twin.sim_write(TC[a], TPS[a], TRING[a], TNOISE[a], TNST[a], TP[a], t, v)
         _record(S, LS, ticks, seq, a, k, t, late_us, TPS[a, twin.READ_T], ok)
     _flags(S, n)
+    S[0, S_N_FUSED] += 1.0
     return tripped
 
 
@@ -644,6 +647,11 @@ class CompiledStage:
         """``_publish_status`` (above) on this stage; layout: the link's (i0, i_fault_axis, j0, stride, many)."""
         publish_status(self.S, header, layout, self.refs, self.n, state, run, armed, t_s, missed, late_max_us,
                        fault_axis, self._ticks, finish_seq, compute_us)
+
+    @property
+    def ticks_by_path(self) -> tuple[int, int]:
+        """(fused, split): how many ticks ran each way (not on the tick's path: tests, diagnostics)."""
+        return int(self.S[0, S_N_FUSED]), int(self.S[0, S_N_SPLIT])
 
     @property
     def track_done(self) -> bool:

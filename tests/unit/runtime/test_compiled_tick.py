@@ -190,9 +190,16 @@ def test_one_axis_through_runs_holds_streams_faults_and_an_estop(controller):
         4300: clear,
         4400: lambda r: r.run([sine(400, 30.0, 20.0, 80.0)]),
     }
+    fused_after_reset = []
+    script[4500] = lambda r: fused_after_reset.append(r.engine.stage.ticks_by_path if r.engine.stage else None)
     try:
         drive([py, cc], script)
         assert_same(py, cc)
+        # both ways through the compiled tick ran: fused, and split while a fault was injected; and
+        # fused again after a reset (recover() must leave the twin started)
+        (fused_4500, split_4500), = [f for f in fused_after_reset if f is not None]
+        fused, split = cc.engine.stage.ticks_by_path
+        assert split > 100 and fused - fused_4500 == N_TICKS - 4500 and split == split_4500
         kinds = {e[2] for e in py.events}
         assert len(py.events) > 20 and len(kinds) >= 4  # the script went through runs, faults and resets
         assert any(s[1] != 0 for s in py.status)  # some tick was in fault
