@@ -18,7 +18,6 @@ another thread.
 
 from __future__ import annotations
 
-import gc
 import math
 import os
 import signal
@@ -520,42 +519,6 @@ def make_clock(cfg: DaemonConfig, driver):
     return RealTimeClock(dt, cfg.realtime.spin_us)
 
 
-class QuietCollector:
-    """Python's garbage collector around the loop: the loop makes no reference cycles, so ``start``
-    collects what set-up left, freezes the survivors (no later collection looks at them) and turns
-    automatic collection off; any collection that runs anyway (an explicit ``gc.collect()``) is
-    counted in the link's ``gc_runs``, status ``loop.gc_runs``: a collection is a pause of the loop.
-    ``stop`` ends the count and (``restore``) gives the collector back as ``start`` found it."""
-
-    def __init__(self, link: LoopSide) -> None:
-        self.link = link
-        self._was_enabled = False
-        self._started = False
-
-    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
-        if phase == "start":
-            self.link.count_gc()
-
-    def start(self) -> None:
-        gc.collect()
-        gc.freeze()
-        self._was_enabled = gc.isenabled()
-        gc.disable()
-        gc.callbacks.append(self._on_gc)
-        self._started = True
-
-    def stop(self, restore: bool = True) -> None:
-        """Idempotent; before the link's blocks close (a collection after would write to them)."""
-        if not self._started:
-            return
-        self._started = False
-        gc.callbacks.remove(self._on_gc)
-        if restore:
-            gc.unfreeze()
-            if self._was_enabled:
-                gc.enable()
-
-
 def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     """Entry point of the loop process (multiprocessing, spawn). ``conn`` is one-way, loop →
     daemon: set-up warnings, a driver's error text at a fault (never blocking: a full pipe drops
@@ -567,7 +530,7 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
     link, blocks = attach(names, token)
     engine = None
     drivers = []
-    collector = QuietCollector(link)
+    collector = rt.QuietCollector(link)
 
     def note(text: str) -> None:
         try:

@@ -2,15 +2,21 @@
 warning where the system does not permit it (an unprivileged user, a container without
 CAP_SYS_NICE, RLIMIT_MEMLOCK too small). Also ``die_with_parent``: a child process that ends
 with the process that started it (the recording repair's Rerun child; the tests' and tools'
-children, through ``piezod.testing``)."""
+children, through ``piezod.testing``). And ``QuietCollector``: Python's garbage collector kept
+out of the loop."""
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import os
 import signal
 from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from piezod.runtime.link import LoopSide
 
 PR_SET_PDEATHSIG = 1
 PR_SET_TIMERSLACK = 29
@@ -88,3 +94,39 @@ def keep_off_cpu(cpu: int) -> str | None:
             if exc.errno != 3:  # ESRCH: gone
                 failed.append(f"{tid}: {exc.strerror}")
     return f"realtime.cpu = {cpu}: threads left on the loop's CPU: {', '.join(failed)}" if failed else None
+
+
+class QuietCollector:
+    """Python's garbage collector around the loop: the loop makes no reference cycles, so ``start``
+    collects what set-up left, freezes the survivors (no later collection looks at them) and turns
+    automatic collection off; any collection that runs anyway (an explicit ``gc.collect()``) is
+    counted in the link's ``gc_runs``, status ``loop.gc_runs``: a collection is a pause of the loop.
+    ``stop`` ends the count and (``restore``) gives the collector back as ``start`` found it."""
+
+    def __init__(self, link: LoopSide) -> None:
+        self.link = link
+        self._was_enabled = False
+        self._started = False
+
+    def _on_gc(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self.link.count_gc()
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()
+        self._was_enabled = gc.isenabled()
+        gc.disable()
+        gc.callbacks.append(self._on_gc)
+        self._started = True
+
+    def stop(self, restore: bool = True) -> None:
+        """Idempotent; before the link's blocks close (a collection after would write to them)."""
+        if not self._started:
+            return
+        self._started = False
+        gc.callbacks.remove(self._on_gc)
+        if restore:
+            gc.unfreeze()
+            if self._was_enabled:
+                gc.enable()

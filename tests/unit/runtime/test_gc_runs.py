@@ -18,8 +18,9 @@ import pytest
 from piezod.config import DaemonConfig
 from piezod.model.profile import load_profile
 from piezod.runtime.clock import SteppedClock
-from piezod.runtime.engine import Engine, QuietCollector
+from piezod.runtime.engine import Engine
 from piezod.runtime.link import Link
+from piezod.runtime.rt import QuietCollector
 from piezod.testing import NullController, ScriptedDriver, started
 
 RATE = 10_000.0
