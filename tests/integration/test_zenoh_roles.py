@@ -245,7 +245,12 @@ def observe(roles: list[Role], expected: dict[str, dict[str, bool]]) -> dict[str
         if wants[r.tag][keys.ALIVE]:
             r.inbox[keys.ALIVE].wait_count(1)
     for r in roles:
-        asked, subscribed = r.alive_query(), len(r.inbox[keys.ALIVE]) > 0
+        # an allowed role asks up to three times: beside a CPU hog one query in ten or so came back
+        # empty through the router although the token was there (its subscriber had it) — slow,
+        # not refused; a refused role asks once, and any answer at all breaks the refusal
+        tries = 3 if wants[r.tag][keys.ALIVE] else 1
+        asked = any(r.alive_query() for _ in range(tries))
+        subscribed = len(r.inbox[keys.ALIVE]) > 0
         # allowed: both see the token; refused: neither (either one seeing it breaks the refusal)
         got[r.tag][keys.ALIVE] = (asked and subscribed) if wants[r.tag][keys.ALIVE] else (asked or subscribed)
 
