@@ -37,7 +37,7 @@ import numpy as np
 from piezod.control.base import LAW_NONE, N_LAW_K, Controller, LawArrays
 from piezod.driver import Driver, Reason, Status, TwinArrays
 from piezod.model import twin
-from piezod.runtime.loop import SafetyLimits
+from piezod.runtime.loop import _OK, _STATUS_CODE, SafetyLimits
 from piezod.runtime.ring import SampleRing
 from piezod.runtime.states import Fault
 from piezod.runtime.tickkernels import (
@@ -106,10 +106,20 @@ from piezod.runtime.tickkernels import (
 
 # -- the Python side ---------------------------------------------------------------------------------
 
-_OK = Status.OK
-_STATUS_CODE = tuple(float(s) for s in Status)
 _REASON_CODE = tuple(float(r) for r in Reason)
 _FAULTS = tuple(Fault)
+
+
+def _column(col: int, doc: str, writable: bool = False) -> property:
+    """A float attribute of ``CompiledCore`` stored in column ``col`` of its axis's row of S."""
+
+    def get(self: CompiledCore) -> float:
+        return self._v[self._b + col]
+
+    def put(self: CompiledCore, value: float) -> None:
+        self._v[self._b + col] = value
+
+    return property(get, put if writable else None, doc=doc)
 
 
 def can_compile(controllers: list[Controller]) -> bool:
@@ -141,50 +151,18 @@ class CompiledCore:
     def _put(self, col: int, value: float) -> None:
         self._v[self._b + col] = value
 
-    # the fields the engine reads and sets
-    @property
-    def x_v(self) -> float:
-        return self._v[self._b + S_X_V]
-
-    @x_v.setter
-    def x_v(self, value: float) -> None:
-        self._v[self._b + S_X_V] = value
-
-    @property
-    def mode(self) -> float:
-        return self._v[self._b + S_MODE]
+    # the fields the engine reads and sets: columns of the axis's row of S
+    x_v = _column(S_X_V, "the output last applied [V]", writable=True)
+    mode = _column(S_MODE, "TRACK, HOLD or SAFE (piezod.runtime.loop), as a float")
+    state_code = _column(S_STATE, "the state recorded in the ring", writable=True)
+    run_code = _column(S_RUN, "the run recorded in the ring (0: none)", writable=True)
+    ref_i = _column(S_REF_I, "the reference index reached")
+    ref_last = _column(S_REF_LAST, "the reference's last index")
+    ticks = _column(S_TICKS, "ticks run")
 
     @property
     def fault(self) -> Fault:
         return _FAULTS[int(self._v[self._b + S_FAULT])]
-
-    @property
-    def state_code(self) -> float:
-        return self._v[self._b + S_STATE]
-
-    @state_code.setter
-    def state_code(self, value: float) -> None:
-        self._v[self._b + S_STATE] = value
-
-    @property
-    def run_code(self) -> float:
-        return self._v[self._b + S_RUN]
-
-    @run_code.setter
-    def run_code(self, value: float) -> None:
-        self._v[self._b + S_RUN] = value
-
-    @property
-    def ref_i(self) -> float:
-        return self._v[self._b + S_REF_I]
-
-    @property
-    def ref_last(self) -> float:
-        return self._v[self._b + S_REF_LAST]
-
-    @property
-    def ticks(self) -> float:
-        return self._v[self._b + S_TICKS]
 
     # -- modes, set between ticks (LoopCore's) ---------------------------------------------------
     def track(self, setpoints_nm: np.ndarray, k0: int | None = None, playback: bool = False) -> None:
