@@ -238,8 +238,9 @@ class Driver(abc.ABC):
     def bind_stage(self, axis: str, peers: Mapping[str, Driver]) -> None:  # noqa: B027 - a default that does nothing
         """Join a stage: this driver is axis ``axis`` and ``peers`` is every axis of the stage by
         name (this driver included), in the loop's tick order. Called once by the loop process
-        after every axis's driver is opened and started, before the first tick; the peers then
-        read (in that order) and write in lockstep on the same (t, dt).
+        after every axis's driver is opened (all of them before any is started) and started,
+        before the first tick; in each tick the peers then all read, in that order, and then all
+        write, in that order, on the same (t, dt) (docs/driver.md#a-stage-the-order-of-the-calls).
 
         The default does nothing: real hardware needs nothing, its axes couple physically. A
         driver that couples its axes in software (the sim's ``coupling``) resolves its peers here,

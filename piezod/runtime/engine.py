@@ -18,11 +18,13 @@ another thread.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import signal
 import time
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -497,6 +499,17 @@ class Engine:
             self.link.set("exited", 1.0)
 
 
+@contextlib.contextmanager
+def _naming_axis(cfg: DaemonConfig, name: str) -> Iterator[None]:
+    """A stage's set-up error as AxisSetupError naming the axis (a single axis's as it is)."""
+    try:
+        yield
+    except Exception as exc:
+        if cfg.axes:
+            raise AxisSetupError(f"axis {name}: {type(exc).__name__}: {exc}") from exc
+        raise
+
+
 def _close_all(drivers) -> None:
     """Close every driver (each stop() drives its safe output), even when one of them fails."""
     first = None
@@ -543,19 +556,20 @@ def loop_main(cfg_data: dict, names: LinkNames, token, conn) -> None:
         for w in rt.apply(cfg.realtime.priority, cfg.realtime.cpu, cfg.realtime.lock_memory):
             note(w)
         profiles, controllers = [], []
-        for name, acfg in axis_configs(cfg):
-            try:
+        named = axis_configs(cfg)
+        # every axis opened before any starts: the axes of one DAQ share its tasks, which are built
+        # as the axes open and must not run yet (piezod_nidaqmx.device)
+        for name, acfg in named:
+            with _naming_axis(cfg, name):
                 profile = load_profile(acfg.profile)
                 driver = create_driver(acfg.driver)
                 drivers.append(driver)
                 driver.open(acfg.driver_config)
-                driver.start()
-            except Exception as exc:
-                if cfg.axes:
-                    raise AxisSetupError(f"axis {name}: {type(exc).__name__}: {exc}") from exc
-                raise
             profiles.append(profile)
             controllers.append(build_controller(acfg, profile, 1.0 / cfg.rate_hz))
+        for (name, _), driver in zip(named, drivers, strict=True):
+            with _naming_axis(cfg, name):
+                driver.start()
         os.set_blocking(conn.fileno(), False)
         engine = Engine(cfg, link, drivers, controllers, profiles, notes=note)
         collector.start()  # no collection pauses the loop; one that runs anyway is counted

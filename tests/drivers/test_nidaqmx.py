@@ -27,7 +27,7 @@ def fake_ni(monkeypatch):
         monkeypatch.delitem(sys.modules, name)
     ni = importlib.import_module("nidaqmx")
     ni.CALLS.clear()
-    ni.PLATE = None
+    ni.PLATES.clear()
     ni.LATE_AT.clear()
     yield ni
     for name in [m for m in sys.modules if m == "nidaqmx" or m.startswith("nidaqmx.")]:
@@ -96,7 +96,7 @@ def test_the_loop_is_paced_by_the_sample_clock_and_values_are_scaled(fake_ni):
     expected = load_lab_plate_first_loading(5.0)
     assert d.position_nm == pytest.approx(expected, abs=2.0)
     d.close()
-    assert fake_ni.PLATE.x == 0.0  # stop() wrote the safe output
+    assert fake_ni.plate().x == 0.0  # stop() wrote the safe output
 
 
 def load_lab_plate_first_loading(v):
@@ -322,7 +322,7 @@ def test_a_host_stall_lets_the_daq_go_safe_and_the_next_tick_faults(fake_ni, now
     assert fake_ni.ao_pin_v("Dev1/ao0") == 3.5
     now[0] += 0.3  # the host stalls for 300 ms: no read, no write, no pet
     assert fake_ni.ao_pin_v("Dev1/ao0") == SAFE_PIN_V  # the DAQ drove its AO safe by itself
-    assert fake_ni.PLATE.x == SAFE_PIN_V
+    assert fake_ni.plate().x == SAFE_PIN_V
     t += 0.3  # the real-time clock skips the ticks it missed
     r = d.read(t, DT)
     assert r.status is Status.FAULT and r.reason is Reason.DEVICE_FAULT

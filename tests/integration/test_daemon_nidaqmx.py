@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -39,6 +40,29 @@ def test_a_late_sample_faults_to_the_safe_output_with_nis_text(daemon_factory):
     assert st["voltage_v"] == 0.0
     log = d.log_text()
     assert "driver: " in log and "-209802" in log
+
+
+def test_a_two_axis_stage_on_one_device_runs_a_raster_on_the_daq_clock(daemon_factory):
+    """x and y on one DAQ (ao0/ai0, ao1/ai1): one AI and one AO task with both channels, one
+    watchdog guarding both outputs (piezod_nidaqmx.device); the loop opens both axes before it
+    starts either, so the device's tasks are whole when they start."""
+    dc = CONFIG["driver_config"]
+    cfg = {**{k: v for k, v in CONFIG.items() if k != "driver_config"},
+           "axes": {"x": {"driver_config": {**dc, "ao_channel": "ao0", "ai_channel": "ai0"}},
+                    "y": {"driver_config": {**dc, "ao_channel": "ao1", "ai_channel": "ai1"}}},
+           "safety": {"max_error_nm": 20.0}}
+    d = daemon_factory(cfg, env={"PYTHONPATH": FAKES})
+    st = d.status()
+    assert list(st["axes"]) == ["x", "y"] and st["state"] == "idle"
+    with Client(d.axis, connect=[d.endpoint]) as c:
+        res = c.run_and_wait({"kind": "raster", "fast_range_nm": [10.0, 50.0], "slow_range_nm": [10.0, 50.0],
+                               "lines": 4, "line_rate_hz": 20.0})
+    assert res.finished, res.end_event
+    for a in ("x", "y"):
+        t = res.axes[a]["t_s"]
+        assert abs((t[1:] - t[:-1]) * 2000.0 - 1.0).max() < 1e-6  # both on the DAQ's clock
+        e = res.axes[a]["error_nm"]
+        assert np.isfinite(e).all() and np.sqrt(np.mean(e[t - t[0] >= 0.05] ** 2)) < 3.0, a
 
 
 RUNTIME_MESSAGE = "nidaqmx package installed, NI-DAQmx runtime not found: install NI-DAQmx from ni.com"

@@ -15,7 +15,14 @@ FAKE_NIDAQMX_NO_RUNTIME (the package without the NI-DAQmx runtime: ``System()``,
 
 In-process knobs: ``clock`` (the fake hardware's time base [s], time.monotonic; replace it to move
 time by hand), ``skip(seconds)``, ``ao_pin_v(physical_channel)`` (the pin's volts now, after the
-watchdog timers had their say), ``AO_PINS``, ``PLATE``, ``CALLS``, ``LATE_AT``, ``LATE_WRITE_AT``.
+watchdog timers had their say), ``AO_PINS``, ``PLATES``, ``plate(k)``, ``CALLS``, ``IO``, ``LATE_AT``,
+``LATE_WRITE_AT``.
+
+A task may hold several channels, as a real one: ``read()`` of n AI channels returns n values (one
+sample each), ``write`` of a list of n values to n AO channels writes one sample to each. Plate k
+sits between the AO and the AI channels whose names end in k (ao1 drives the plate ai1 reads), so
+the axes of a stage on one device each have a plate of their own. ``IO`` counts each task's
+single-point reads and writes (``IO[task, "read"]``): how many calls a tick made.
 
 The rest mirrors the real package (nidaqmx 1.7.0): the same modules, and in them the same names,
 classes, methods (with the real signatures, defaults included), properties and enum members, so
@@ -30,6 +37,7 @@ from __future__ import annotations
 
 import os
 import time
+import weakref
 
 import numpy as np
 
@@ -37,11 +45,12 @@ from nidaqmx import constants, error_codes, errors, system, types  # noqa: F401 
 from nidaqmx.error_codes import DAQmxErrors as _E
 from nidaqmx.errors import DaqError
 
-FAKE_ONLY = ("CALLS", "clock", "SKIPPED_S", "now_s", "skip", "FakePlate", "PLATE", "AO_PINS", "BUFFERED_AO",
-             "BUFFERED_CHANNEL", "BUFFERED_POS", "LATE_AT", "LATE_WRITE_AT", "STALL_AT", "STALL_S", "plate", "set_ao",
-             "ao_pin_v")
+FAKE_ONLY = ("CALLS", "IO", "RUNNING", "clock", "SKIPPED_S", "now_s", "skip", "FakePlate", "PLATES", "AO_PINS",
+             "BUFFERED_AO", "BUFFERED_CHANNEL", "BUFFERED_POS", "LATE_AT", "LATE_WRITE_AT", "STALL_AT", "STALL_S",
+             "plate", "set_ao", "ao_pin_v")
 
 CALLS: list[tuple] = []  # every configuration call, in order: what the tests inspect
+IO: dict[tuple[str, str], int] = {}  # (task, "read" | "write") → how many single-point calls
 
 clock = time.monotonic  # the fake hardware's time base [s]: what the watchdog timers run on
 SKIPPED_S = 0.0  # time [s] the fake passed without sleeping (buffered reads, injected stalls)
@@ -62,7 +71,7 @@ class FakePlate:
     """The piezo plate behind the DAQ: lab-plate's Bouc–Wen model from AO pin volts to nm, read
     back as volts at nm_per_v, with 0.3 nm of seeded noise."""
 
-    def __init__(self) -> None:
+    def __init__(self, seed: int = 0) -> None:
         from piezod.model import kernels
         from piezod.model.profile import load_profile
 
@@ -72,7 +81,7 @@ class FakePlate:
         self.x = 0.0
         self.z = 0.0
         self.nm_per_v = float(os.environ.get("FAKE_NIDAQMX_NM_PER_V", "100"))
-        self.rng = np.random.default_rng(0)
+        self.rng = np.random.default_rng(seed)
 
     def drive(self, pin_v: float) -> None:
         self.z = self.kernels.advance(self.p, self.z, pin_v - self.x, 1e-8)
@@ -87,7 +96,10 @@ def _indices(var: str) -> set[int]:
     return {int(v) for v in os.environ.get(var, "").split(",") if v}
 
 
-PLATE: FakePlate | None = None
+PLATES: dict[int, FakePlate] = {}  # plate k: between the channels whose names end in k
+# (device, "ai" | "ao") → the started timed task that holds that engine; weak: a task nobody holds
+# any more (its process died) holds nothing
+RUNNING: weakref.WeakValueDictionary[tuple[str, str], Task] = weakref.WeakValueDictionary()
 AO_PINS: dict[str, float] = {}  # each AO pin's volts, by physical channel
 BUFFERED_AO: list[float] | None = None
 BUFFERED_CHANNEL = ""
@@ -98,17 +110,22 @@ STALL_AT = _indices("FAKE_NIDAQMX_STALL_AT")
 STALL_S = float(os.environ.get("FAKE_NIDAQMX_STALL_S", "1.0"))
 
 
-def plate() -> FakePlate:
-    global PLATE
-    if PLATE is None:
-        PLATE = FakePlate()
-    return PLATE
+def plate(k: int = 0) -> FakePlate:
+    """Plate k (seeded k), made at its first use."""
+    if k not in PLATES:
+        PLATES[k] = FakePlate(seed=k)
+    return PLATES[k]
+
+
+def _plate_of(physical_channel: str) -> FakePlate:
+    digits = physical_channel[len(physical_channel.rstrip("0123456789")):]
+    return plate(int(digits or 0))
 
 
 def set_ao(physical_channel: str, pin_v: float) -> None:
-    """The pin changes (a write, or a watchdog's expiration state); the plate follows it."""
+    """The pin changes (a write, or a watchdog's expiration state); its plate follows it."""
     AO_PINS[physical_channel] = pin_v
-    plate().drive(pin_v)
+    _plate_of(physical_channel).drive(pin_v)
 
 
 def ao_pin_v(physical_channel: str) -> float:
@@ -153,7 +170,7 @@ def _add_channel(task, kind, phys, lo, hi, terminal):
     dev = phys.split("/")[0]
     if dev not in system.device_names():
         raise DaqError(f"Device identifier is invalid.\nDevice Specified: {dev}", _E.INVALID_DEVICE_ID, task.name)
-    task._channel = (phys, lo, hi)
+    task._channels.append((phys, lo, hi))
     CALLS.append((task.name, f"add_{kind}_voltage_chan", phys, lo, hi, terminal))
 
 
@@ -163,7 +180,7 @@ class _Timing:
 
     def cfg_samp_clk_timing(self, rate, source="", active_edge=constants.Edge.RISING,
                             sample_mode=constants.AcquisitionType.FINITE, samps_per_chan=1000):
-        phys = self._task._channel[0]
+        phys = self._task._channels[0][0]
         if sample_mode not in system.Device(phys.split("/")[0]).ai_samp_modes:
             raise DaqError(f"Requested value is not a supported value for this property. The property value may be "
                            f"invalid because it conflicts with another property.\nProperty: DAQmx_SampQuant_SampMode\n"
@@ -200,7 +217,7 @@ class Task:
         self._ao_channels = _AOChannelCollection(self)
         self._timing = _Timing(self)
         self._triggers = _Triggers(self)
-        self._channel = None
+        self._channels: list[tuple[str, float, float]] = []  # (physical channel, min, max), in order
         self._rate = None
         self._mode = None
         self._started = False
@@ -229,32 +246,63 @@ class Task:
         return self._triggers
 
     def start(self):
+        kind = self._kind()
+        if self._mode is not None and kind is not None:
+            # one AI and one AO timing engine per device: a second timed task of a kind is refused
+            dev = self._channels[0][0].split("/")[0]
+            busy = RUNNING.get((dev, kind))
+            if busy is not None and busy is not self and busy._started:
+                raise DaqError("The specified resource is reserved. The operation could not be completed as "
+                               f"specified.\nTask Name: {self._name}", _E.PAL_RESOURCE_RESERVED, self._name)
+            RUNNING[dev, kind] = self
         self._started = True
         self._k = 0
         self._t0 = time.monotonic()
         CALLS.append((self._name, "start"))
+
+    def _kind(self) -> str | None:
+        """"ai" or "ao" by the task's channels (None: no channel yet)."""
+        if not self._channels:
+            return None
+        return "ai" if self._channels[0][0].rsplit("/", 1)[-1].startswith("ai") else "ao"
 
     def stop(self):
         self._started = False
         CALLS.append((self._name, "stop"))
 
     def close(self):
+        self._started = False
         CALLS.append((self._name, "close"))
 
     def write(self, data, auto_start=_AUTO_START_UNSET, timeout=10.0):
         global BUFFERED_AO, BUFFERED_CHANNEL, BUFFERED_POS
-        phys, lo, hi = self._channel
-        values = list(data) if isinstance(data, list | tuple) else [data]
+        chans = self._channels
+        if len(chans) > 1:  # as the real package: a list of one value per channel is one sample each
+            values = [float(v) for v in data] if isinstance(data, list | tuple | np.ndarray) else [data]
+            if len(values) != len(chans) or isinstance(data, list | tuple) and isinstance(data[0], list | tuple):
+                if len(values) == len(chans):  # a block per channel: not what piezod writes
+                    raise RuntimeError("fake nidaqmx: a buffered write to several channels is not modelled")
+                raise DaqError("Write cannot be performed, because the number of channels in the data does not "
+                               "match the number of channels in the task.\n\nNumber of Channels in Task: "
+                               f"{len(chans)}\nNumber of Channels in Data: {len(values)}",
+                               _E.WRITE_NUM_CHANS_MISMATCH, self._name)
+        else:
+            values = list(data) if isinstance(data, list | tuple) else [data]
+        phys, lo, hi = chans[0]
         if auto_start is _AUTO_START_UNSET:  # as the real package: a block waits for start(), a sample does not
-            auto_start = len(values) == 1
-        for v in values:
+            auto_start = len(values) == 1 or len(chans) > 1
+        limits = chans if len(chans) > 1 else chans * len(values)
+        for (phys, lo, hi), v in zip(limits, values, strict=True):
             if not (lo - 1e-12 <= v <= hi + 1e-12):
                 raise DaqError(f"Attempted writing analog data that is too large or too small.\nChannel: {phys}\n"
                                f"Value: {v}\nLimits: {lo} to {hi}", _E.INVALID_AO_DATA_WRITE, self._name)
-        if len(values) > 1 or auto_start is False and self._mode == constants.AcquisitionType.FINITE:
+        phys = chans[0][0]
+        if len(chans) == 1 and (len(values) > 1 or auto_start is False and
+                                self._mode == constants.AcquisitionType.FINITE):
             BUFFERED_AO, BUFFERED_CHANNEL, BUFFERED_POS = values, phys, 0
             CALLS.append((self._name, "write_buffer", len(values)))
             return len(values)
+        IO[self._name, "write"] = IO.get((self._name, "write"), 0) + 1
         if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
             late = self._k in LATE_WRITE_AT
             self._k += 1
@@ -262,10 +310,12 @@ class Task:
                 raise DaqError("DAQmx Write did not complete before the arrival of the next sample clock which "
                                "indicates that your program is not keeping up with the hardware clock.",
                                _E.WRITE_NOT_COMPLETE_BEFORE_SAMP_CLK, self._name)
-        if system.watchdog.guarded_and_expired(phys):
-            raise DaqError(f"Write failed, because the watchdog timer expired.\nChannel: {phys}",
-                           _E.WRITE_FAILED_BECAUSE_WATCHDOG_EXPIRED, self._name)
-        set_ao(phys, float(values[0]))
+        for phys, _, _ in chans:
+            if system.watchdog.guarded_and_expired(phys):
+                raise DaqError(f"Write failed, because the watchdog timer expired.\nChannel: {phys}",
+                               _E.WRITE_FAILED_BECAUSE_WATCHDOG_EXPIRED, self._name)
+        for (phys, _, _), v in zip(chans, values, strict=True):
+            set_ao(phys, float(v))
         return 1
 
     def read(self, number_of_samples_per_channel=_NUM_SAMPLES_UNSET, timeout=10.0):
@@ -281,7 +331,7 @@ class Task:
                 skip(1.0 / self._rate)
                 if not system.watchdog.guarded_and_expired(BUFFERED_CHANNEL):
                     set_ao(BUFFERED_CHANNEL, v)
-                out.append(plate().ai_volts())
+                out.append(_plate_of(self._channels[0][0]).ai_volts())
             return out
         if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
             deadline = self._t0 + self._k / self._rate
@@ -296,7 +346,7 @@ class Task:
                                self._name)
             while time.monotonic() < deadline:  # the hardware clock: block until the edge
                 time.sleep(max(0.0, min(deadline - time.monotonic() - 5e-5, 1e-3)))
+        IO[self._name, "read"] = IO.get((self._name, "read"), 0) + 1
         system.watchdog.settle()
-        v = plate().ai_volts()
-        lo, hi = self._channel[1], self._channel[2]
-        return float(min(max(v, lo), hi))
+        out = [float(min(max(_plate_of(phys).ai_volts(), lo), hi)) for phys, lo, hi in self._channels]
+        return out[0] if len(out) == 1 else out
