@@ -276,3 +276,24 @@ def test_a_stage_engine_on_one_device_tracks_every_axis_with_one_read_and_one_wr
         engine.close()
         link.close()
     assert [fake_ni.ao_pin_v(f"Dev1/ao{i}") for i in range(3)] == [0.0, 0.0, 0.0]  # closed: every axis safe
+
+
+def test_the_shipped_xy_stage_example_is_one_device_with_both_axes(fake_ni):
+    """tools/config/nidaqmx-xy-stage.yaml as shipped: a valid daemon config whose two axes, opened
+    in its order, share Dev1's tasks (ai0, ai1 / ao0, ao1)."""
+    import yaml
+
+    from piezod.driver import create_driver
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "config" / "nidaqmx-xy-stage.yaml"
+    cfg = DaemonConfig.model_validate(yaml.safe_load(path.read_text()))
+    named = axis_configs(cfg)
+    assert [n for n, _ in named] == ["x", "y"]
+    ds = [create_driver(acfg.driver) for _, acfg in named]
+    for d, (_, acfg) in zip(ds, named, strict=True):
+        d.open(acfg.driver_config)
+    assert ds[0]._dev is ds[1]._dev and ds[0]._dev.ao_channels == "Dev1/ao0, Dev1/ao1"
+    last_build = max(i for i, c in enumerate(fake_ni.CALLS) if c == (AI, "Task"))
+    assert [c[2] for c in fake_ni.CALLS[last_build:] if c[1] == "add_ai_voltage_chan"] == ["Dev1/ai0", "Dev1/ai1"]
+    for d in ds:
+        d.close()
