@@ -297,3 +297,34 @@ def test_the_shipped_xy_stage_example_is_one_device_with_both_axes(fake_ni):
     assert [c[2] for c in fake_ni.CALLS[last_build:] if c[1] == "add_ai_voltage_chan"] == ["Dev1/ai0", "Dev1/ai1"]
     for d in ds:
         d.close()
+
+
+def test_after_the_stages_process_dies_safe_output_axis_by_axis_leaves_every_output_safe(fake_ni, now):
+    """The daemon's recovery path for a dead loop (piezod.daemon.loop's safe_outputs): a fresh
+    driver per axis, one after the other, each a device of one slot. The dead loop's watchdog
+    expired and locked the device; the first axis's safe_output clears it for all."""
+    from piezod_nidaqmx import NidaqmxDriver
+
+    cfg = {"timing": "on_demand", "watchdog": {"timeout_s": 0.1}}
+    ds = stage(**cfg)
+    for d in ds:
+        d.start()
+    for k in range(20):
+        t = k * DT
+        now[0] = 100.0 + t
+        res, w = tick(ds, t, [3.0, 3.0, 3.0])
+        assert all(r.ok for r in res + w), [d.last_error for d in ds]
+    assert [fake_ni.ao_pin_v(f"Dev1/ao{i}") for i in range(3)] == [pin(i, 3.0) for i in range(3)]
+    del ds, d, res, w  # the loop process dies: nothing stops, closes or pets its tasks
+    now[0] += 2.0
+    assert [fake_ni.ao_pin_v(f"Dev1/ao{i}") for i in range(3)] == [pin(i, 0.5 * i) for i in range(3)]  # expired
+    for i in range(3):  # the operator has since made every safe command 0.2 V
+        assert NidaqmxDriver.safe_output({"rate_hz": RATE, **CHANNELS[i], **cfg, "safe_voltage_v": 0.2}) == 0.2
+    assert [fake_ni.ao_pin_v(f"Dev1/ao{i}") for i in range(3)] == [pin(i, 0.2) for i in range(3)]
+    assert len(calls(fake_ni, WD, "clear_expiration")) == 1  # the first cleared the device's latch
+    ds = stage(**cfg)  # and the stage runs again
+    for d in ds:
+        d.start()
+    res, w = tick(ds, 30 * DT, [1.0, 1.0, 1.0])
+    assert all(r.ok for r in res + w), [d.last_error for d in ds]
+    assert [fake_ni.ao_pin_v(f"Dev1/ao{i}") for i in range(3)] == [pin(i, 1.0) for i in range(3)]
