@@ -63,11 +63,32 @@ def load():
         import nidaqmx
         import nidaqmx.constants
         import nidaqmx.errors
+        import nidaqmx.stream_readers
+        import nidaqmx.stream_writers
         import nidaqmx.system
         import nidaqmx.system.watchdog
     except ImportError as exc:
         raise ImportError(f"nidaqmx is not installed: {INSTALL_HINT}") from exc
     return nidaqmx
+
+
+def sample_reader(ni, task):
+    """The loop's AI read: one sample of every channel of ``task`` into a preallocated float64 array
+    (``read_one_sample(data, timeout)``), one DAQmx call. ``Task.read`` would ask the library for
+    the task's channels and their type on every call and build a new list; the array's shape is
+    the caller's to get right (the device's, fixed when its tasks are built), so the reader's own
+    per-call shape check (another library query) is off."""
+    reader = ni.stream_readers.AnalogMultiChannelReader(task.in_stream)
+    reader.verify_array_shape = False
+    return reader
+
+
+def sample_writer(ni, task):
+    """The loop's AO write: one sample to every channel of ``task`` from a float64 array
+    (``write_one_sample(data, timeout)``), one DAQmx call, as ``sample_reader``."""
+    writer = ni.stream_writers.AnalogMultiChannelWriter(task.out_stream)
+    writer.verify_array_shape = False
+    return writer
 
 
 def watchdog_task(ni, device: str, timeout_s: float):

@@ -36,6 +36,8 @@ import time
 import weakref
 from typing import Any
 
+import numpy as np
+
 from piezod.driver import OK, DriverConfigError, Reason, TickResult, fault
 from piezod_nidaqmx import daq
 from piezod_nidaqmx.config import PETS_PER_TIMEOUT, NidaqmxConfig
@@ -62,7 +64,8 @@ class Device:
         self._ni = ni
         self.name = name
         self.cfgs: list[NidaqmxConfig] = []
-        self.pins: list[float] = []
+        self.pins = np.zeros(0)  # float64, what the writer writes; ai_buf what the reader fills
+        self.ai_buf = np.zeros(0)
         self.staged: list[float] = []
         self.volts: list[float] = []
         self.ai_v: list[float] = []
@@ -77,6 +80,8 @@ class Device:
         self.ai: Any = None
         self.ao: Any = None
         self.wd: Any = None
+        self.reader: Any = None  # the loop's one-call read and write of every channel (daq.sample_reader)
+        self.writer: Any = None
         self.watchdog_note = ""  # what the build decided about the hardware watchdog: armed, or why not
         self.running = False  # the AI and AO tasks are started
         self.begin_pending = False  # start left the timer and the tasks to the first tick
@@ -125,8 +130,9 @@ class Device:
     def _add(self, cfg: NidaqmxConfig) -> int:
         self.cfgs.append(cfg)
         safe_pin = cfg.to_pin_v(cfg.safe_voltage_v)
-        for lst, v in ((self.pins, safe_pin), (self.staged, cfg.safe_voltage_v), (self.volts, math.nan),
-                       (self.ai_v, math.nan)):
+        self.pins = np.append(self.pins, safe_pin)
+        self.ai_buf = np.zeros(self.pins.size)
+        for lst, v in ((self.staged, cfg.safe_voltage_v), (self.volts, math.nan), (self.ai_v, math.nan)):
             lst.append(v)
         self.fresh.append(False)
         self.fault_next.append(None)
@@ -136,9 +142,10 @@ class Device:
         return self.last
 
     def _drop_last(self) -> None:
-        for lst in (self.cfgs, self.pins, self.staged, self.volts, self.ai_v, self.fresh, self.fault_next,
-                    self.errors):
+        for lst in (self.cfgs, self.staged, self.volts, self.ai_v, self.fresh, self.fault_next, self.errors):
             lst.pop()
+        self.pins = self.pins[:-1].copy()
+        self.ai_buf = np.zeros(self.pins.size)
         self.last = len(self.cfgs) - 1
         self.open_slots -= 1
 
@@ -167,10 +174,13 @@ class Device:
                 self.ai.timing.cfg_samp_clk_timing(c0.rate_hz, sample_mode=mode)
                 self.ao.timing.cfg_samp_clk_timing(c0.rate_hz, source=f"/{self.name}/ai/SampleClock",
                                                    sample_mode=mode)
+            self.reader = daq.sample_reader(ni, self.ai)
+            self.writer = daq.sample_writer(ni, self.ao)
         except ni.errors.DaqError as exc:
             self.close_tasks()
             raise DriverConfigError(f"nidaqmx driver: {exc}") from None
-        self.pins = [c.to_pin_v(c.safe_voltage_v) for c in self.cfgs]
+        for j, c in enumerate(self.cfgs):
+            self.pins[j] = c.to_pin_v(c.safe_voltage_v)
         self.staged = [c.safe_voltage_v for c in self.cfgs]
         try:
             self.write_pins()
@@ -237,12 +247,12 @@ class Device:
                     task.close()
                 except Exception:  # noqa: BLE001 - closing what may be half open
                     pass
-        self.ai = self.ao = self.wd = None
+        self.ai = self.ao = self.wd = self.reader = self.writer = None
         self.running = self.wd_running = False
 
     def write_pins(self) -> None:
-        """Every channel's ``pins`` in one write (a scalar for one channel: one sample)."""
-        self.ao.write(self.pins[0] if self.last == 0 else self.pins)
+        """Every channel's ``pins`` in one write."""
+        self.writer.write_one_sample(self.pins, timeout=self.cfg.timeout_s)
 
     def safe_pins(self) -> None:
         """What the device holds after its watchdog expired: every channel's expiration state."""
@@ -340,8 +350,9 @@ class Device:
     def sample(self, t: float) -> None:
         """One AI read of every channel: in hardware-timed single point it returns at the next
         sample clock edge. A DAQmx error is every slot's fault, their values NaN."""
+        buf = self.ai_buf
         try:
-            v = self.ai.read(timeout=self.cfg.timeout_s)
+            self.reader.read_one_sample(buf, timeout=self.cfg.timeout_s)
         except self._ni.errors.DaqError as exc:
             for j in range(len(self.cfgs)):
                 self.ai_v[j] = math.nan
@@ -349,11 +360,8 @@ class Device:
             # the loop faults to the safe output; last_error says what NI-DAQmx reported
             self.fault(exc)
         else:
-            if self.last == 0:
-                self.ai_v[0] = float(v)
-            else:
-                for j in range(len(self.cfgs)):
-                    self.ai_v[j] = float(v[j])
+            for j in range(len(self.cfgs)):
+                self.ai_v[j] = buf.item(j)
         self.sampled_at_s = t
         for j in range(len(self.cfgs)):
             self.fresh[j] = True

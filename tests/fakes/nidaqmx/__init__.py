@@ -207,6 +207,20 @@ class _Triggers:
         return self._start_trigger
 
 
+class _InStream:
+    """A task's read stream: what nidaqmx.stream_readers build on."""
+
+    def __init__(self, task):
+        self._task = task
+
+
+class _OutStream:
+    """A task's write stream: what nidaqmx.stream_writers build on."""
+
+    def __init__(self, task):
+        self._task = task
+
+
 class Task:
     """nidaqmx.Task as piezod uses it."""
 
@@ -218,6 +232,8 @@ class Task:
         self._timing = _Timing(self)
         self._triggers = _Triggers(self)
         self._channels: list[tuple[str, float, float]] = []  # (physical channel, min, max), in order
+        self._in_stream = _InStream(self)
+        self._out_stream = _OutStream(self)
         self._rate = None
         self._mode = None
         self._started = False
@@ -236,6 +252,14 @@ class Task:
     @property
     def ao_channels(self) -> _AOChannelCollection:
         return self._ao_channels
+
+    @property
+    def in_stream(self) -> _InStream:
+        return self._in_stream
+
+    @property
+    def out_stream(self) -> _OutStream:
+        return self._out_stream
 
     @property
     def timing(self) -> _Timing:
@@ -291,17 +315,18 @@ class Task:
         phys, lo, hi = chans[0]
         if auto_start is _AUTO_START_UNSET:  # as the real package: a block waits for start(), a sample does not
             auto_start = len(values) == 1 or len(chans) > 1
-        limits = chans if len(chans) > 1 else chans * len(values)
-        for (phys, lo, hi), v in zip(limits, values, strict=True):
-            if not (lo - 1e-12 <= v <= hi + 1e-12):
-                raise DaqError(f"Attempted writing analog data that is too large or too small.\nChannel: {phys}\n"
-                               f"Value: {v}\nLimits: {lo} to {hi}", _E.INVALID_AO_DATA_WRITE, self._name)
+        self._check_limits(values)
         phys = chans[0][0]
         if len(chans) == 1 and (len(values) > 1 or auto_start is False and
                                 self._mode == constants.AcquisitionType.FINITE):
             BUFFERED_AO, BUFFERED_CHANNEL, BUFFERED_POS = values, phys, 0
             CALLS.append((self._name, "write_buffer", len(values)))
             return len(values)
+        return self._write_point(values)
+
+    def _write_point(self, values: list[float]) -> int:
+        """One sample to every AO channel (limits checked by the caller)."""
+        chans = self._channels
         IO[self._name, "write"] = IO.get((self._name, "write"), 0) + 1
         if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
             late = self._k in LATE_WRITE_AT
@@ -318,6 +343,14 @@ class Task:
             set_ao(phys, float(v))
         return 1
 
+    def _check_limits(self, values: list[float]) -> None:
+        chans = self._channels
+        limits = chans if len(chans) > 1 else chans * len(values)
+        for (phys, lo, hi), v in zip(limits, values, strict=True):
+            if not (lo - 1e-12 <= v <= hi + 1e-12):
+                raise DaqError(f"Attempted writing analog data that is too large or too small.\nChannel: {phys}\n"
+                               f"Value: {v}\nLimits: {lo} to {hi}", _E.INVALID_AO_DATA_WRITE, self._name)
+
     def read(self, number_of_samples_per_channel=_NUM_SAMPLES_UNSET, timeout=10.0):
         global BUFFERED_POS
         n = number_of_samples_per_channel
@@ -333,6 +366,11 @@ class Task:
                     set_ao(BUFFERED_CHANNEL, v)
                 out.append(_plate_of(self._channels[0][0]).ai_volts())
             return out
+        out = self._read_point()
+        return out[0] if len(out) == 1 else out
+
+    def _read_point(self) -> list[float]:
+        """One sample of every AI channel (hardware-timed single point: at the next clock edge)."""
         if self._mode == constants.AcquisitionType.HW_TIMED_SINGLE_POINT and self._started:
             deadline = self._t0 + self._k / self._rate
             late = self._k in LATE_AT
@@ -348,5 +386,4 @@ class Task:
                 time.sleep(max(0.0, min(deadline - time.monotonic() - 5e-5, 1e-3)))
         IO[self._name, "read"] = IO.get((self._name, "read"), 0) + 1
         system.watchdog.settle()
-        out = [float(min(max(_plate_of(phys).ai_volts(), lo), hi)) for phys, lo, hi in self._channels]
-        return out[0] if len(out) == 1 else out
+        return [float(min(max(_plate_of(phys).ai_volts(), lo), hi)) for phys, lo, hi in self._channels]
