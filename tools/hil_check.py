@@ -1,6 +1,7 @@
 """A manual hardware-in-the-loop check of a real rig: run on the lab PC, daemon stopped.
 
     .venv/bin/python tools/hil_check.py --config /etc/piezod/x.yaml [--move-nm 20]
+    .venv/bin/python tools/hil_check.py --config /etc/piezod/xy.yaml --axis y   (a stage: one axis at a time)
 
 Steps, each printed PASS/FAIL. Before anything touches an output: the driver can run here (for
 nidaqmx: the package and the NI-DAQmx runtime; the runtime's version and every device, with whether
@@ -20,7 +21,7 @@ import time
 
 import numpy as np
 
-from piezod.config import ConfigError, load_config
+from piezod.config import ConfigError, axis_configs, load_config
 from piezod.control import make_controller
 from piezod.driver import DriverConfigError, DriverNotFoundError, driver_class
 from piezod.model.profile import load_profile
@@ -65,9 +66,21 @@ def main() -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--move-nm", type=float, default=20.0)
     ap.add_argument("--noise-limit-nm", type=float, default=3.0)
+    ap.add_argument("--axis", help="a stage's file: the axis to check (its effective configuration)")
     args = ap.parse_args()
     try:
         cfg = load_config(args.config)
+        named = dict(axis_configs(cfg))
+        why = None
+        if cfg.axes and args.axis is None:
+            why = f"a stage of axes {', '.join(named)}: name the one to check with --axis"
+        elif args.axis is not None and (args.axis not in named or not cfg.axes):
+            why = f"--axis: {args.axis!r} is not an axis of this file ({', '.join(named)})"
+        if why is not None:
+            print(f"hil_check: error: {args.config}: {why}", file=sys.stderr)
+            return 2
+        if args.axis is not None:
+            cfg = named[args.axis]
         cls = driver_class(cfg.driver)
     except (ConfigError, DriverNotFoundError) as exc:
         print(f"hil_check: error: {args.config}: {exc}", file=sys.stderr)

@@ -181,6 +181,32 @@ def test_hil_check_passes_on_the_fake_device(tmp_path):
     assert slow.returncode == 1
     assert ("[FAIL] configured device: timing: hw_single_point, but Dev1 has no hardware-timed single point: "
             "set timing: on_demand") in slow.stdout
+    # a stage's axis, checked on its own channels (ao1/ai1 of the device the stage shares)
+    xy = tmp_path / "xy.yaml"
+    xy.write_text(STAGE_YAML)
+    r = tied_run([sys.executable, str(script), "--config", str(xy), "--axis", "y"], capture_output=True, text=True,
+                 timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES})
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("[PASS]") == 7 and "all steps passed" in r.stdout
+
+
+STAGE_YAML = ("stage: xy\ndriver: nidaqmx\nrate_hz: 2000\naxes:\n"
+              "  x: {driver_config: {rate_hz: 2000.0, ao_channel: ao0, ai_channel: ai0}}\n"
+              "  y: {driver_config: {rate_hz: 2000.0, ao_channel: ao1, ai_channel: ai1}}\n")
+
+
+@pytest.mark.parametrize(("axis", "message"), [
+    (None, "a stage of axes x, y: name the one to check with --axis"),
+    ("z", "--axis: 'z' is not an axis of this file (x, y)")])
+def test_hil_check_on_a_stage_needs_one_of_its_axes_and_touches_nothing_without(tmp_path, axis, message):
+    xy = tmp_path / "xy.yaml"
+    xy.write_text(STAGE_YAML)
+    script = Path(__file__).resolve().parents[2] / "tools" / "hil_check.py"
+    r = tied_run([sys.executable, str(script), "--config", str(xy), *(["--axis", axis] if axis else [])],
+                 capture_output=True, text=True, timeout=120, env={**__import__("os").environ, "PYTHONPATH": FAKES})
+    assert r.returncode == 2
+    assert r.stderr.strip() == f"hil_check: error: {xy}: {message}"
+    assert "[PASS]" not in r.stdout and "[FAIL]" not in r.stdout
 
 
 # -- the package without the NI-DAQmx runtime -------------------------------------------------------
