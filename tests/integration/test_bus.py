@@ -2,6 +2,7 @@
 not disturb a run, two axes starting together."""
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -58,14 +59,19 @@ def test_run_telemetry_finished_every_tick_exactly_once(daemon_factory):
 
 def test_telemetry_batches_are_contiguous_across_idle_and_a_run(daemon_factory):
     d = daemon_factory()
-    got = []
+    got, probe, seen = [], [], threading.Event()
     with client_for(d) as c:
+        c.on_telemetry(lambda b: (probe.append(b.first_seq), seen.set()))
+        assert seen.wait(60.0), "no telemetry batch within 60 s"
+        before = max(probe)  # a batch published before the subscription below was declared
         c.on_telemetry(got.append)
-        first = d.status()["loop"]["ticks"]
         # a run makes a known stretch of ticks to wait for, event-driven
         c.run_and_wait({"kind": "sine", "amplitude_nm": 20, "frequency_hz": 50, "duration_s": 0.1})
     cols, seq = concat(got)
-    assert seq[0] >= first - 10_000
+    # a new subscriber gets what is published from then on, not the ring's history: its first
+    # batch is later than one published before it subscribed, however far the publisher lags the
+    # loop on a busy machine (a fixed tick count behind the status was a bound on that lag)
+    assert seq[0] > before
     np.testing.assert_array_equal(np.diff(seq), 1)
     # the batches span idle ticks before the run and the run's own (how many: the machine's business)
     assert {0, 1} <= set(np.unique(cols["state"]).tolist())
