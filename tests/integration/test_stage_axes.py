@@ -235,8 +235,17 @@ def test_streamed_setpoints_per_axis_and_what_a_stage_refuses(stage, tmp_path):
     with Client(d.axis, [d.endpoint]) as c:
         res = c.run_and_wait(str(csv))
     assert res.finished and res.run["trajectory"]["kind"] == "table"
-    assert max(res.axes["x"]["setpoint_nm"]) == pytest.approx(40.0, abs=3.0)  # a tick may miss the peak
-    assert min(res.axes["y"]["setpoint_nm"]) == pytest.approx(-10.0, abs=3.0)
+    # every tick that ran has the table's value at its reading's instant (the setpoint column is
+    # y_m there), the approach before it: a busy machine's missed ticks may skip the peaks (the
+    # reference index counts deadlines), never shift them
+    start = next(e for e in res.events if e["kind"] == "run_started")
+    approach_s = res.run["trajectory"].get("approach_s", 0.0)
+    tm = res.axes["x"]["measured_at_s"] - start["t_s"] - approach_s  # [s] into the table
+    on = tm >= 0.0
+    assert on.sum() >= 10
+    for a, col in (("x", [0.0, 20.0, 40.0, 20.0, 0.0]), ("y", [0.0, -10.0, 0.0, 10.0, 0.0])):
+        table = np.interp(tm[on], [0.0, 0.01, 0.02, 0.03, 0.04], col)
+        np.testing.assert_allclose(res.axes[a]["setpoint_nm"][on], table, atol=1e-6, err_msg=a)
     assert d.terminate(timeout_s=10) == 0  # a busy machine: the recording's close may take a second
     assert outputs(tmp_path) == {"x": 0.0, "y": 0.0}
 
