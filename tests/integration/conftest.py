@@ -123,8 +123,10 @@ class RunningDaemon:
             return json.loads(sample.payload.to_bytes())
         raise AssertionError(f"no reply on {leaf}")
 
-    def cmd(self, name: str) -> dict:
-        return self.get("cmd", {"schema": 1, "command": name})
+    def cmd(self, name: str, timeout_s: float = 30.0) -> dict:
+        """A command's reply. A reset starts a new loop process and answers once it loops: seconds
+        on a busy machine (beside a CPU hog a reset's reply took over 5 s), so a command waits 30 s."""
+        return self.get("cmd", {"schema": 1, "command": name}, timeout_s=timeout_s)
 
     def status(self) -> dict:
         return self.get("status")
