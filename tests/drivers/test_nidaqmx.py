@@ -2,7 +2,6 @@
 to the real package by test_nidaqmx_conformance.py): the driver's code path is the one that runs on
 hardware."""
 
-import importlib
 import sys
 from pathlib import Path
 
@@ -18,28 +17,6 @@ SCALED = {"ao_scale": 0.5, "ao_offset_v": 1.0, "ao_limits_v": [-5.0, 7.0], "safe
 SAFE_PIN_V = 1.5
 
 FAKES = str(Path(__file__).resolve().parents[1] / "fakes")
-
-
-@pytest.fixture
-def fake_ni(monkeypatch):
-    monkeypatch.syspath_prepend(FAKES)
-    for name in [m for m in sys.modules if m == "nidaqmx" or m.startswith("nidaqmx.")]:
-        monkeypatch.delitem(sys.modules, name)
-    ni = importlib.import_module("nidaqmx")
-    ni.CALLS.clear()
-    ni.PLATES.clear()
-    ni.LATE_AT.clear()
-    yield ni
-    for name in [m for m in sys.modules if m == "nidaqmx" or m.startswith("nidaqmx.")]:
-        sys.modules.pop(name, None)
-
-
-@pytest.fixture
-def now(fake_ni):
-    """The fake hardware's clock, moved by hand: [seconds]."""
-    cell = [100.0]
-    fake_ni.clock = lambda: cell[0]
-    return cell
 
 
 def driver(**config):

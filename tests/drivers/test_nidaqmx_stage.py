@@ -6,8 +6,6 @@ its own (ao1 drives what ai1 reads)."""
 
 from __future__ import annotations
 
-import importlib
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,26 +30,6 @@ CHANNELS = [{"ao_channel": f"ao{i}", "ai_channel": f"ai{i}", "ao_scale": 1.0 + 0
              "ao_limits_v": [-10.0, 10.0], "voltage_range_v": [-4.0, 4.0], "safe_voltage_v": 0.5 * i}
             for i in range(3)]
 AI, AO, WD = "piezod-ai-Dev1", "piezod-ao-Dev1", "piezod-wd-Dev1"
-
-
-@pytest.fixture
-def fake_ni(monkeypatch):
-    monkeypatch.syspath_prepend(FAKES)
-    for name in [m for m in sys.modules if m == "nidaqmx" or m.startswith("nidaqmx.")]:
-        monkeypatch.delitem(sys.modules, name)
-    ni = importlib.import_module("nidaqmx")
-    ni.CALLS.clear()
-    yield ni
-    for name in [m for m in sys.modules if m == "nidaqmx" or m.startswith("nidaqmx.")]:
-        sys.modules.pop(name, None)
-
-
-@pytest.fixture
-def now(fake_ni):
-    """The fake hardware's clock, moved by hand: [seconds]."""
-    cell = [100.0]
-    fake_ni.clock = lambda: cell[0]
-    return cell
 
 
 def stage(n: int = 3, **common):
