@@ -46,7 +46,6 @@ from piezod_sim.plate import (
     COUPLED_NM,
     LATENCY,
     NEED_NOISE,
-    NOISE_POS,
     OUT_OWN,
     OUT_T,
     OUT_TRUE,
@@ -56,7 +55,7 @@ from piezod_sim.plate import (
 
 REG_VOLTAGE_V, REG_TIME_S, REG_POSITION_NM, REG_SIZE = 0, 1, 2, 4
 _SATURATED = error(Reason.SENSOR_SATURATED)
-NOISE_BLOCK = 1 << 11  # refilled in ~20 µs: small enough not to stall a tick
+NOISE_BLOCK = 1 << 11  # the sensor's next 1 024 samples' normals, topped up after each advance (twin.top_up)
 SWEEP_SETTLE_TAU = 10.0
 SWEEP_AVERAGE_SAMPLES = 32
 
@@ -203,6 +202,7 @@ class SimDriver(Driver):
         self._noise_state = noise.seed_state(cfg.sensor.seed)  # drawn in compiled code: piezod_sim/noise.py
         self._noise = np.empty(NOISE_BLOCK)
         noise.fill_normal(self._noise_state, self._noise)
+        self._ps[plate.NOISE_END] = NOISE_BLOCK  # normals 0 … NOISE_BLOCK − 1 of the stream drawn
         self._ring = np.zeros((4, RING_SAMPLES))
         self._ps[plate.FS] = cfg.sensor.rate_hz
         self._ps[plate.NOISE_RMS] = cfg.sensor.noise_rms_nm
@@ -400,10 +400,9 @@ class SimDriver(Driver):
                                                self._lock, ps, self._ring, self._noise, t)
             else:
                 status = plate.envelope_advance(self._C, ps, self._ring, self._noise, t)
+            twin.top_up(self._noise_state, self._noise, self._ps)
             if status != NEED_NOISE:
                 return
-            noise.fill_normal(self._noise_state, self._noise)
-            self._psv[NOISE_POS] = 0.0
 
     def _take_first_sample(self) -> None:
         self._advance(1e-300)

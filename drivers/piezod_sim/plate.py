@@ -84,6 +84,7 @@ from piezod.model.twin import (  # noqa: F401 - re-exported: the sim's modules a
     N_PS,
     NEED_NOISE,
     NEXT_K,
+    NOISE_END,
     NOISE_POS,
     NOISE_RMS,
     OFFSET_NM,
@@ -204,7 +205,7 @@ def carrier_advance(xi, phi, gam, rot, cs, lock, ps, ring, noise, t_to):
     nspc = lock.shape[0] - 1
     n = ps[N_CARRIER]
     while (n + 1.0) / fc <= t_to:
-        if ps[NOISE_POS] + 2 > noise.shape[0] and ps[NEXT_K] / fs <= (n + 1.0) / fc:
+        if ps[NOISE_POS] + 2 > ps[NOISE_END] and ps[NEXT_K] / fs <= (n + 1.0) / fc:
             break
         c, s = cs[0], cs[1]
         d = 0.0
@@ -238,6 +239,6 @@ def carrier_advance(xi, phi, gam, rot, cs, lock, ps, ring, noise, t_to):
     ps[N_CARRIER] = n
     ps[T_PLANT] = max(ps[T_PLANT], t_to)
     _output(ps, ring)
-    if ps[NOISE_POS] + 2 > noise.shape[0] and ps[NEXT_K] / fs <= (n + 1.0) / fc and (n + 1.0) / fc <= t_to:
+    if ps[NOISE_POS] + 2 > ps[NOISE_END] and ps[NEXT_K] / fs <= (n + 1.0) / fc and (n + 1.0) / fc <= t_to:
         return NEED_NOISE
     return 0

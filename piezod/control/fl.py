@@ -61,7 +61,8 @@ from piezod.model import kernels
 from piezod.model.profile import Profile
 
 # constants c[...]
-C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, C_DT, N_C = range(10)
+C_LAMDT, C_AT, C_AR, C_M, C_GFLOOR, C_RTOL, C_KY, C_KZ, C_DT, C_MEMO = range(10)
+N_C = C_MEMO + kernels.MEMO_LEN  # C_MEMO: the observer's z-scale memo (kernels.advance_memo), kept by the kernel
 # state s[...]
 S_Z, S_XOBS, S_ENV, S_HEAD, S_D, S_TLAST, S_AIM, N_S = range(8)
 
@@ -98,7 +99,7 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied, t_s):
     ky = c[C_KY]
     kz = c[C_KZ]
     rtol = c[C_RTOL]
-    z = observe_z(p, s, S_Z, S_XOBS, x_applied, rtol)
+    z = observe_z(p, s, S_Z, S_XOBS, x_applied, rtol, c, C_MEMO)
     F = ky * x_applied + kz * z
     env_prev = s[S_ENV]
     R = hist.shape[1]
@@ -132,7 +133,7 @@ def fl_step(p, c, s, hist, y, ym, ym_next, x_applied, t_s):
     e = now_r + d - (aim if gap > 1.0 and aim == aim else ym)
     env_des = ym_next - d + (1.0 - c[C_LAMDT]) * e
     f_des = (env_des - b * env) / (1.0 - b)
-    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[C_GFLOOR], rtol)
+    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[C_GFLOOR], rtol, c, C_MEMO)
     s[S_ENV] = env
     s[S_HEAD] = head + 1
     s[S_AIM] = ym_next

@@ -97,7 +97,8 @@ from piezod.model.dynamic import StageMode, as_modes, continuous, discretize
 
 # constants c[...]
 (M_LAMDT, M_M, M_GFLOOR, M_RTOL, M_KY, M_KZ, M_A2, M_A1, M_DT, M_LAM, M_POSFRAC, M_LAM2,
- M_ACCFRAC, M_NOWFRAC, M_NS, M_N) = range(16)
+ M_ACCFRAC, M_NOWFRAC, M_NS, M_MEMO) = range(16)
+M_N = M_MEMO + kernels.MEMO_LEN  # M_MEMO: the observer's z-scale memo (kernels.advance_memo), kept by the kernel
 # state s[...]: the scalars, then the model's n states from MS_S
 (MS_Z, MS_XOBS, MS_HEAD, MS_D, MS_DF, MS_VF, MS_YMPREV, MS_FLAST, MS_ACCPREV, MS_TLAST,
  MS_S) = range(11)
@@ -125,11 +126,12 @@ def periods_since(t_last, t_s, dt):
 
 
 @nb.njit(cache=True, inline="always")
-def invert_hysteresis(p, z, x_applied, f_des, ky, kz, gfloor, rtol):
+def invert_hysteresis(p, z, x_applied, f_des, ky, kz, gfloor, rtol, memo, at):
     """The voltage increment Δx [V] with F(x + Δx) = f_des [nm], F = κx·x + κz·z(x) the model's
     hysteresis output from (x_applied, z): Newton steps on the model's branch, g = ∂F/∂x (seed
     eq. 6's correct g, branch sgn(Δx)) floored at ``gfloor``, each step evaluated with the exact
-    model (shared by ``fl_step`` and ``fl_mode_step``)."""
+    model (shared by ``fl_step`` and ``fl_mode_step``); memo[at:]: the law's z-scale memo
+    (``kernels.advance_memo``)."""
     dx = 0.0
     rem = f_des - (ky * x_applied + kz * z)
     zt = z
@@ -137,11 +139,12 @@ def invert_hysteresis(p, z, x_applied, f_des, ky, kz, gfloor, rtol):
         if abs(rem) <= 1e-9 * (1.0 + abs(f_des)):
             break
         direction = 1.0 if (dx if dx != 0.0 else rem) > 0.0 else -1.0
-        g = ky + kz * kernels.slope(p, zt, direction)
+        # |ẑ|^(n−1) once a tick: the first step's slope and every step's advance start from ẑ
+        g = ky + kz * (kernels.slope_memo(p, memo, at, zt, direction) if zt == z else kernels.slope(p, zt, direction))
         if g < gfloor:
             g = gfloor
         dx += rem / g
-        zt = kernels.advance(p, z, dx, rtol)
+        zt = kernels.advance_memo(p, memo, at, z, dx, rtol)
         if zt != zt:
             zt = z
         rem = f_des - (ky * (x_applied + dx) + kz * zt)
@@ -263,13 +266,13 @@ def damping_gains(phi: np.ndarray, gam: np.ndarray, omega_rad_s: float, zeta_clo
 
 
 @nb.njit(cache=True, inline="always")
-def observe_z(p, s, i_z, i_xobs, x_applied, rtol):
+def observe_z(p, s, i_z, i_xobs, x_applied, rtol, memo, at):
     """The hysteresis observer, shared by both FL laws: ẑ advanced along the voltage applied since
-    the last tick, dz/dx of the Bouc–Wen model (kernels.advance, to rtol), kept where the step
+    the last tick, dz/dx of the Bouc–Wen model (kernels.advance_memo on memo[at:], to rtol), kept where the step
     fails (NaN); s[i_xobs] remembers the voltage it was advanced to [V]. Returns ẑ."""
     dxa = x_applied - s[i_xobs]
     if dxa != 0.0:
-        zn = kernels.advance(p, s[i_z], dxa, rtol)
+        zn = kernels.advance_memo(p, memo, at, s[i_z], dxa, rtol)
         if zn == zn:
             s[i_z] = zn
         s[i_xobs] = x_applied
@@ -302,7 +305,7 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
     ky = c[M_KY]
     kz = c[M_KZ]
     rtol = c[M_RTOL]
-    z = observe_z(p, s, MS_Z, MS_XOBS, x_applied, rtol)
+    z = observe_z(p, s, MS_Z, MS_XOBS, x_applied, rtol, c, M_MEMO)
     F = ky * x_applied + kz * z
     n = int(c[M_NS])
     R = hist.shape[1]
@@ -367,7 +370,7 @@ def fl_mode_step(p, c, s, mats, vecs, hist, y, ym, ym_next, x_applied, t_s):
             fb += ki * (s[MS_S + i] - vecs[V_X0, i] * pos_now - vecs[V_X1, i] * rate_now - vecs[V_X2, i] * acc_now)
     f_des -= fb
     s[MS_FLAST] = f_des
-    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[M_GFLOOR], rtol)
+    dx = invert_hysteresis(p, z, x_applied, f_des, ky, kz, c[M_GFLOOR], rtol, c, M_MEMO)
     s[MS_HEAD] = head + 1
     return dx
 

@@ -115,8 +115,16 @@ def _rhs(z, s, A, beta, gamma, D, n):
     az = abs(z)
     if az == 0.0:
         return A / D, 0.0
+    return _rhs_p(z, s, A, beta, gamma, D, n, az ** (n - 1.0))
+
+
+@nb.njit(cache=True, inline="always")
+def _rhs_p(z, s, A, beta, gamma, D, n, p):
+    """``_rhs`` with p = |z|^(n−1) given (any value when z = 0)."""
+    az = abs(z)
+    if az == 0.0:
+        return A / D, 0.0
     sz = 1.0 if z > 0.0 else -1.0
-    p = az ** (n - 1.0)
     c = beta * s * sz + gamma
     f = (A - c * p * az) / D
     J = -n * p * sz * c / D
@@ -124,11 +132,15 @@ def _rhs(z, s, A, beta, gamma, D, n):
 
 
 @nb.njit(cache=True)
-def advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit):
+def advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit, need_eta=True, pz=-1.0):
     """z after a voltage increment h [V] for any n ≥ 1 by adaptive exponential sub-steps.
 
     ``eta`` is the sub-step hint [V] carried between samples. Returns (z, eta, status) with
-    status 0 ok, 1 escaped (|z| > z_limit or non-finite).
+    status 0 ok, 1 escaped (|z| > z_limit or non-finite). need_eta False (a caller that drops the
+    hint, as ``advance``): the last sub-step's controller factor, a pow, is not computed and the
+    eta returned is the last sub-step's; z is the same bit for bit. pz ≥ 0: |z|^(n−1) of the z
+    given, known to the caller (``advance_memo``); a sub-step retried from the same z reuses its
+    pow too.
     """
     if h == 0.0:
         return z, eta, 0
@@ -136,12 +148,16 @@ def advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit):
     remaining = abs(h)
     if not eta > 0.0:
         eta = remaining
+    zp = z  # the z whose |z|^(n−1) pz is (when pz ≥ 0)
     for _ in range(MAX_SUBSTEPS_PER_SAMPLE):
         last = eta >= remaining
         if last:
             eta = remaining
         hs = s * eta
-        f0, J0 = _rhs(z, s, A, beta, gamma, D, n)
+        if pz < 0.0 or z != zp:  # |z|^(n−1) of this z, once
+            zp = z
+            pz = abs(z) ** (n - 1.0) if z != 0.0 else 0.0
+        f0, J0 = _rhs_p(z, s, A, beta, gamma, D, n, pz)
         z_full = z + hs * _phi1(hs * J0) * f0
         z_half = z + 0.5 * hs * _phi1(0.5 * hs * J0) * f0
         f1, J1 = _rhs(z_half, s, A, beta, gamma, D, n)
@@ -152,6 +168,9 @@ def advance_general(z, h, A, beta, gamma, D, n, tol, eta, z_limit):
                 return z, eta, 1
             eta *= 0.2
             continue
+        if last and not need_eta and err <= tol:  # the accepted last sub-step, as below, without its factor
+            z = z_two + (z_two - z_full) / 3.0
+            return (z, eta, 0) if abs(z) <= z_limit else (z, eta, 1)
         factor = 4.0 if err == 0.0 else min(4.0, max(0.2, 0.9 * (tol / err) ** (1.0 / 3.0)))
         if err <= tol:
             z = z_two + (z_two - z_full) / 3.0  # Richardson: the scheme is order 2
@@ -206,17 +225,79 @@ def simulate_batch_into(P, x, z_init, rtol, y_out, z_out, escape_out):
         escape_out[j] = simulate_into(P[j], x, z_init[j], rtol, y_out[j], z_out[j])
 
 
-@loop_kernel
-def advance(p, z, h, rtol):
-    """One observer step: z after a voltage increment h [V]; NaN if z escapes."""
+@nb.njit(cache=True, inline="always")
+def _advance_scaled(p, zc, z, h, rtol, pz):
     D, A, beta, gamma, n = p[2], p[3], p[4], p[5], p[6]
-    zc = z_scale(p, z)
     if n == 1.0:
         z = advance_linear(z, h, A, beta, gamma, D)
         status = 0 if abs(z) <= ESCAPE_FACTOR * zc else 1
     else:
-        z, _, status = advance_general(z, h, A, beta, gamma, D, n, rtol * zc, 0.0, ESCAPE_FACTOR * zc)
+        z, _, status = advance_general(z, h, A, beta, gamma, D, n, rtol * zc, 0.0, ESCAPE_FACTOR * zc, False, pz)
     return z if status == 0 else np.nan
+
+
+@loop_kernel
+def advance(p, z, h, rtol):
+    """One observer step: z after a voltage increment h [V]; NaN if z escapes."""
+    return _advance_scaled(p, z_scale(p, z), z, h, rtol, -1.0)
+
+
+# advance_memo's memo: the 7 parameters it is of, z_scale(p, 0), then a z magnitude |z| and
+# |z|^(n−1) (NaN: none)
+MEMO_LEN = 10
+_M_ZFLOOR, _M_AZ, _M_POW = 7, 8, 9
+
+
+@nb.njit(cache=True, inline="always")
+def z_floor(p, memo, at):
+    """z_scale(p, 0) — max(1, z0, z1), z0 = (A/(β+γ))^(1/n), z1 = (A/(γ−β))^(1/n), two pows
+    for n ≠ 1 — remembered in memo[at : at + MEMO_LEN] with the parameters it is of, and
+    computed again whenever p differs from them (a new profile, a sim's parameter step): a memo
+    cannot go stale. z_scale(p, z) = max(z_floor, |z|) exactly (both are the largest of the
+    same numbers)."""
+    same = True
+    for i in range(7):
+        if memo[at + i] != p[i]:  # a zeroed memo never matches a parameter set (k > 0)
+            same = False
+    if not same:
+        for i in range(7):
+            memo[at + i] = p[i]
+        memo[at + _M_ZFLOOR] = z_scale(p, 0.0)
+        memo[at + _M_AZ] = np.nan  # the pow below was of the old n
+    return memo[at + _M_ZFLOOR]
+
+
+@nb.njit(cache=True, inline="always")
+def z_pow(p, memo, at, z):
+    """|z|^(n−1) (n = p[6], 0 at z = 0), remembered in the memo for the last |z| asked (call
+    ``z_floor`` first: it keeps the memo to p)."""
+    az = abs(z)
+    if az == 0.0:
+        return 0.0
+    if memo[at + _M_AZ] != az:
+        memo[at + _M_AZ] = az
+        memo[at + _M_POW] = az ** (p[6] - 1.0)
+    return memo[at + _M_POW]
+
+
+@nb.njit(cache=True, inline="always")
+def advance_memo(p, memo, at, z, h, rtol):
+    """``advance`` bit for bit, with memo[at : at + MEMO_LEN] (``z_floor``, ``z_pow``): the
+    servo loop's observer and twin steps. For n ≠ 1, z_scale's two pows, the step controller's
+    last one and |z|^(n−1) of a z already seen (the FL's Newton steps all start from one ẑ, which
+    the next tick's observer step starts from again) were most of a step's cost."""
+    zf = z_floor(p, memo, at)
+    pz = z_pow(p, memo, at, z) if p[6] != 1.0 and h != 0.0 else -1.0
+    return _advance_scaled(p, max(zf, abs(z)), z, h, rtol, pz)
+
+
+@nb.njit(cache=True, inline="always")
+def slope_memo(p, memo, at, z, s):
+    """``slope`` bit for bit, |z|^(n−1) through the memo (``z_pow``)."""
+    az = abs(z)
+    z_floor(p, memo, at)
+    zn1 = z_pow(p, memo, at, z) if az > 0.0 else (1.0 if p[6] == 1.0 else 0.0)
+    return (p[3] - p[4] * s * zn1 * z - p[5] * zn1 * az) / p[2]
 
 
 @nb.njit(cache=True)

@@ -46,13 +46,18 @@ from piezod.model.kernels import loop_kernel
 # ps: the scalar state shared by both kernels (float64 array)
 T_PLANT, NEXT_K, FS, HEAD, NOISE_POS, NOISE_RMS, RESOLUTION, INV_GAIN, UREF_RE, UREF_IM, OFFSET_NM, \
     F_NM, N_CARRIER, FS_CARRIER, LATENCY, OUT_X, OUT_TRUE, OUT_T, COUPLED_NM, OUT_OWN, PHASE_S, \
-    Z, X_V, POS_NM, READ_T, READ_TRUE, READ_OWN, KY, KZ, RANGE_NM, V_LO, V_HI, SIMPLE, STARTED, N_PS = range(35)
+    Z, X_V, POS_NM, READ_T, READ_TRUE, READ_OWN, KY, KZ, RANGE_NM, V_LO, V_HI, SIMPLE, STARTED, NOISE_END, \
+    MEMO = range(36)
+N_PS = MEMO + kernels.MEMO_LEN
 # Z .. STARTED: the driver's own scalars, kept here so that a compiled tick (piezod_sim.fastio,
 # piezod.runtime.compiled) and the Python methods share one store: Z the Bouc–Wen state, X_V the
 # drive [V], POS_NM / READ_T / READ_TRUE / READ_OWN what the last read left (position_nm,
 # measured_at_s, true_position_nm, own_position_nm), KY = αk, KZ = (1−α)Dk, RANGE_NM the sensor's
 # range, V_LO / V_HI the voltage range, SIMPLE 1 when no fault, parameter step, coupling or carrier
 # is in play (the path fastio compiles), STARTED 1 while started.
+# NOISE_POS, NOISE_END: how many normals of the stream were used and drawn (the block holds
+# NOISE_POS … NOISE_END − 1, normal m in slot m mod its size; ``top_up``).
+# MEMO: sim_drive's memo of the Bouc–Wen z scale (kernels.advance_memo; refreshed by itself).
 # ring rows
 R_X, R_Y, R_T, R_TRUE = range(4)
 
@@ -94,8 +99,12 @@ def _next_u64(s):
 @loop_kernel
 def fill_normal(s, out):
     """Fill out (float64) with standard normal samples from the generator state s (uint64[4])."""
-    n = out.size
-    i = 0
+    _fill_normal_range(s, out, 0, out.size)
+
+
+@nb.njit(cache=True, inline="always")
+def _fill_normal_range(s, out, i, n):
+    """out[i:n] as ``fill_normal`` fills it (pairs: an even count draws what a whole block would)."""
     while i < n:
         u = 2.0 * (_next_u64(s) >> np.uint64(11)) * _U53 - 1.0
         v = 2.0 * (_next_u64(s) >> np.uint64(11)) * _U53 - 1.0
@@ -109,12 +118,31 @@ def fill_normal(s, out):
         i += 2
 
 
+@loop_kernel
+def top_up(s, noise, ps):
+    """Draw the normals the sensor used since the last call into their slots of the noise block,
+    so that it again holds the next ``noise.size`` of the stream (NOISE_POS … NOISE_END; the
+    block's size and both counts are even: a sample takes a pair). Called after every advance,
+    it draws a tick's normals in the tick, ~20 at 10 kHz, where refilling the whole block once it
+    ran out took 2 048 draws (~16 µs) in one tick in ~200: most of a 50 kHz period. The stream is
+    the same normals in the same order (a pair's two draws never straddle two calls)."""
+    size = noise.shape[0]
+    end = ps[NOISE_END]
+    want = ps[NOISE_POS] + size
+    while end < want:
+        i0 = int(end) % size
+        n = min(int(want - end), size - i0)
+        _fill_normal_range(s, noise, i0, i0 + n)
+        end += n
+    ps[NOISE_END] = end
+
+
 @nb.njit(cache=True, inline="always")
 def _record(ps, ring, noise, t_s, meas_re, meas_im):
     """Store one MSN-400 sample (noisy, quantized) taken at t_s into the ring."""
     head = int(ps[HEAD])
     j = head % ring.shape[1]
-    pos = int(ps[NOISE_POS])
+    pos = int(ps[NOISE_POS]) % noise.shape[0]
     x = meas_re + ps[OFFSET_NM]
     ps[OUT_OWN] = x
     coupled = ps[COUPLED_NM]
@@ -130,7 +158,7 @@ def _record(ps, ring, noise, t_s, meas_re, meas_im):
     ring[R_Y, j] = yn
     ring[R_T, j] = t_s
     ring[R_TRUE, j] = x
-    ps[NOISE_POS] = pos + 2
+    ps[NOISE_POS] += 2.0
     ps[HEAD] = head + 1
 
 
@@ -174,7 +202,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     C rows: A the pole envelopes (updated), a = p − jω, r the residues, and the exact
     one-sensor-sample step E = e^{ah}, G = (e^{ah} − 1)/a · r. Sensor sample k is taken at
     k/f_s − ps[PHASE_S] (0 but for a stage's fractional latency). Returns NEED_NOISE if the noise
-    buffer ran out (refill and call again), else 0. The hot loop keeps the ring head and noise
+    block ran out (``top_up`` and call again), else 0. The hot loop keeps the ring head and noise
     cursor in locals and writes them back once (same samples as ``_record``, fewer stores).
     """
     fs = ps[FS]
@@ -187,25 +215,32 @@ def envelope_advance(C, ps, ring, noise, t_to):
     slack = 1e-6 * h_std  # a tick time and a sample time that are equal on paper count as equal
     k = ps[NEXT_K]
     head = int(ps[HEAD])
-    pos = int(ps[NOISE_POS])
+    pos = int(ps[NOISE_POS])  # the stream's count; its slot q in the block
+    n_noise = noise.shape[0]
+    q = pos % n_noise
+    avail = int(ps[NOISE_END])
     R = ring.shape[1]
     sigma = ps[NOISE_RMS]
     res = ps[RESOLUTION]
     offset = ps[OFFSET_NM]
     coupled = ps[COUPLED_NM]
     own = ps[OUT_OWN]
-    n_noise = noise.shape[0]
     status = 0
     while True:
         ts = k * h_std - phase
         if ts > t_to + slack:
             break
-        if pos + 2 > n_noise:
+        if pos + 2 > avail:
             status = NEED_NOISE
             break
         acc = 0j
         if ts > t:
-            if abs(ts - t - h_std) <= 1e-9 * h_std:
+            # one sensor period exactly: the plant sits on sample k − 1's time (the same float it
+            # was stepped to), or the two times are one period apart up to rounding. The first
+            # test keeps long runs on this path: at 300 s, ts − t is off h_std by more than
+            # 1e-9·h_std (ulp(300 s) ≈ 6e-14 s) and every sample took the exact step below
+            # instead, six complex exponentials (a tick 2.6× the cost)
+            if t == (k - 1.0) * h_std - phase or abs(ts - t - h_std) <= 1e-9 * h_std:
                 for i in range(npoles):
                     v = C[C_E, i] * C[C_A, i] + C[C_G, i] * F
                     C[C_A, i] = v
@@ -226,8 +261,8 @@ def envelope_advance(C, ps, ring, noise, t_to):
         own = x
         if coupled != 0.0:
             x = x + coupled
-        xn = x + sigma * noise[pos]
-        yn = m.imag + sigma * noise[pos + 1]
+        xn = x + sigma * noise[q]
+        yn = m.imag + sigma * noise[q + 1]
         if res > 0.0:
             xn = res * math.floor(xn / res + 0.5)
             yn = res * math.floor(yn / res + 0.5)
@@ -237,14 +272,17 @@ def envelope_advance(C, ps, ring, noise, t_to):
         ring[R_T, j] = ts
         ring[R_TRUE, j] = x
         pos += 2
+        q += 2
+        if q == n_noise:
+            q = 0
         head += 1
         k += 1.0
     ps[NEXT_K] = k
     ps[HEAD] = head
     ps[NOISE_POS] = pos
     ps[OUT_OWN] = own
-    if status == 0 and t_to > t:
-        _env_step(C, t_to - t, h_std, F)
+    if status == 0 and t_to > t + slack:  # within the slack the times are equal on paper: the plant
+        _env_step(C, t_to - t, h_std, F)  # stays on the sample's time (and the next step exact)
         t = t_to
     ps[T_PLANT] = t
     _output(ps, ring)
@@ -259,10 +297,13 @@ OBSERVER_RTOL = 1e-8  # the twin's Bouc–Wen step tolerance (as SimDriver._appl
 
 @loop_kernel
 def advance_to(C, ps, ring, noise, nstate, t_s):
-    """The envelope plant to t_s [s], refilling the noise block whenever it runs out."""
-    while envelope_advance(C, ps, ring, noise, t_s) == NEED_NOISE:
-        fill_normal(nstate, noise)
-        ps[NOISE_POS] = 0.0
+    """The envelope plant to t_s [s], the noise block topped up after (``top_up``) and whenever
+    it runs out on the way."""
+    while True:
+        status = envelope_advance(C, ps, ring, noise, t_s)
+        top_up(nstate, noise, ps)
+        if status != NEED_NOISE:
+            return
 
 
 @loop_kernel
@@ -288,7 +329,7 @@ def sim_read(C, ps, ring, noise, nstate, t_s):
 def sim_drive(p, ps, voltage_v):
     """Hysteresis: the Bouc–Wen state follows the drive step (rate independent); the force
     F = αk x + (1−α)Dk z [nm] the plate sees from now on."""
-    z = kernels.advance(p, ps[Z], voltage_v - ps[X_V], OBSERVER_RTOL)
+    z = kernels.advance_memo(p, ps, MEMO, ps[Z], voltage_v - ps[X_V], OBSERVER_RTOL)
     if z - z == 0.0:  # finite
         ps[Z] = z
     ps[X_V] = voltage_v

@@ -7,7 +7,7 @@ import pytest
 
 from piezod.driver import DriverConfigError, Reason, Status
 from piezod.identify.modes import find_modes
-from piezod.model import simulate
+from piezod.model import simulate, twin
 from piezod.model.profile import load_profile
 from piezod_sim import SimDriver
 from piezod_sim.config import DEFAULT_MODES
@@ -219,3 +219,32 @@ def test_stop_drives_the_safe_output():
 def test_bad_config_names_the_field(config, field):
     with pytest.raises(DriverConfigError, match=field.replace(".", r"\.")):
         SimDriver().open(config)
+
+
+def test_the_plant_steps_the_same_after_an_hour_as_in_its_first_second():
+    """The envelope plant's sample steps do not depend on how long the sim has run: from the same
+    state, under the same drive, its noise-free samples at 3 600 s of plant time are those at
+    0.01 s, bit for bit. Before, past ~100 s the rounding of the sample times (ulp(300 s) is
+    6e-14 s, the one-period test's tolerance 1e-14 s) sent every sample to the exact step's six
+    complex exponentials: other samples, and a loop tick 2.6x its cost after five minutes."""
+    d = started(sensor={"noise_rms_nm": 0.0, "resolution_nm": 0.0})
+    run(d, np.full(100, 2.0))  # some state: the plate moving after a 2 V step
+    ta = d.twin_arrays()
+    assert ta is not None
+    h = 1.0 / ta.ps[twin.FS]
+    assert ta.ps[twin.T_PLANT] == (ta.ps[twin.NEXT_K] - 1.0) * h - ta.ps[twin.PHASE_S]  # on a sample's time
+    out = []
+    for shift_samples in (0.0, 3600.0 * ta.ps[twin.FS]):
+        ps, C, ring, nz, ns, p = (x.copy() for x in (ta.ps, ta.C, ta.ring, ta.noise, ta.nstate, ta.p))
+        ps[twin.NEXT_K] += shift_samples
+        ps[twin.T_PLANT] = (ps[twin.NEXT_K] - 1.0) * h - ps[twin.PHASE_S]
+        t0 = ps[twin.T_PLANT]
+        true = np.empty(3000)
+        for i in range(true.size):  # 0.3 s of a 50 Hz sine of ±3 V about 2 V
+            t = t0 + (i + 1) * DT
+            assert twin.sim_read(C, ps, ring, nz, ns, t) == 0
+            true[i] = ps[twin.READ_TRUE]
+            twin.sim_write(C, ps, ring, nz, ns, p, t, 2.0 + 3.0 * math.sin(2 * math.pi * 50.0 * (i + 1) * DT))
+        out.append(true)
+    assert np.ptp(out[0]) > 10.0
+    np.testing.assert_array_equal(out[1], out[0])

@@ -80,3 +80,35 @@ def test_a_refill_allocates_nothing(traced_allocations):
     finally:
         tracemalloc.stop()
     assert refill <= nothing
+
+
+def test_the_sensor_draws_a_ticks_normals_in_the_tick_and_the_stream_is_one_fill():
+    """The block is topped up after every advance: after each tick it holds the next 2 048
+    normals of the stream, so no tick draws the whole block (a refill once it ran out was ~16 µs
+    in one tick in ~200, most of a 50 kHz period). The normals are the stream a single
+    fill_normal from the seed draws, in order — the sim's readings are those of the whole-block
+    refill it replaced, bit for bit."""
+    from piezod_sim import SimDriver
+    from piezod_sim import plate
+
+    d = SimDriver()
+    d.open({"sensor": {"seed": 11, "rate_hz": 1e6}})  # 100 samples, 200 normals, a 10 kHz tick
+    d.start()
+    arrays = d.twin_arrays()
+    assert arrays is not None
+    ps, block = arrays.ps, arrays.noise
+    size = block.size
+    drawn = []
+    for i in range(300):  # 60 000 normals: the block's size 29 times over
+        t = (i + 1) * 1e-4
+        end_before = ps[plate.NOISE_END]
+        d.read(t, 1e-4)
+        d.write(t, 1e-4, 1.0)
+        assert ps[plate.NOISE_END] - ps[plate.NOISE_POS] == size  # full after every tick
+        drawn.append(ps[plate.NOISE_END] - end_before)
+    assert max(drawn) == 200.0 and min(drawn) == 200.0  # a tick draws what it used, no more
+    used, end = int(ps[plate.NOISE_POS]), int(ps[plate.NOISE_END])
+    stream = np.empty(end)
+    fill_normal(seed_state(11), stream)
+    held = np.array([block[m % size] for m in range(used, end)])
+    np.testing.assert_array_equal(held, stream[used:end])

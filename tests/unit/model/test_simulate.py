@@ -156,3 +156,34 @@ def test_non_finite_voltage_is_refused_with_its_index():
     x = np.array([0.0, 1.0, math.nan, 2.0])
     with pytest.raises(ValueError, match=r"x_v\[2\]"):
         simulate(LAB, x)
+
+
+def test_the_loops_memoized_step_is_the_plain_step_bit_for_bit():
+    """kernels.advance_memo and slope_memo (the FL observer's, its Newton steps' and the twin's: z_scale's
+    constant part and |z|^(n−1) of the last |z| kept in a memo, the last sub-step's controller pow
+    skipped) give kernels.advance's z and slope's value bit for bit, for n = 1 and n > 1, across
+    parameter changes with one memo (it refreshes itself), for z = 0, and for the steps an escape
+    ends (NaN both)."""
+    from piezod.model import kernels
+
+    rng = np.random.default_rng(20261224)
+    memo = np.zeros(kernels.MEMO_LEN + 3)
+    sets = [LAB, TABLE1, EXAMPLE1, EXAMPLE2, with_n(LAB, 1.1), with_n(LAB, 1.7)]
+    escapes = 0
+    for _ in range(4000):
+        p = sets[rng.integers(len(sets))].as_array()
+        z = float(rng.normal(0.0, 2.0))
+        h = float(rng.choice([rng.normal(0.0, 1e-3), rng.normal(0.0, 1.0), rng.normal(0.0, 50.0)]))
+        if rng.random() < 0.3:  # the same |z| again (as the FL's Newton steps), or z = 0
+            z = -z if rng.random() < 0.5 else 0.0
+        direction = 1.0 if rng.random() < 0.5 else -1.0
+        assert kernels.slope_memo(p, memo, 3, z, direction) == kernels.slope(p, z, direction)
+        plain = kernels.advance(p, z, h, 1e-8)
+        memoized = kernels.advance_memo(p, memo, 3, z, h, 1e-8)
+        if math.isnan(plain):
+            escapes += 1
+            assert math.isnan(memoized)
+        else:
+            assert memoized == plain, (p, z, h)
+    assert escapes > 0  # EXAMPLE1 (γ < −β) escapes on large steps: that path is covered too
+    assert memo[3 + 7] >= 1.0 and np.array_equal(memo[3:10], p)  # the memo holds the last set's scale
