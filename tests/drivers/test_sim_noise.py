@@ -88,8 +88,7 @@ def test_the_sensor_draws_a_ticks_normals_in_the_tick_and_the_stream_is_one_fill
     in one tick in ~200, most of a 50 kHz period). The normals are the stream a single
     fill_normal from the seed draws, in order — the sim's readings are those of the whole-block
     refill it replaced, bit for bit."""
-    from piezod_sim import SimDriver
-    from piezod_sim import plate
+    from piezod_sim import SimDriver, plate
 
     d = SimDriver()
     d.open({"sensor": {"seed": 11, "rate_hz": 1e6}})  # 100 samples, 200 normals, a 10 kHz tick
