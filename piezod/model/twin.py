@@ -118,7 +118,7 @@ def _fill_normal_range(s, out, i, n):
         i += 2
 
 
-@loop_kernel
+@nb.njit(cache=True, inline="always")
 def top_up(s, noise, ps):
     """Draw the normals the sensor used since the last call into their slots of the noise block,
     so that it again holds the next ``noise.size`` of the stream (NOISE_POS … NOISE_END; the
@@ -340,6 +340,6 @@ def sim_drive(p, ps, voltage_v):
 def sim_write(C, ps, ring, noise, nstate, p, t_s, voltage_v):
     """A write of voltage_v [V] at t_s [s] (checked by the caller): the plant run to t_s under the
     old drive, then the new one applied."""
-    if t_s > ps[T_PLANT]:
+    if t_s > ps[T_PLANT] + 1e-6 / ps[FS]:  # within envelope_advance's slack it would do nothing
         advance_to(C, ps, ring, noise, nstate, t_s)
     sim_drive(p, ps, voltage_v)
