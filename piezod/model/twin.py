@@ -118,8 +118,15 @@ def _fill_normal_range(s, out, i, n):
         i += 2
 
 
-@nb.njit(cache=True, inline="always")
+@loop_kernel
 def top_up(s, noise, ps):
+    """``_top_up`` for a Python caller (the sim driver's own advance): compiled without numba's
+    runtime, so a call allocates nothing."""
+    _top_up(s, noise, ps)
+
+
+@nb.njit(cache=True, inline="always")
+def _top_up(s, noise, ps):
     """Draw the normals the sensor used since the last call into their slots of the noise block,
     so that it again holds the next ``noise.size`` of the stream (NOISE_POS … NOISE_END; the
     block's size and both counts are even: a sample takes a pair). Called after every advance,
@@ -301,7 +308,7 @@ def advance_to(C, ps, ring, noise, nstate, t_s):
     it runs out on the way."""
     while True:
         status = envelope_advance(C, ps, ring, noise, t_s)
-        top_up(nstate, noise, ps)
+        _top_up(nstate, noise, ps)
         if status != NEED_NOISE:
             return
 
