@@ -245,11 +245,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--track-s", type=float, default=TRACK_S, help="seconds per trapezoid run")
     ap.add_argument("--axes", type=int, default=1, choices=(1, 2, 3),
                     help="a stage of this many sim axes, the same trapezoid on each (tracking: one axis only)")
+    ap.add_argument("--spin-us", type=int, default=REALTIME["spin_us"],
+                    help="realtime.spin_us of the loop and of the clock alone (default: the whole period)")
     ap.add_argument("--irqs-off", action=argparse.BooleanOptionalAction, default=True,
                     help="steer interrupts off the dedicated core for the measurement (restored after)")
     args = ap.parse_args(argv)
     global AXES
     AXES = args.axes
+    REALTIME["spin_us"] = args.spin_us
     if AXES > 1:
         args.track_rounds = 0  # the tracking comparison is of one axis against its lockstep run
     # a dedicated core has nothing else on it: this process (the daemon's threads, the subscriber, the
@@ -329,7 +332,8 @@ def _run(args, out: dict) -> None:
                                "cases": summary,
                                "tracking": tracking}
         if not args.json:
-            print(f"bench_servo: {rate:g} Hz, {AXES} axis(es), dedicated CPU {CPU} (spinning), {args.rounds} rounds x "
+            print(f"bench_servo: {rate:g} Hz, {AXES} axis(es), dedicated CPU {CPU} (spinning "
+                  f"{REALTIME['spin_us']} us before each deadline), {args.rounds} rounds x "
                   f"{args.window:g} s windows per case, interleaved; medians over rounds")
             print(f"  {'case':<15}{'missed %':>10}{'vs floor':>10}{'p50 us':>8}{'p99 us':>8}{'max us':>8}"
                   "  missed by class (overrun / late wake / host stall), missed per round")
