@@ -6,3 +6,7 @@ feedback-linearization tracking (eq. 5–8).
 """
 
 __version__ = "0.1.0"
+
+from piezod import _kernelcache
+
+_kernelcache.configure()  # before any kernel compiles: numba's cache keyed by every piezod source file
