@@ -245,11 +245,16 @@ def observe(roles: list[Role], expected: dict[str, dict[str, bool]]) -> dict[str
         if wants[r.tag][keys.ALIVE]:
             r.inbox[keys.ALIVE].wait_count(1)
     for r in roles:
-        # an allowed role asks up to three times: beside a CPU hog one query in ten or so came back
-        # empty through the router although the token was there (its subscriber had it) — slow,
-        # not refused; a refused role asks once, and any answer at all breaks the refusal
-        tries = 3 if wants[r.tag][keys.ALIVE] else 1
-        asked = any(r.alive_query() for _ in range(tries))
+        # an allowed role asks again until it is answered or 10 s have passed: beside a CPU hog a
+        # query came back empty through the router although the token was there (its subscriber
+        # had it) — once in ten or so, and once three times in a row within 0.3 s: slow, not
+        # refused; a refused role asks once, and any answer at all breaks the refusal
+        if wants[r.tag][keys.ALIVE]:
+            deadline = time.monotonic() + 10.0
+            while not (asked := r.alive_query()) and time.monotonic() < deadline:
+                pass
+        else:
+            asked = r.alive_query()
         subscribed = len(r.inbox[keys.ALIVE]) > 0
         # allowed: both see the token; refused: neither (either one seeing it breaks the refusal)
         got[r.tag][keys.ALIVE] = (asked and subscribed) if wants[r.tag][keys.ALIVE] else (asked or subscribed)
