@@ -112,10 +112,7 @@ def advance_linear(z, h, A, beta, gamma, D):
 @nb.njit(cache=True, inline="always")
 def _rhs(z, s, A, beta, gamma, D, n):
     """f_s(z) = dz/dx and J = ∂f_s/∂z for n > 1."""
-    az = abs(z)
-    if az == 0.0:
-        return A / D, 0.0
-    return _rhs_p(z, s, A, beta, gamma, D, n, az ** (n - 1.0))
+    return _rhs_p(z, s, A, beta, gamma, D, n, abs(z) ** (n - 1.0) if z != 0.0 else 0.0)
 
 
 @nb.njit(cache=True, inline="always")
@@ -294,16 +291,22 @@ def advance_memo(p, memo, at, z, h, rtol):
 @nb.njit(cache=True, inline="always")
 def slope_memo(p, memo, at, z, s):
     """``slope`` bit for bit, |z|^(n−1) through the memo (``z_pow``)."""
-    az = abs(z)
     z_floor(p, memo, at)
-    zn1 = z_pow(p, memo, at, z) if az > 0.0 else (1.0 if p[6] == 1.0 else 0.0)
-    return (p[3] - p[4] * s * zn1 * z - p[5] * zn1 * az) / p[2]
+    return _slope_p(p, z, s, z_pow(p, memo, at, z))
 
 
 @nb.njit(cache=True)
 def slope(p, z, s):
     """dz/dx along the direction s = ±1 of the voltage (seed eq. 1 divided by u):
     (A − β s |z|^(n−1) z − γ |z|^n)/D."""
+    return _slope_p(p, z, s, abs(z) ** (p[6] - 1.0) if z != 0.0 else 0.0)
+
+
+@nb.njit(cache=True, inline="always")
+def _slope_p(p, z, s, zn1):
+    """``slope`` with zn1 = |z|^(n−1) given (any value at z = 0: there |z|^(n−1) is 1 for n = 1,
+    else 0)."""
     az = abs(z)
-    zn1 = az ** (p[6] - 1.0) if az > 0.0 else (1.0 if p[6] == 1.0 else 0.0)
+    if az == 0.0:
+        zn1 = 1.0 if p[6] == 1.0 else 0.0
     return (p[3] - p[4] * s * zn1 * z - p[5] * zn1 * az) / p[2]

@@ -190,6 +190,12 @@ def _output(ps, ring):
     ps[OUT_T] = ring[R_T, j]
 
 
+@nb.njit(cache=True, inline="always")
+def _slack_s(ps):
+    """A tick time and a sample time this close [s] are equal on paper: 1e-6 of a sensor period."""
+    return 1e-6 * (1.0 / ps[FS])
+
+
 @nb.njit(cache=True)
 def _env_step(C, h, h_std, F):
     if abs(h - h_std) <= 1e-9 * h_std:
@@ -219,7 +225,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     t = ps[T_PLANT]
     npoles = C.shape[1]
     rot = complex(ps[UREF_RE], -ps[UREF_IM]) * ps[INV_GAIN]
-    slack = 1e-6 * h_std  # a tick time and a sample time that are equal on paper count as equal
+    slack = _slack_s(ps)
     k = ps[NEXT_K]
     head = int(ps[HEAD])
     pos = int(ps[NOISE_POS])  # the stream's count; its slot q in the block
@@ -347,6 +353,6 @@ def sim_drive(p, ps, voltage_v):
 def sim_write(C, ps, ring, noise, nstate, p, t_s, voltage_v):
     """A write of voltage_v [V] at t_s [s] (checked by the caller): the plant run to t_s under the
     old drive, then the new one applied."""
-    if t_s > ps[T_PLANT] + 1e-6 / ps[FS]:  # within envelope_advance's slack it would do nothing
+    if t_s > ps[T_PLANT] + _slack_s(ps):  # within envelope_advance's slack it would do nothing
         advance_to(C, ps, ring, noise, nstate, t_s)
     sim_drive(p, ps, voltage_v)
