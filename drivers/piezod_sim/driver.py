@@ -368,7 +368,7 @@ class SimDriver(Driver):
         """Hysteresis: the Bouc–Wen state follows the drive amplitude step (rate independent)."""
         if self._steps:
             self._retune(t)
-        z = kernels.advance(self._p, self._z, voltage_v - self._x_v, 1e-8)
+        z = kernels.advance(self._p, self._z, voltage_v - self._x_v, kernels.LOOP_RTOL)  # as the twin's sim_drive
         if z - z == 0.0:  # finite
             self._z = z
         self._x_v = voltage_v

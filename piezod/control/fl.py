@@ -193,7 +193,7 @@ class FeedbackLinearization(Controller):
         self._c[C_AR] = math.exp(-(dt_s - r) / self.lag_s) if self.lag_s > 0 else 0.0
         self._c[C_M] = m
         self._c[C_GFLOOR] = 0.5 * p.alpha * p.k
-        self._c[C_RTOL] = 1e-8
+        self._c[C_RTOL] = kernels.LOOP_RTOL
         self._c[C_KY] = p.alpha * p.k
         self._c[C_KZ] = (1 - p.alpha) * p.D * p.k
         self._c[C_DT] = dt_s

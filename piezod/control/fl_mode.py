@@ -420,7 +420,7 @@ class ModeCompensation:
         self.c[M_LAMDT] = lam_per_s * dt_s
         self.c[M_M] = disc.m
         self.c[M_GFLOOR] = gfloor
-        self.c[M_RTOL] = 1e-8
+        self.c[M_RTOL] = kernels.LOOP_RTOL
         self.c[M_KY] = ky
         self.c[M_KZ] = kz
         self.c[M_A2] = self.a2

@@ -33,6 +33,16 @@ import numpy as np
 
 ESCAPE_FACTOR = 1e6
 MAX_SUBSTEPS_PER_SAMPLE = 200_000
+# The servo loop's Bouc–Wen steps (n > 1): the FL observer and its Newton steps, and the sim's
+# twin. Local error ≤ LOOP_RTOL · z_char per sub-step. Measured against DOP853 at rtol 1e-13 on
+# the sim's plate (n = 1.1) at 10 kHz, sines of 2.7 V / 50 Hz, 20 V / 50 Hz and 60 V / 5 Hz over
+# three periods: max |z − z_ref| 1.4e-6 … 1.6e-6, i.e. ≤ 1e-5 nm of position (κz = 5.95 nm);
+# FL's observer on the paper's trapezoid (voltage steps up to 2 V a tick): 2.4e-5, 1.4e-4 nm.
+# Both are far under the MSN-400 emulator's 0.01 nm resolution and 1/3 nm RMS noise. rtol 1e-8
+# (an offline simulation's default, simulate.DEFAULT_RTOL) gives 2e-8 in 2–3 sub-steps a step
+# (up to 55) where 1e-6 takes ~1.1 (up to 17): the sim's tick 1.39 -> 1.11 µs
+# (docs/model.md#the-loops-tolerance).
+LOOP_RTOL = 1e-6
 
 # The decorator of a kernel the servo loop calls from Python every tick. Numba's runtime (NRT)
 # wraps each array argument of a call in a 48-byte "meminfo" it mallocs and frees again, every

@@ -305,7 +305,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
 # -- the twin's read and write: one call each (the SIMPLE path: no fault, step, coupling or carrier) --
 
 READ_SATURATED = 1  # sim_read's return: the reading was clipped at the sensor's range
-OBSERVER_RTOL = 1e-8  # the twin's Bouc–Wen step tolerance (as SimDriver._apply_drive)
+OBSERVER_RTOL = kernels.LOOP_RTOL  # the twin's Bouc–Wen step tolerance (as SimDriver._apply_drive)
 
 
 @loop_kernel

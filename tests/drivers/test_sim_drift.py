@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from piezod.driver import DriverConfigError
+from piezod.model import kernels
 from piezod.model.params import NormalizedParams
 from piezod.model.simulate import simulate
 from piezod_sim import SimDriver
@@ -79,16 +80,19 @@ def test_after_start_the_output_is_the_moved_profiles_model_with_w_continuous():
     # continuity: the normalized state w = z/z0 is carried over; z itself is rescaled
     w_old = z[k - 1] / old.z0  # the state the last write before the switch left
     assert z_read[k] / new.z0 == pytest.approx(w_old, rel=1e-14)
-    assert w_old == pytest.approx(simulate(old, np.concatenate([[0.0], v[:k]])).z[-1] / old.z0, rel=1e-7)
+    # the sim's Bouc–Wen step runs at the loop's tolerance (kernels.LOOP_RTOL; measured 4.5e-7 here)
+    reference = simulate(old, np.concatenate([[0.0], v[:k]]), rtol=1e-11).z[-1] / old.z0
+    assert w_old == pytest.approx(reference, rel=10 * kernels.LOOP_RTOL)
     # the output jumps by exactly the moved gains on the same (x, w): F = κx x + κw w
     q_old, q_new = old.normalized(), moved(d, STEP)
     x = v[k - 1]
     assert f[k - 1] == pytest.approx(q_old.kappa_x * x + q_old.kappa_w * w_old, abs=1e-6)
     assert f_read[k] == pytest.approx(q_new.kappa_x * x + q_new.kappa_w * w_old, abs=1e-6)
     # from the switch on: piezod.model.simulate with the moved parameters from that state
-    after = simulate(new, v[k - 1:], z_init=w_old * new.z0).y_nm
+    after = simulate(new, v[k - 1:], z_init=w_old * new.z0, rtol=1e-11).y_nm
     assert f_read[k] == pytest.approx(after[0], abs=1e-6)
-    np.testing.assert_allclose(f[k:], after[1:], rtol=0, atol=1e-6)
+    # to the sim's step tolerance (kernels.LOOP_RTOL) on the output's scale: measured 2.9e-6 nm
+    np.testing.assert_allclose(f[k:], after[1:], rtol=0, atol=10 * kernels.LOOP_RTOL * np.abs(after).max())
     # and the undrifted model no longer describes it
     undrifted = simulate(old, np.concatenate([[0.0], v])).y_nm[1:]
     assert np.abs(f[k:] - undrifted[k:]).max() > 1.0

@@ -13,7 +13,7 @@ from scipy.signal import cont2discrete
 
 from piezod.driver import DriverConfigError, UnsupportedError
 from piezod.identify.collect import collect, measure_lag
-from piezod.model import simulate
+from piezod.model import kernels, simulate
 from piezod.model.profile import load_profile
 from piezod_sim import SimDriver
 
@@ -31,8 +31,8 @@ def stage(f_n=800.0, zeta=0.15, latency=3, **config) -> SimDriver:
 
 def force(profile: str, path_v) -> np.ndarray:
     """F = y_bw along the drive path from power-up (0 V, the profile's z_init)."""
-    prof = load_profile(profile)
-    return simulate(prof.params, np.concatenate([[0.0], path_v]), z_init=prof.z_init).y_nm[1:]
+    prof = load_profile(profile)  # to 1e-11: a reference for the sim's own step (kernels.LOOP_RTOL)
+    return simulate(prof.params, np.concatenate([[0.0], path_v]), z_init=prof.z_init, rtol=1e-11).y_nm[1:]
 
 
 @pytest.mark.parametrize("every", [1, 4])  # acquire at the sensor rate, and at a quarter of it
@@ -59,14 +59,14 @@ def test_a_step_gives_the_underdamped_second_order_step_response_delayed_by_the_
 @pytest.mark.parametrize(("profile", "rel", "f_n", "zeta", "every"), [
     ("lab-plate", 1e-9, 2_000.0, 0.3, 1),
     ("lab-plate", 1e-9, 2_000.0, 0.3, 5),
-    ("sim-twin", 1e-8, 2_000.0, 0.3, 1),
-    ("sim-twin", 1e-8, 2_000.0, 0.3, 5),
+    ("sim-twin", 1e-6, 2_000.0, 0.3, 1),  # kernels.LOOP_RTOL's scale (measured 4.4e-7 of the range)
+    ("sim-twin", 1e-6, 2_000.0, 0.3, 5),
     ("lab-plate", 1e-9, FS / 4, 0.999, 1),  # the fastest mode allowed, nearly critically damped
     ("lab-plate", 1e-9, 50.0, 0.001, 20),  # slow and barely damped: 6 periods
 ])
 def test_acquire_matches_bouc_wen_then_the_zoh_discretized_mode(profile, rel, f_n, zeta, every):
-    """n = 1 (lab-plate): the Bouc–Wen step is exact; n = 1.1 (sim-twin): simulate() and the
-    driver's observer step each carry their documented ≤ 1e-8-scale error."""
+    """n = 1 (lab-plate): the Bouc–Wen step is exact; n = 1.1 (sim-twin): the driver's step carries
+    the loop's tolerance (kernels.LOOP_RTOL = 1e-6 a sub-step), the reference simulate()'s at 1e-11."""
     latency, safe = 2, -1.0
     d = stage(f_n, zeta, latency, profile=profile, safe_voltage_v=safe)
     rng = np.random.default_rng(42)
@@ -167,4 +167,4 @@ def test_stop_returns_the_stage_to_the_safe_voltage_through_its_mode():
     settled = d.acquire(np.zeros(2_000), FS).position_nm[-1]  # 20 ms: 63 time constants 1/(ζω)
     f_back = force("sim-twin", [8.0, 0.0])[-1]
     assert abs(before - f_back) > 10.0  # the mode moves, it does not jump
-    assert settled == pytest.approx(f_back, abs=1e-6)
+    assert settled == pytest.approx(f_back, abs=10 * kernels.LOOP_RTOL * abs(f_back))  # the sim's step tolerance

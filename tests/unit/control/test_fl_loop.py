@@ -11,7 +11,7 @@ import pytest
 from piezod.control import ControllerConfigError, FeedbackLinearization
 from piezod.control.fl import noise_floor_nm
 from piezod.control.trajectory import PAPER, Staircase
-from piezod.model import simulate
+from piezod.model import kernels, simulate
 from piezod.runtime.lockstep import run_lockstep
 
 RATE = 10_000.0
@@ -99,6 +99,10 @@ def test_observer_follows_the_applied_voltage(make_rig, make_exact_profile):
     c = fl(prof, 0.5)
     run = run_lockstep(d, c, PAPER["trapezoid"], prof, RATE)
     # the observer's z at tick k has seen the voltages applied up to tick k − 1: it equals the
-    # model driven by exactly those (the twin ran the same model on the same voltages)
+    # model driven by exactly those (the twin ran the same model on the same voltages), to the
+    # loop's step tolerance (kernels.LOOP_RTOL: local error ≤ rtol · z_char a sub-step; measured
+    # 2.4e-5 here against a 1e-11 reference, with voltage steps up to 2 V)
     applied = np.concatenate([[0.0], run["voltage_v"][:-1]])
-    np.testing.assert_allclose(run["z"], simulate(prof.params, applied).z, atol=1e-7)
+    z_char = kernels.z_scale(prof.params.as_array(), 0.0)
+    np.testing.assert_allclose(run["z"], simulate(prof.params, applied, rtol=1e-11).z,
+                               atol=10 * kernels.LOOP_RTOL * z_char)
