@@ -233,6 +233,7 @@ def envelope_advance(C, ps, ring, noise, t_to):
     q = pos % n_noise
     avail = int(ps[NOISE_END])
     R = ring.shape[1]
+    j = head % R  # the ring slot of sample `head`, wrapped by hand below (an integer division a sample was ~15 ns)
     sigma = ps[NOISE_RMS]
     res = ps[RESOLUTION]
     offset = ps[OFFSET_NM]
@@ -279,7 +280,6 @@ def envelope_advance(C, ps, ring, noise, t_to):
         if res > 0.0:
             xn = res * math.floor(xn / res + 0.5)
             yn = res * math.floor(yn / res + 0.5)
-        j = head % R
         ring[R_X, j] = xn
         ring[R_Y, j] = yn
         ring[R_T, j] = ts
@@ -289,6 +289,9 @@ def envelope_advance(C, ps, ring, noise, t_to):
         if q == n_noise:
             q = 0
         head += 1
+        j += 1
+        if j == R:
+            j = 0
         k += 1.0
     ps[NEXT_K] = k
     ps[HEAD] = head
