@@ -308,7 +308,6 @@ def envelope_advance(C, ps, ring, noise, t_to):
 # -- the twin's read and write: one call each (the SIMPLE path: no fault, step, coupling or carrier) --
 
 READ_SATURATED = 1  # sim_read's return: the reading was clipped at the sensor's range
-OBSERVER_RTOL = kernels.LOOP_RTOL  # the twin's Bouc–Wen step tolerance (as SimDriver._apply_drive)
 
 
 @loop_kernel
@@ -345,7 +344,7 @@ def sim_read(C, ps, ring, noise, nstate, t_s):
 def sim_drive(p, ps, voltage_v):
     """Hysteresis: the Bouc–Wen state follows the drive step (rate independent); the force
     F = αk x + (1−α)Dk z [nm] the plate sees from now on."""
-    z = kernels.advance_memo(p, ps, MEMO, ps[Z], voltage_v - ps[X_V], OBSERVER_RTOL)
+    z = kernels.advance_memo(p, ps, MEMO, ps[Z], voltage_v - ps[X_V], kernels.LOOP_RTOL)  # as SimDriver._apply_drive
     if z - z == 0.0:  # finite
         ps[Z] = z
     ps[X_V] = voltage_v
