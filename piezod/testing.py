@@ -246,11 +246,71 @@ def record_for_reaper(kind: str, *fields: object) -> None:
         os.close(fd)
 
 
+# The tests' ports come from below the kernel's ephemeral range, where neither bind(port 0) nor an
+# outgoing connection takes one. An OS-picked port comes from that range: between the pick and the
+# server's bind, another test's client socket can be given it (an EPICS client's UDP search
+# socket took an IOC's CA port so, and the IOC aborted: "CAS: No TCP server started").
+TEST_PORTS_LOW = 20000
+_walk: dict[int, int] = {}  # this process's walk: {its pid: the next candidate} (a fork starts anew)
+
+
+def _ephemeral_low() -> int:
+    """The lowest port of the kernel's ephemeral range (net.ipv4.ip_local_port_range)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as fh:
+            return int(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
+def port_block(worker: str | None, workers: int, pid: int, low: int, high: int) -> tuple[int, int, int]:
+    """Where a process's walk over [low, high) runs: (block start, block end, first port). Each of
+    the ``workers`` xdist workers (``worker`` "gwK") has a block of its own, which the processes
+    it starts share; the first port is spread over the block by the process's ``pid``, so two
+    sessions side by side, or a worker and its child, start far apart."""
+    k = int(worker[2:]) if worker and worker.startswith("gw") and worker[2:].isdigit() else 0
+    n = max(1, workers)
+    size = (high - low) // n
+    start = low + (k % n) * size
+    return start, start + size, start + (pid * 2654435761) % size
+
+
+def _free_on_loopback(port: int) -> bool:
+    """Whether nothing holds ``port`` on 127.0.0.1, neither for TCP nor for UDP (EPICS serves both
+    on one port)."""
+    for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
+        with socket.socket(socket.AF_INET, kind) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
 def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now (the OS's pick): the tests' and tools' unique ports."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free on 127.0.0.1 now, for TCP and UDP: the tests' unique ports. Ports are handed
+    out in turn from this process's block below the ephemeral range (``port_block``), each once
+    until the block wraps; a port something holds is passed over. Where the ephemeral range
+    leaves no room below it, the OS's pick (checked for UDP too)."""
+    low, high = TEST_PORTS_LOW, _ephemeral_low()
+    if high - low < 1024:
+        while True:
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            if _free_on_loopback(port):
+                return port
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")
+    start, end, first = port_block(os.environ.get("PYTEST_XDIST_WORKER"),
+                                   int(workers) if workers.isdigit() else 1, os.getpid(), low, high)
+    pid = os.getpid()
+    for _ in range(end - start):
+        port = _walk.get(pid, first)
+        _walk.clear()
+        _walk[pid] = port + 1 if port + 1 < end else start
+        if _free_on_loopback(port):
+            return port
+    raise OSError(f"no free port on 127.0.0.1 in {start}..{end - 1}")
 
 
 def tied_popen(argv: Sequence[str], *, death_signal: int = signal.SIGKILL, own_group: bool = False,
