@@ -22,9 +22,13 @@ the worst after any gap, with the gap — next to the worst peak of any other sa
 Figures: missed deadlines per window and by class (overrun / late wake / host stall, docs/daemon.md
 #missed-deadlines), p50/p99/max lateness of the ticks that ran; medians over the rounds, and the
 ratio of each case's missed-deadline rate to the clock alone's in the same round (median of the
-per-round ratios). ``--axes 3``: the daemon a stage of three sim axes (x, y, z), the trapezoid on
-each. ``--json``: one object keyed by rate ("10000", "20000", "50000"), each with
-``ratio_to_floor`` and ``p99_us`` of ``loop, all on`` and the rest of the figures.
+per-round ratios); beside them the time the host-stall deadlines span and the hypervisor's steal
+time over the same window (/proc/stat: the time a VM's vCPU had work and the host ran something
+else; zero on bare metal) on the loop's CPU and on the others — on a VM the two match when the
+loop's vCPU was taken away (docs/daemon.md#missed-deadlines). ``--axes 3``: the daemon a stage of
+three sim axes (x, y, z), the trapezoid on each. ``--json``: one object keyed by rate ("10000",
+"20000", "50000"), each with ``ratio_to_floor`` and ``p99_us`` of ``loop, all on`` and the rest of
+the figures.
 2 noisy cores: medians, nothing asserted.
 """
 
@@ -73,10 +77,35 @@ def clock_alone(rate_hz: float, seconds: float) -> dict:
     """The floor: bench_rt's clock alone (empty ticks, its own process) on the dedicated core."""
     from bench_rt import clock_floor
 
+    t0, st0 = time.monotonic(), steal_s()  # over the call: the clock's process start-up included
     r = clock_floor(rate_hz, seconds, REALTIME)
     return {"ticks": r["ticks"], "missed": r["missed"], "missed_pct": r["missed_pct"],
             "classes": dict(zip(CLASSES, map(int, r["classes"]), strict=True)),
-            "p50_us": r["p50"], "p99_us": r["p99"], "max_us": r["max"], "seconds": seconds}
+            "p50_us": r["p50"], "p99_us": r["p99"], "max_us": r["max"], "seconds": seconds,
+            **stolen(st0, time.monotonic() - t0)}
+
+
+USER_HZ = os.sysconf("SC_CLK_TCK")
+
+
+def steal_s() -> dict[int, float]:
+    """Each CPU's steal time so far [s] (/proc/stat's 8th field: the time the hypervisor ran
+    something else while this vCPU had work; 0 on bare metal, in USER_HZ ticks of 10 ms)."""
+    out = {}
+    with open("/proc/stat") as fh:
+        for line in fh:
+            name, *vals = line.split()
+            if name.startswith("cpu") and name[3:].isdigit() and len(vals) >= 8:
+                out[int(name[3:])] = int(vals[7]) / USER_HZ
+    return out
+
+
+def stolen(before: dict[int, float], seconds: float) -> dict:
+    """The steal on the loop's CPU and on the others since ``before``, as ms per second."""
+    now = steal_s()
+    loop = now.get(CPU, 0.0) - before.get(CPU, 0.0)
+    rest = sum(v - before.get(c, 0.0) for c, v in now.items() if c != CPU)
+    return {"steal_ms_per_s": 1e3 * loop / seconds, "steal_others_ms_per_s": 1e3 * rest / seconds}
 
 
 def figures(late: np.ndarray, ticks: int, missed: int, classes: list[int], seconds: float) -> dict:
@@ -123,11 +152,14 @@ def loop_window(rate_hz: float, seconds: float, logging: bool, subscriber: bool,
         link = d.link.daemon
         seq0, missed0 = link.sample_seq(), link.get("missed")
         cls0 = [link.get(f"missed_{c}") for c in CLASSES]
+        st0 = steal_s()
         time.sleep(seconds)
+        steal = stolen(st0, seconds)
         seq1, missed1 = link.sample_seq(), link.get("missed")
         cls1 = [link.get(f"missed_{c}") for c in CLASSES]
         late = link.rows(seq0, seq1)[:, LATE]
-    return figures(late, seq1 - seq0, missed1 - missed0, [b - a for a, b in zip(cls0, cls1, strict=True)], seconds)
+    return {**figures(late, seq1 - seq0, missed1 - missed0, [b - a for a, b in zip(cls0, cls1, strict=True)],
+                      seconds), **steal}
 
 
 def lockstep_rms(rate_hz: float, seconds: float) -> float:
@@ -296,6 +328,11 @@ def _run(args, out: dict) -> None:
                 "classes": {c: med(x["classes"][c] for x in rows) for c in CLASSES},
                 "p50_us": med(x["p50_us"] for x in rows), "p99_us": med(x["p99_us"] for x in rows),
                 "max_us": med(x["max_us"] for x in rows),
+                "steal_ms_per_s": med(x["steal_ms_per_s"] for x in rows),
+                # the time the host-stall deadlines span, to set beside the steal: the same on a VM
+                # whose hypervisor took the loop's vCPU away
+                "host_stall_ms_per_s": med(1e3 * x["classes"]["host_stall"] / rate / x["seconds"] for x in rows),
+                "steal_others_ms_per_s": med(x["steal_others_ms_per_s"] for x in rows),
                 "ratio_to_floor": med(ratios) if ratios else (0.0 if all(x["missed"] == 0 for x in rows) else None),
             }
         on = summary["loop, all on"]
@@ -336,13 +373,17 @@ def _run(args, out: dict) -> None:
                   f"{REALTIME['spin_us']} us before each deadline), {args.rounds} rounds x "
                   f"{args.window:g} s windows per case, interleaved; medians over rounds")
             print(f"  {'case':<15}{'missed %':>10}{'vs floor':>10}{'p50 us':>8}{'p99 us':>8}{'max us':>8}"
-                  "  missed by class (overrun / late wake / host stall), missed per round")
+                  f"{'stall':>7}{'steal':>7}{'others':>7}  missed by class (overrun / late wake / host stall), "
+                  "missed per round")
             for case, s in summary.items():
                 ratio = s["ratio_to_floor"]
                 vs = f"{ratio:.2f}x" if ratio is not None else "n/a"
                 by_class = " / ".join(f"{s['classes'][c]:g}" for c in CLASSES)
                 print(f"  {case:<15}{s['missed_pct']:>10.4f}{vs:>10}{s['p50_us']:>8.2f}{s['p99_us']:>8.1f}"
-                      f"{s['max_us']:>8.1f}  {by_class}   {s['missed']}")
+                      f"{s['max_us']:>8.1f}{s['host_stall_ms_per_s']:>7.1f}{s['steal_ms_per_s']:>7.1f}"
+                      f"{s['steal_others_ms_per_s']:>7.1f}  {by_class}   {s['missed']}")
+            print("  stall: the host-stall deadlines' time, ms/s; steal: the hypervisor's steal time on the "
+                  f"loop's CPU {CPU}, ms/s (/proc/stat, 10 ms resolution); others: on the other CPUs")
             lr = out[str(int(rate))]["logging_on_vs_off"]
             lm = out[str(int(rate))]["logging_on_vs_off_of_medians"]
             print(f"  logging on vs off: {lr:.2f}x (median of the per-round ratios), "
