@@ -81,6 +81,7 @@ bench: $(STAMP)
 	$(BIN)/python tools/bench/bench_servo.py
 	$(BIN)/python tools/bench/bench_servo.py --rates 50000
 	$(BIN)/python tools/bench/bench_servo.py --axes 3 --rates 20000
+	$(BIN)/python tools/bench/bench_host.py
 	$(BIN)/python tools/bench/bench_stage.py
 	$(BIN)/python tools/bench/bench_multihost.py
 	$(BIN)/python tools/bench/bench_faults.py
