@@ -28,6 +28,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -252,6 +253,7 @@ def record_for_reaper(kind: str, *fields: object) -> None:
 # socket took an IOC's CA port so, and the IOC aborted: "CAS: No TCP server started").
 TEST_PORTS_LOW = 20000
 _walk: dict[int, int] = {}  # this process's walk: {its pid: the next candidate} (a fork starts anew)
+_walk_lock = threading.Lock()  # two threads never take the same step
 
 
 def _ephemeral_low() -> int:
@@ -305,9 +307,10 @@ def free_port() -> int:
                                    int(workers) if workers.isdigit() else 1, os.getpid(), low, high)
     pid = os.getpid()
     for _ in range(end - start):
-        port = _walk.get(pid, first)
-        _walk.clear()
-        _walk[pid] = port + 1 if port + 1 < end else start
+        with _walk_lock:
+            port = _walk.get(pid, first)
+            _walk.clear()
+            _walk[pid] = port + 1 if port + 1 < end else start
         if _free_on_loopback(port):
             return port
     raise OSError(f"no free port on 127.0.0.1 in {start}..{end - 1}")

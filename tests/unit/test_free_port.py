@@ -7,6 +7,8 @@ import itertools
 import os
 import socket
 import sys
+import threading
+import time
 
 from piezod import testing
 from piezod.testing import TEST_PORTS_LOW, free_port, port_block, tied_run
@@ -74,3 +76,31 @@ def test_a_child_process_walks_elsewhere_than_its_parent():
                          env=os.environ.copy()).stdout
     theirs = [int(p) for p in out.split()]
     assert len(theirs) == 20 and not set(mine) & set(theirs)
+
+
+class _YieldingWalk(dict):
+    """The walk, but a reader hands the interpreter to another thread between reading the next
+    port and stepping past it: where an unguarded walk gives two threads the same port."""
+
+    def get(self, key, default=None):
+        value = super().get(key, default)
+        time.sleep(0)  # releases the GIL: another thread runs here
+        return value
+
+
+def test_threads_side_by_side_never_get_the_same_port(monkeypatch):
+    monkeypatch.setattr(testing, "_walk", _YieldingWalk(testing._walk))
+    got: list[int] = []
+    lock = threading.Lock()
+
+    def take() -> None:
+        mine = [free_port() for _ in range(25)]
+        with lock:
+            got.extend(mine)
+
+    threads = [threading.Thread(target=take) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 100 and len(set(got)) == 100
