@@ -29,8 +29,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_rt import clock_floor  # noqa: E402
-from bench_servo import CPU, REALTIME, steal_s, stolen  # noqa: E402
+from bench_servo import CPU, clock_alone  # noqa: E402
 
 CASES = {  # name: (wakes a second, spin per wake [µs]); 10 % of the other CPU but the first
     "other CPU idle": (0, 0),
@@ -60,6 +59,7 @@ def _load(cpu: int, wakes_per_s: int, spin_us: int, stop, parent: int) -> None:
 
 
 def window(rate_hz: float, seconds: float, other: int, wakes_per_s: int, spin_us: int) -> dict:
+    """One window of bench_servo's clock alone (its figures and steal), the load running beside it."""
     ctx = mp.get_context("spawn")
     stop = ctx.Event()
     load = None
@@ -67,18 +67,13 @@ def window(rate_hz: float, seconds: float, other: int, wakes_per_s: int, spin_us
         load = ctx.Process(target=_load, args=(other, wakes_per_s, spin_us, stop, os.getpid()), daemon=True)
         load.start()
     try:
-        t0, st0 = time.monotonic(), steal_s()
-        r = clock_floor(rate_hz, seconds, REALTIME)
-        steal = stolen(st0, time.monotonic() - t0)
+        return clock_alone(rate_hz, seconds)
     finally:
         stop.set()
         if load is not None:
             load.join(timeout=5)
             if load.is_alive():
                 load.kill()
-    return {"missed_pct": r["missed_pct"], "classes": dict(zip(("overrun", "late_wake", "host_stall"),
-                                                                map(int, r["classes"]), strict=True)),
-            "p99_us": r["p99"], "steal_ms_per_s": steal["steal_ms_per_s"]}
 
 
 def main(argv: list[str] | None = None) -> None:
